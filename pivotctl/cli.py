@@ -23,11 +23,12 @@ import pivotctl
 from pivotctl import runs
 from pivotctl.env import PivotEnv, TargetError
 from pivotctl.parity import compare as compare_backends
-from pivotctl.plots import reward_curves
-from pivotctl.policy import PolicyError, load_policy
+from pivotctl.plots import ERROR_FIGURE, error_vs_target, errors_by_part, errors_by_policy, reward_curves
+from pivotctl.policy import PolicyError, check_contract, load_policy
 from pivotctl.presets import PRESETS
 from pivotctl.presets import preset as make_preset
 from pivotctl.rollout import rollout as run_rollout
+from pivotctl.rules import OBSERVATION_MODES
 from pivotctl.runs import EnvSpec, RunError
 from pivotctl.scene import SceneError, load_scene, scene_from_dict, scene_to_dict
 from pivotctl.scripted import ScriptedController
@@ -264,30 +265,59 @@ def _check_writable(run_dir: Path) -> None:
 
 @app.command()
 def plot(
-    run_dirs: Annotated[list[Path], typer.Argument(help="Run folders to compare.", metavar="RUN...")],
-    out: Annotated[Path, typer.Option(help="PNG file to write.")] = Path("reward_curves.png"),
-    label: Annotated[list[str] | None, typer.Option(help="Legend label per run, in order (repeat).")] = None,
+    sources: Annotated[list[Path], typer.Argument(help="Run folders, or eval --out folders.", metavar="SOURCE...")],
+    out: Annotated[Path | None, typer.Option(help="PNG file to write.")] = None,
+    label: Annotated[list[str] | None, typer.Option(help="Legend label per source, in order (repeat).")] = None,
+    part: Annotated[str, typer.Option(help="The part whose errors to compare (eval results only).")] = "1",
 ) -> None:
-    """Draw the paper's Fig. 2 (mean reward per episode) for several runs on one plot.
+    """Compare training runs (the paper's Fig. 2) or evaluations (its Fig. 3) on one plot.
+
+    Run folders give the mean reward per episode against env steps (default out reward_curves.png);
+    folders written by ``pivotctl eval --out`` give the final error against target, the success
+    zone shaded, one series per evaluation and a panel per backend (default out error_vs_target.png).
 
     Examples:
 
         pivotctl plot runs/position-part1-seed0 runs/torque-part1-seed0 --out fig2.png
 
         pivotctl plot runs/a runs/b --label position --label torque
+
+        pivotctl plot evals/position evals/torque --label position --label torque --out fig3.png
     """
-    if label and len(label) != len(run_dirs):
-        fail(f"give one --label per run ({len(run_dirs)}), got {len(label)}")
+    if label and len(label) != len(sources):
+        fail(f"give one --label per source ({len(sources)}), got {len(label)}")
+    evaluations = [(s / "results.json").is_file() for s in sources]
+    if any(evaluations) and not all(evaluations):
+        fail("give either run folders or eval results folders, not both")
+    out = out or Path("error_vs_target.png" if all(evaluations) else "reward_curves.png")
     if out.suffix.lower() != ".png":
         fail(f"--out must name a .png file, got {out}")
     with bad_input():
-        for run_dir in run_dirs:
-            runs.read_run_file(run_dir)
         try:
-            path = reward_curves(run_dirs, out, labels=label)
+            if all(evaluations):
+                reports = [_read_results(s) for s in sources]
+                panels = errors_by_policy(reports, label or [str(s) for s in sources], part)
+                if not panels:
+                    fail(f"none of the evaluations covers part {part!r}")
+                path = error_vs_target(panels, out, f"Final error on part {part}")
+            else:
+                for run_dir in sources:
+                    runs.read_run_file(run_dir)
+                path = reward_curves(sources, out, labels=label)
         except OSError as exc:
             fail(f"cannot write {out}: {exc.strerror or exc}")
     console.print(f"wrote {path}")
+
+
+def _read_results(folder: Path) -> dict:
+    """The report in an eval results folder."""
+    try:
+        report = json.loads((folder / "results.json").read_text())
+        if not all({"backend", "part", "target", "error_mean", "error_std"} <= set(c) for c in report["cells"]):
+            raise ValueError("cells lack the error fields")
+        return report
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        fail(f"{folder / 'results.json'} is not a readable eval result: {exc}")
 
 
 @app.command()
@@ -333,17 +363,25 @@ def eval_command(
     runs: Annotated[int, typer.Option(help="Seeded runs per target x part x backend.")] = 10,
     seed: Annotated[int, typer.Option(help="Seed of the sweep's initial-state perturbations.")] = 0,
     workers: Annotated[int, typer.Option(help="Worker processes; results do not depend on it.")] = 1,
-    out: Annotated[Path | None, typer.Option(help="Folder for results.json and results.csv.")] = None,
+    scene: Annotated[Path | None, typer.Option(help="TOML file: the cell to evaluate in (default: the policy's own).")] = None,
+    actuator: Annotated[str | None, typer.Option(help="position or torque (default: the policy's own).")] = None,
+    observation: Annotated[str | None, typer.Option(help="paper or full (default: the policy's own).")] = None,
+    ignore_contract: Annotated[bool, typer.Option(help="Go on when the setup does not match the policy's contract.")] = False,
+    out: Annotated[Path | None, typer.Option(help="Folder for results.json, results.csv and error_vs_target.png.")] = None,
     min_success: Annotated[float | None, typer.Option(help="Exit 1 if overall success is below this (0-1).")] = None,
     as_json: JsonOption = False,
 ) -> None:
     """Sweep targets x parts x backends and report success, drops and errors per cell.
 
+    A policy runs in the env its run file describes; --scene, --actuator and --observation change
+    that setup, and a setup that breaks the policy's observation/action contract (observation,
+    actuator, control step) is refused unless --ignore-contract is given.
+
     Examples:
 
         pivotctl eval examples/policy-position-part1
 
-        pivotctl eval examples/policy-position-part1 --backend all --parts 1,2,3 --targets -40:40:5 --runs 30 --workers 2
+        pivotctl eval examples/policy-position-part1 --backend all --parts 1,2,3 --runs 30 --workers 2 --out evals/ex
 
         pivotctl eval --controller scripted --min-success 0.9 --json
     """
@@ -355,22 +393,17 @@ def eval_command(
     if min_success is not None and not 0 <= min_success <= 1:
         fail(f"--min-success must be in [0, 1], got {min_success}")
     with bad_input():
-        if controller == "policy":
-            if policy is None:
-                fail("give a POLICY (run folder or .zip), or --controller scripted")
-            name = str(load_policy(policy).path)
-        else:
-            name = SCRIPTED
-        catalog = load_scene().parts if name == SCRIPTED else _policy_parts(name)
+        name, spec = _eval_setup(policy, controller, scene, actuator, observation, ignore_contract)
+        catalog = scene_from_dict(spec.scene).parts
         wanted = [p.strip() for p in parts.split(",") if p.strip()]
         for p in wanted:
             if p not in catalog:
                 fail(f"unknown part {p!r}; the scene has parts {', '.join(sorted(catalog))}")
         grid = parse_targets(targets)
-        limit = load_scene().arm.joint_limit_deg
+        limit = scene_from_dict(spec.scene).arm.joint_limit_deg
         if any(abs(t) > limit for t in grid):
             fail(f"targets must lie within +-{limit} deg")
-        results = sweep(cells(name, chosen, wanted, grid, runs, seed), workers=workers)
+        results = sweep(cells(name, spec, chosen, wanted, grid, runs, seed), workers=workers)
     report = {"policy": name, "runs": runs, "seed": seed, "summary": summary(results),
               "cells": [dataclasses.asdict(r) for r in results]}
     if out is not None:
@@ -385,8 +418,27 @@ def eval_command(
         raise typer.Exit(1)
 
 
-def _policy_parts(path: str) -> dict:
-    return scene_from_dict(load_policy(path).spec.scene).parts
+def _eval_setup(policy: Path | None, controller: str, scene: Path | None, actuator: str | None,
+                observation: str | None, ignore_contract: bool) -> tuple[str, EnvSpec]:
+    """Who acts (a policy's path or ``scripted``) and the env asked for, its contract checked."""
+    if controller == SCRIPTED:
+        if actuator or observation:
+            fail("--actuator and --observation are for a learned policy; the scripted controller uses "
+                 "position setpoints and full observations")
+        return SCRIPTED, EnvSpec(scene=scene_to_dict(load_scene(scene)))
+    if policy is None:
+        fail("give a POLICY (run folder or .zip), or --controller scripted")
+    learned = load_policy(policy)
+    spec = learned.spec
+    if scene is not None:
+        spec = dataclasses.replace(spec, scene=scene_to_dict(load_scene(scene)))
+    if actuator is not None:
+        spec = dataclasses.replace(spec, actuator=_check_choice("actuator", actuator, backends.ACTUATORS))
+    if observation is not None:
+        spec = dataclasses.replace(spec, observation=_check_choice("observation", observation, OBSERVATION_MODES))
+    for difference in check_contract(learned, spec, go_on=ignore_contract):
+        typer.echo(f"pivotctl: warning: contract differs, going on as asked: {difference}", err=True)
+    return str(learned.path), spec
 
 
 def _write_results(out: Path, report: dict) -> None:
@@ -397,6 +449,8 @@ def _write_results(out: Path, report: dict) -> None:
             writer = csv.DictWriter(f, fieldnames=list(report["cells"][0]))
             writer.writeheader()
             writer.writerows(report["cells"])
+        name = report["policy"] if report["policy"] == SCRIPTED else Path(report["policy"]).parent.name
+        error_vs_target(errors_by_part(report), out / ERROR_FIGURE, f"{name}: final error per part")
     except OSError as exc:
         fail(f"cannot write to {out}: {exc.strerror or exc}")
 

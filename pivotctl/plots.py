@@ -1,9 +1,10 @@
-"""Figures: the paper's Fig. 2 (mean reward per episode during training) for one or more runs."""
+"""Figures: the paper's Fig. 2 (mean reward per episode during training) for one or more runs, and
+Figs. 3 and 4 (final error against target, the success zone shaded) for evaluation sweeps."""
 
 from __future__ import annotations
 
 import csv
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import matplotlib
@@ -12,7 +13,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from pivotctl import runs  # noqa: E402
+from pivotctl import rules, runs  # noqa: E402
 
 
 def episode_returns(run_dir: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -57,3 +58,55 @@ def reward_curves(run_dirs: Sequence[Path], out: Path, labels: Sequence[str] | N
     fig.savefig(out)
     plt.close(fig)
     return out
+
+ERROR_FIGURE = "error_vs_target.png"
+"""The figure ``pivotctl eval --out`` writes beside its results."""
+
+
+def error_vs_target(panels: Mapping[str, Mapping[str, Sequence[Mapping]]], out: Path, title: str) -> Path:
+    """Final error (mean and standard deviation over the runs) against target, the success zone shaded.
+
+    ``panels`` maps each panel's title (a backend) to its series: a legend label and the sweep cells
+    to draw (``pivotctl eval`` results, with ``target``, ``error_mean`` and ``error_std``). Several
+    policies in a panel make the paper's Fig. 3, several parts its Fig. 4. Writes a PNG to ``out``.
+    """
+    fig, axes = plt.subplots(1, len(panels), figsize=(6 * len(panels), 4.2), dpi=120, sharey=True, squeeze=False)
+    for ax, (name, series) in zip(axes[0], panels.items(), strict=True):
+        targets = [c["target"] for cells in series.values() for c in cells]
+        grid = np.linspace(min(targets), max(targets), 400)
+        band = np.array([rules.success_band(t) for t in grid])
+        ax.fill_between(grid, -band, band, color="tab:green", alpha=0.3, lw=0, label="success zone")
+        for label, cells in series.items():
+            cells = sorted(cells, key=lambda c: c["target"])
+            ax.errorbar([c["target"] for c in cells], [c["error_mean"] for c in cells],
+                        yerr=[c["error_std"] for c in cells], marker="o", ms=4, capsize=3, label=label)
+        ax.axhline(0.0, color="0.4", lw=0.6)
+        ax.set_title(name)
+        ax.set_xlabel("target angle (deg)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize="small")
+    axes[0][0].set_ylabel("final error theta_part - theta_tgt (deg)")
+    fig.suptitle(title)
+    fig.tight_layout()
+    out = Path(out)
+    fig.savefig(out)
+    plt.close(fig)
+    return out
+
+
+def errors_by_part(report: Mapping) -> dict[str, dict[str, list[Mapping]]]:
+    """The panels of Fig. 4 for one sweep report: a panel per backend, a series per part."""
+    panels: dict[str, dict[str, list[Mapping]]] = {}
+    for cell in report["cells"]:
+        panels.setdefault(cell["backend"], {}).setdefault(f"part {cell['part']}", []).append(cell)
+    return panels
+
+
+def errors_by_policy(reports: Sequence[Mapping], labels: Sequence[str], part: str) -> dict[str, dict[str, list[Mapping]]]:
+    """The panels of Fig. 3 for several sweep reports: a panel per backend, a series per report, on ``part``."""
+    panels: dict[str, dict[str, list[Mapping]]] = {}
+    for report, label in zip(reports, labels, strict=True):
+        for cell in report["cells"]:
+            if cell["part"] == part:
+                panels.setdefault(cell["backend"], {}).setdefault(label, []).append(cell)
+    return panels

@@ -17,6 +17,10 @@ class PolicyError(ValueError):
     """A policy that cannot be loaded or that produced an unusable action."""
 
 
+class ContractError(PolicyError):
+    """A policy asked to act in an env whose observation/action contract is not the one it was trained on."""
+
+
 @dataclass
 class LearnedPolicy:
     """A PPO policy acting deterministically, with the run file that says how it was trained."""
@@ -70,3 +74,26 @@ def load_policy(path: str | Path, which: str = runs.POLICY) -> LearnedPolicy:
         raise PolicyError(f"policy {file} takes observations of shape {model.observation_space.shape}, "
                           f"its run file says ({expected},)")
     return LearnedPolicy(model=model, run=run, path=file)
+
+
+def contract_differences(trained: dict[str, Any], requested: dict[str, Any]) -> list[str]:
+    """The entries in which two contracts differ, as ``"key: trained X, requested Y"``."""
+    return [f"{key}: trained {trained.get(key)!r}, requested {requested.get(key)!r}"
+            for key in dict.fromkeys([*trained, *requested]) if trained.get(key) != requested.get(key)]
+
+
+def check_contract(policy: LearnedPolicy, spec: runs.EnvSpec, go_on: bool = False) -> list[str]:
+    """The differences between ``policy``'s contract and ``spec``'s.
+
+    Raises :class:`ContractError` if there are any, unless ``go_on``; even then, observations of a
+    size the policy's network cannot take are refused.
+    """
+    requested = spec.contract()
+    differences = contract_differences(policy.run["contract"], requested)
+    if differences and not go_on:
+        raise ContractError(f"{policy.path} does not fit the requested setup ({'; '.join(differences)}); "
+                            "pass --ignore-contract to go on anyway")
+    if policy.model.observation_space.shape != (requested["observation_size"],):
+        raise ContractError(f"{policy.path} takes observations of shape {policy.model.observation_space.shape}, "
+                            f"the requested setup gives ({requested['observation_size']},); this cannot be ignored")
+    return differences

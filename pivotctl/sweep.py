@@ -20,7 +20,6 @@ from pivotctl.evaluation import evaluate
 from pivotctl.policy import load_policy
 from pivotctl.rollout import RolloutResult, rollout
 from pivotctl.runs import EnvSpec
-from pivotctl.scene import load_scene, scene_to_dict
 from pivotctl.scripted import ScriptedController
 
 SCRIPTED = "scripted"
@@ -51,11 +50,10 @@ def parse_targets(text: str) -> list[float]:
 
 @dataclass(frozen=True)
 class Cell:
-    """One target on one part in one backend, run ``runs`` times from seed ``seed`` on."""
+    """One target in one env (its part and backend in ``spec``), run ``runs`` times from seed ``seed`` on."""
 
     policy: str
-    backend: str
-    part: str
+    spec: EnvSpec
     target: float
     runs: int
     seed: int
@@ -82,7 +80,7 @@ class CellResult:
     def of(cls, cell: Cell, results: Sequence[RolloutResult]) -> CellResult:
         errors = np.array([r.final_error for r in results])
         wins = [r.steps for r in results if r.success]
-        return cls(backend=cell.backend, part=cell.part, target=cell.target, runs=len(results),
+        return cls(backend=cell.spec.backend, part=cell.spec.part, target=cell.target, runs=len(results),
                    success_rate=float(np.mean([r.success for r in results])),
                    drop_rate=float(np.mean([r.dropped for r in results])),
                    error_mean=float(errors.mean()), error_std=float(errors.std()),
@@ -95,30 +93,24 @@ def _policy(path: str):
     return load_policy(path)
 
 
-def _spec(cell: Cell) -> EnvSpec:
-    """The env of ``cell``: the policy's own env with the cell's part and backend."""
-    base = _policy(cell.policy).spec if cell.policy != SCRIPTED else EnvSpec(scene=scene_to_dict(load_scene()))
-    return dataclasses.replace(base, part=cell.part, backend=cell.backend)
-
-
 def run_cell(cell: Cell) -> CellResult:
     """Run one cell (in whichever process)."""
-    spec = _spec(cell)
     if cell.policy == SCRIPTED:
-        env: PivotEnv = spec.make()
-        controller = ScriptedController(env.scene, cell.part)
+        env: PivotEnv = cell.spec.make()
+        controller = ScriptedController(env.scene, cell.spec.part)
         results = [rollout(env, controller, cell.target, seed=cell.seed + i) for i in range(cell.runs)]
         env.close()
     else:
-        results = evaluate(spec.make, _policy(cell.policy).act_batch, [cell.target], cell.runs, seed=cell.seed)
+        results = evaluate(cell.spec.make, _policy(cell.policy).act_batch, [cell.target], cell.runs, seed=cell.seed)
     return CellResult.of(cell, results)
 
 
-def cells(policy: str, backends: Sequence[str], parts: Sequence[str], targets: Sequence[float], runs: int,
-          seed: int) -> list[Cell]:
-    """The sweep's cells, each with seeds of its own."""
+def cells(policy: str, spec: EnvSpec, backends: Sequence[str], parts: Sequence[str], targets: Sequence[float],
+          runs: int, seed: int) -> list[Cell]:
+    """The sweep's cells: ``spec`` on each backend and part, each cell with seeds of its own."""
     grid = [(b, p, t) for b in backends for p in parts for t in targets]
-    return [Cell(policy, b, p, t, runs, seed + i * _SEEDS_PER_CELL) for i, (b, p, t) in enumerate(grid)]
+    return [Cell(policy, dataclasses.replace(spec, backend=b, part=p), t, runs, seed + i * _SEEDS_PER_CELL)
+            for i, (b, p, t) in enumerate(grid)]
 
 
 def sweep(todo: Sequence[Cell], workers: int = 1) -> list[CellResult]:

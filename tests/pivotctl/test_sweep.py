@@ -80,3 +80,47 @@ def test_a_corrupt_policy_file_is_refused(tmp_path):
     (run / "policy.zip").write_bytes(b"not a zip")
     result = invoke(str(run))
     assert result.exit_code == 2 and "cannot load policy" in result.stderr
+
+
+def test_a_setup_that_breaks_the_policy_contract_is_refused_in_one_line(tmp_path):
+    slow = tmp_path / "slow.toml"
+    slow.write_text("[sim]\ncontrol_dt = 0.02\n")
+    for args, message in ((["--actuator", "torque"], "actuator: trained 'position', requested 'torque'"),
+                          (["--scene", str(slow)], "control_dt: trained 0.01, requested 0.02"),
+                          (["--observation", "paper", "--ignore-contract"], "cannot be ignored")):
+        result = invoke(EXAMPLE, "--targets", "10", "--runs", "1", *args)
+        assert result.exit_code == 2 and message in result.stderr, result.stderr
+        assert len(result.stderr.strip().splitlines()) == 1
+
+
+def test_ignore_contract_goes_on_with_a_warning():
+    result = invoke(EXAMPLE, "--targets", "10", "--runs", "1", "--actuator", "torque", "--ignore-contract", "--json")
+    assert result.exit_code == 0, result.stderr
+    assert "warning: contract differs" in result.stderr and json.loads(result.stdout)["cells"][0]["runs"] == 1
+
+
+def test_eval_results_plot_as_error_against_target(tmp_path):
+    assert invoke(EXAMPLE, "--parts", "1,2", "--targets", "-20,20", "--runs", "1", "--out", str(tmp_path / "a")).exit_code == 0
+    assert (tmp_path / "a" / "error_vs_target.png").stat().st_size > 10_000
+    out = tmp_path / "fig3.png"
+    result = runner.invoke(app, ["plot", str(tmp_path / "a"), str(tmp_path / "a"), "--label", "x", "--label", "y",
+                                 "--part", "2", "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    assert out.stat().st_size > 10_000
+
+
+@pytest.mark.parametrize(("make", "message"), [
+    (lambda d: (d / "results.json").write_text("{"), "not a readable eval result"),
+    (lambda d: (d / "results.json").write_text('{"cells": [{"target": 1}]}'), "not a readable eval result"),
+    (lambda d: (d / "results.json").write_text('{"cells": []}'), "covers part '1'"),
+])
+def test_unreadable_eval_results_are_refused_by_plot(tmp_path, make, message):
+    make(tmp_path)
+    result = runner.invoke(app, ["plot", str(tmp_path), "--out", str(tmp_path / "f.png")])
+    assert result.exit_code == 2 and message in result.stderr
+
+
+def test_plot_refuses_runs_mixed_with_eval_results(tmp_path):
+    (tmp_path / "results.json").write_text('{"cells": []}')
+    result = runner.invoke(app, ["plot", str(tmp_path), EXAMPLE])
+    assert result.exit_code == 2 and "not both" in result.stderr

@@ -49,6 +49,8 @@ class Backend(abc.ABC):
         self.part_name = str(part)
         self.part: Part = scene.part(part)
         self.actuator = actuator
+        self.commanded: tuple[float, float] = (0.0, 1.0)
+        """The last (arm, grip) command: what the cell's servos are holding."""
 
     @property
     def control_dt(self) -> float:
@@ -60,13 +62,23 @@ class Backend(abc.ABC):
         """Place the arm at ``arm_angle`` (deg), the part gripped at ``part_angle`` (deg, relative to
         the gripper), with the fingers closed to ``grip`` and the arm holding its position."""
 
-    @abc.abstractmethod
     def command(self, arm: float, grip: float) -> None:
         """Set the actuator commands held over the following control steps."""
+        self.commanded = (arm, grip)
+        self._apply(arm, grip)
 
     @abc.abstractmethod
+    def _apply(self, arm: float, grip: float) -> None:
+        """Hand the commands to the simulator."""
+
     def step(self, n: int = 1) -> State:
         """Advance ``n`` control steps and return the state after them."""
+        return self.advance(n * self.scene.sim.n_substeps)
+
+    @abc.abstractmethod
+    def advance(self, physics_steps: int) -> State:
+        """Advance ``physics_steps`` physics steps and return the state after them (a driver's cycle
+        can be shorter than the control step)."""
 
     @abc.abstractmethod
     def state(self) -> State:

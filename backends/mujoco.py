@@ -112,7 +112,6 @@ class MujocoBackend(Backend):
         self._v_part_y = self._v_part + 4  # angular velocity about y, in the part's frame
         self._tip_geoms = {m.geom("B_upper_tip").id, m.geom("B_lower_tip").id}
         self._part_geom = m.geom("part").id
-        self._n_sub = scene.sim.n_substeps
         self._opening0 = 2 * (finger_rest_offset(scene, self.part) - scene.gripper.tip_radius)
         self._travel = scene.gripper.travel
         self._limit = math.radians(scene.arm.joint_limit_deg)
@@ -141,7 +140,7 @@ class MujocoBackend(Backend):
         d.time = 0.0
         return self.state()
 
-    def command(self, arm: float, grip: float) -> None:
+    def _apply(self, arm: float, grip: float) -> None:
         ctrl = self.data.ctrl
         if self.actuator == "position":
             ctrl[0] = min(max(math.radians(arm), -self._limit), self._limit)
@@ -149,8 +148,8 @@ class MujocoBackend(Backend):
             ctrl[0] = min(max(arm, -1.0), 1.0)
         ctrl[1] = ctrl[2] = min(max(grip, 0.0), 1.0) * self._travel
 
-    def step(self, n: int = 1) -> State:
-        mujoco.mj_step(self.model, self.data, nstep=n * self._n_sub)
+    def advance(self, physics_steps: int) -> State:
+        mujoco.mj_step(self.model, self.data, nstep=physics_steps)
         return self.state()
 
     def state(self) -> State:

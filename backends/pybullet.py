@@ -61,7 +61,6 @@ class PybulletBackend(Backend):
         self._disconnect = weakref.finalize(self, pybullet.disconnect, physicsClientId=self._client)
         self._build()
         arm, grip, sim = scene.arm, scene.gripper, scene.sim
-        self._n_sub = sim.n_substeps
         self._n_settle = round(sim.settle_time / sim.physics_dt)
         self._dt = sim.physics_dt
         self._limit = math.radians(arm.joint_limit_deg)
@@ -182,17 +181,17 @@ class PybulletBackend(Backend):
         self._steps = 0
         return self.state()
 
-    def command(self, arm: float, grip: float) -> None:
+    def _apply(self, arm: float, grip: float) -> None:
         if self.actuator == "position":
             self._arm_drive = self._arm_stiffness * min(max(math.radians(arm), -self._limit), self._limit)
         else:
             self._arm_drive = self.scene.arm.torque_gear * min(max(arm, -1.0), 1.0)
         self._finger_setpoint = min(max(grip, 0.0), 1.0) * self._travel
 
-    def step(self, n: int = 1) -> State:
-        for _ in range(n * self._n_sub):
+    def advance(self, physics_steps: int) -> State:
+        for _ in range(physics_steps):
             self._physics_step()
-        self._steps += n * self._n_sub
+        self._steps += physics_steps
         return self.state()
 
     def state(self) -> State:

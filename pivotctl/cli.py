@@ -21,7 +21,8 @@ from rich.table import Table
 import backends
 import pivotctl
 from pivotctl import runs
-from pivotctl.env import PivotEnv, TargetError
+from pivotctl.deploy import DeployLoop, DeployReport, MockSetup, mock_robot
+from pivotctl.env import TargetError
 from pivotctl.parity import compare as compare_backends
 from pivotctl.plots import ERROR_FIGURE, error_vs_target, errors_by_part, errors_by_policy, reward_curves
 from pivotctl.policy import PolicyError, check_contract, load_policy
@@ -30,11 +31,15 @@ from pivotctl.presets import preset as make_preset
 from pivotctl.rollout import rollout as run_rollout
 from pivotctl.rules import OBSERVATION_MODES
 from pivotctl.runs import EnvSpec, RunError
-from pivotctl.scene import SceneError, load_scene, scene_from_dict, scene_to_dict
+from pivotctl.scene import Scene, SceneError, load_scene, scene_from_dict, scene_to_dict
 from pivotctl.scripted import ScriptedController
 from pivotctl.sweep import SCRIPTED, SweepError, cells, parse_targets, summary, sweep
 from pivotctl.train import TrainingError, resume_settings
 from pivotctl.train import train as run_training
+from robots import DRIVERS
+from robots.limits import LimitsError, cell_limits, load_limits
+from robots.mock import HISTORY
+from robots.smoother import Smoother
 
 app = typer.Typer(
     help="Teach industrial robots in-hand pivoting: simulate, train, evaluate and deploy.",
@@ -49,6 +54,11 @@ DEPENDENCIES = ("mujoco", "pybullet", "gymnasium", "stable-baselines3", "torch",
 
 SceneOption = Annotated[Path | None, typer.Option("--scene", help="TOML file overriding the default cell.")]
 JsonOption = Annotated[bool, typer.Option("--json", help="Print one JSON object instead of a table.")]
+RobotOption = Annotated[Path | None, typer.Option("--robot", help="TOML robot limits (default: the built-in wrist "
+                                                                   "and gripper at 500 Hz).")]
+SmoothingOption = Annotated[str, typer.Option(help="Setpoint shaping: none (each action at once, as in the paper) "
+                                                  "or ruckig (as on the robot).")]
+SMOOTHINGS = ("none", "ruckig")
 
 
 def fail(message: str) -> NoReturn:
@@ -62,7 +72,8 @@ def bad_input() -> Iterator[None]:
     """Turn the errors that mean "bad input" into one line and exit code 2."""
     try:
         yield
-    except (SceneError, TargetError, RunError, PolicyError, SweepError, backends.UnknownBackendError) as exc:
+    except (SceneError, TargetError, RunError, PolicyError, SweepError, LimitsError,
+            backends.UnknownBackendError) as exc:
         fail(str(exc))
 
 
@@ -70,6 +81,16 @@ def _check_choice(kind: str, value: str, choices: tuple[str, ...] | list[str]) -
     if value not in choices:
         fail(f"unknown {kind} {value!r}; choose from {', '.join(choices)}")
     return value
+
+
+def _smoothing(choice: str, robot: Path | None, scene: Scene) -> dict | None:
+    """The robot limits of ``--smoothing ruckig`` as run-file tables, or None for ``none``."""
+    _check_choice("smoothing", choice, SMOOTHINGS)
+    if choice == "none":
+        if robot is not None:
+            fail("--robot sets the limits of --smoothing ruckig; give both or neither")
+        return None
+    return load_limits(robot, scene).to_dict()
 
 
 def _versions() -> dict[str, str]:
@@ -120,6 +141,8 @@ def rollout(
     backend: Annotated[str, typer.Option(help="Simulator backend.")] = "mujoco",
     part: Annotated[str, typer.Option(help="Catalog part held (1, 2, 3 or one from --scene).")] = "1",
     scene: SceneOption = None,
+    smoothing: SmoothingOption = "none",
+    robot: RobotOption = None,
     seed: Annotated[int, typer.Option(help="Seed of the initial-state perturbation.")] = 0,
     as_json: JsonOption = False,
 ) -> None:
@@ -132,15 +155,19 @@ def rollout(
         pivotctl rollout --controller scripted --target 25
 
         pivotctl rollout --target -30 --part 2 --backend mujoco --json
+
+        pivotctl rollout --target 20 --smoothing ruckig
     """
     _check_choice("controller", controller, CONTROLLERS)
     _check_choice("backend", backend, backends.names())
     with bad_input():
         cell = load_scene(scene)
-        env = PivotEnv(scene=cell, part=part, backend=backend)
+        limits = _smoothing(smoothing, robot, cell)
+        env = EnvSpec(scene=scene_to_dict(cell), part=part, backend=backend, smoothing=limits).make()
         env.check_target(target)
         result = run_rollout(env, ScriptedController(cell, part), target, seed=seed)
-    report = {"controller": controller, "backend": backend, "part": part, "seed": seed} | result.as_dict()
+    report = {"controller": controller, "backend": backend, "part": part, "smoothing": smoothing,
+              "seed": seed} | result.as_dict()
     if as_json:
         typer.echo(json.dumps(report))
         return
@@ -158,6 +185,8 @@ def train(
     part: Annotated[str, typer.Option(help="Catalog part to train on.")] = "1",
     scene: SceneOption = None,
     backend: Annotated[str, typer.Option(help="Simulator backend.")] = "mujoco",
+    smoothing: SmoothingOption = "none",
+    robot: RobotOption = None,
     envs: Annotated[int | None, typer.Option(help="Parallel in-process envs (the preset's by default).")] = None,
     steps: Annotated[int | None, typer.Option(help="Total env steps (the preset's by default).")] = None,
     seed: Annotated[int, typer.Option(help="Seed of the policy initialization and the envs.")] = 0,
@@ -177,6 +206,8 @@ def train(
         pivotctl train
 
         pivotctl train --actuator torque --steps 2000000 --out runs/torque
+
+        pivotctl train --smoothing ruckig --stop-at-success 0.95
 
         pivotctl train --resume runs/position-part1-seed0 --steps 3000000
     """
@@ -203,9 +234,13 @@ def train(
             _check_choice("preset", preset, tuple(PRESETS))
             cell = load_scene(scene)
             cell.part(part)
-            spec = EnvSpec(scene=scene_to_dict(cell), part=part, backend=backend, actuator=actuator)
+            spec = EnvSpec(scene=scene_to_dict(cell), part=part, backend=backend, actuator=actuator,
+                           smoothing=_smoothing(smoothing, robot, cell))
+            if spec.smoothing is not None and actuator != "position":
+                fail("--smoothing ruckig shapes position setpoints; it needs --actuator position")
             config = make_preset(preset, **overrides)
-            run_dir = out or Path("runs") / f"{actuator}-part{part}-seed{seed}"
+            shaping = "-ruckig" if spec.smoothing is not None else ""
+            run_dir = out or Path("runs") / f"{actuator}{shaping}-part{part}-seed{seed}"
             if (run_dir / runs.RUN_FILE).exists():
                 fail(f"{run_dir} already holds a run; continue it with --resume {run_dir} or choose another --out")
             _check_writable(run_dir)
@@ -228,7 +263,7 @@ def train(
         raise typer.Exit(130)  # like a shell's Ctrl-C; the checkpoint is saved and --resume continues
 
 
-_FIXED_BY_RUN = ("preset", "actuator", "part", "scene", "backend", "envs", "seed", "out")
+_FIXED_BY_RUN = ("preset", "actuator", "part", "scene", "backend", "smoothing", "robot", "envs", "seed", "out")
 """``train`` options that a resumed run takes from its run file."""
 
 
@@ -366,6 +401,8 @@ def eval_command(
     scene: Annotated[Path | None, typer.Option(help="TOML file: the cell to evaluate in (default: the policy's own).")] = None,
     actuator: Annotated[str | None, typer.Option(help="position or torque (default: the policy's own).")] = None,
     observation: Annotated[str | None, typer.Option(help="paper or full (default: the policy's own).")] = None,
+    smoothing: Annotated[str | None, typer.Option(help="none or ruckig setpoint shaping (default: the policy's own).")] = None,
+    robot: RobotOption = None,
     ignore_contract: Annotated[bool, typer.Option(help="Go on when the setup does not match the policy's contract.")] = False,
     out: Annotated[Path | None, typer.Option(help="Folder for results.json, results.csv and error_vs_target.png.")] = None,
     min_success: Annotated[float | None, typer.Option(help="Exit 1 if overall success is below this (0-1).")] = None,
@@ -384,6 +421,8 @@ def eval_command(
         pivotctl eval examples/policy-position-part1 --backend all --parts 1,2,3 --runs 30 --workers 2 --out evals/ex
 
         pivotctl eval --controller scripted --min-success 0.9 --json
+
+        pivotctl eval examples/policy-position-part1 --smoothing ruckig
     """
     _check_choice("controller", controller, ("policy", SCRIPTED))
     chosen = backends.names() if backend == "all" else [_check_choice("backend", backend, backends.names())]
@@ -394,6 +433,10 @@ def eval_command(
         fail(f"--min-success must be in [0, 1], got {min_success}")
     with bad_input():
         name, spec = _eval_setup(policy, controller, scene, actuator, observation, ignore_contract)
+        if smoothing is not None or robot is not None:
+            spec = dataclasses.replace(spec, smoothing=_smoothing(smoothing or "ruckig", robot, scene_from_dict(spec.scene)))
+        if spec.smoothing is not None and spec.actuator != "position":
+            fail("ruckig smoothing shapes position setpoints; this setup uses the torque actuator")
         catalog = scene_from_dict(spec.scene).parts
         wanted = [p.strip() for p in parts.split(",") if p.strip()]
         for p in wanted:
@@ -441,6 +484,104 @@ def _eval_setup(policy: Path | None, controller: str, scene: Path | None, actuat
     return str(learned.path), spec
 
 
+@app.command()
+def deploy(
+    policy: Annotated[Path, typer.Argument(help="Run folder or policy .zip.")],
+    target: Annotated[float, typer.Option(help="Target angle of the part relative to the gripper, deg.")] = 30.0,
+    driver: Annotated[str, typer.Option(help=f"Robot driver: {', '.join(DRIVERS)}.")] = "mock",
+    duration: Annotated[float | None, typer.Option(help="Give up after this many seconds (default: the episode "
+                                                         "length the policy was trained with).")] = None,
+    part: Annotated[str | None, typer.Option(help="Catalog part held (default: the policy's).")] = None,
+    smoothing: Annotated[str, typer.Option(help="ruckig, or none to stream the policy's setpoints unshaped "
+                                                "(a real controller refuses them).")] = "ruckig",
+    robot: RobotOption = None,
+    plant: Annotated[str, typer.Option(help="Mock: the backend that simulates the robot and part.")] = "mujoco",
+    realtime: Annotated[bool, typer.Option(help="Mock: run on the wall clock instead of in lock-step.")] = False,
+    latency: Annotated[int, typer.Option(help="Mock: cycles from a setpoint to its effect.")] = 0,
+    joint_noise: Annotated[float, typer.Option(help="Mock: noise of the measured arm angle (std, deg).")] = 0.0,
+    sensor_noise: Annotated[float, typer.Option(help="Mock: noise of the part sensor (std, deg).")] = 0.0,
+    sensor_delay: Annotated[int, typer.Option(help="Mock: cycles by which the part sensor lags.")] = 0,
+    watchdog: Annotated[int, typer.Option(help="Mock: cycles without a setpoint before a protective stop.")] = 50,
+    seed: Annotated[int, typer.Option(help="Seed of the start perturbation and the noise.")] = 0,
+    as_json: JsonOption = False,
+) -> None:
+    """Pivot a part on a robot: the policy in closed loop through a position-streaming driver.
+
+    Each control step the policy sees the measured joints and the part sensor; ruckig turns its
+    actions into one limited setpoint per driver cycle. Ends on success (exit 0), timeout, a dropped
+    part or a fault such as a protective stop (exit 1), or Ctrl-C (the robot brakes and stops, exit 130).
+
+    Examples:
+
+        pivotctl deploy examples/policy-position-part1 --target 30
+
+        pivotctl deploy examples/policy-position-part1 --target -20 --realtime --latency 2 --json
+
+        pivotctl deploy runs/a --target 10 --plant pybullet --sensor-noise 0.2 --sensor-delay 5
+    """
+    _check_choice("driver", driver, DRIVERS)
+    _check_choice("smoothing", smoothing, SMOOTHINGS)
+    _check_choice("plant", plant, backends.names())
+    for name, value in (("--latency", latency), ("--sensor-delay", sensor_delay), ("--joint-noise", joint_noise),
+                        ("--sensor-noise", sensor_noise)):
+        if not value >= 0:
+            fail(f"{name} must be zero or positive, got {value}")
+    if watchdog < 1 or (duration is not None and not duration > 0):
+        fail("--watchdog must be at least 1 cycle and --duration positive")
+    if sensor_delay >= HISTORY:
+        fail(f"--sensor-delay must be below {HISTORY} cycles")
+    with bad_input():
+        learned = load_policy(policy)
+        spec = learned.spec
+        if spec.actuator != "position":
+            fail(f"{learned.path} commands joint torques; a position-streaming robot takes position setpoints")
+        cell = scene_from_dict(spec.scene)
+        part = part or spec.part
+        cell.part(part)
+        lo, hi = spec.target_range
+        if not lo <= target <= hi:
+            fail(f"target {target} deg is outside the policy's target range [{lo}, {hi}] deg")
+        limits = load_limits(robot, cell) if robot or spec.smoothing is None else cell_limits(cell, spec.smoothing)
+        setup = MockSetup(plant=plant, realtime=realtime, latency=latency, joint_noise=joint_noise,
+                          sensor_noise=sensor_noise, sensor_delay=sensor_delay, watchdog=watchdog, seed=seed)
+        arm, sensor, joints = mock_robot(cell, part, limits, setup, init_noise=spec.init_noise)
+    loop = DeployLoop(learned.act, spec.observation, cell, arm, sensor, joints,
+                      Smoother(limits) if smoothing == "ruckig" else None)
+    try:
+        report = loop.run(target, duration or cell.task.max_steps * cell.sim.control_dt)
+    finally:
+        arm.close()
+    if spec.smoothing is None and smoothing == "ruckig":
+        report.notes.append("the policy was trained without setpoint smoothing")
+    if as_json:
+        typer.echo(json.dumps({"policy": str(learned.path), "part": part, "plant": plant} | report.as_dict()))
+    else:
+        _print_deploy(report)
+    for line in report.faults:
+        typer.echo(f"pivotctl: fault: {line}", err=True)
+    if report.outcome == "interrupted":
+        raise typer.Exit(130)
+    if report.outcome != "success":
+        raise typer.Exit(1)
+
+
+def _print_deploy(report: DeployReport) -> None:
+    error = "-" if report.final_error is None else f"{report.final_error:+.2f} deg"
+    when = "-" if report.time_to_success is None else f"{report.time_to_success:.2f} s"
+    console.print(f"{report.outcome}: target {report.target:+.1f} deg, final error {error}, time to success {when}, "
+                  f"{report.cycles} cycles")
+    table = Table("joint", "max velocity", "max acceleration", "max jerk", title="streamed setpoints against the limits")
+    for name, s in report.setpoints.items():
+        table.add_row(name, *(f"{s['max_' + k]:.4g} / {s['limit_' + k]:.4g}" for k in ("velocity", "acceleration", "jerk")))
+    console.print(table)
+    t = report.timing
+    if "median_us" in t:
+        console.print(f"compute per cycle: median {t['median_us']:.1f} us, p99 {t['p99_us']:.1f} us, max {t['max_us']:.1f} us "
+                      f"(period {t['period_us']:.0f} us); overruns {t['overruns']}, late cycles {t['late_cycles']}")
+    for line in report.notes:
+        console.print(f"note: {line}")
+
+
 def _write_results(out: Path, report: dict) -> None:
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -466,7 +607,7 @@ def _print_sweep(report: dict) -> None:
     s = report["summary"]
     line = f"success {s['success_rate']:.1%}; " + ", ".join(f"{b} {v:.1%}" for b, v in s["per_backend"].items())
     if "gap_pp" in s:
-        line += f"; cross-simulator gap {s['gap_pp']:.1f} pp"
+        line += f"; cross-simulator gap {s['gap_pp']:.1f} pp overall, {s['cell_gap_pp']:.1f} pp per cell"
     console.print(line)
 
 
@@ -474,6 +615,9 @@ def main() -> None:
     """Console-script entry point: click's own usage errors also come out as one line, exit code 2."""
     try:
         code = app(standalone_mode=False)
+    except KeyboardInterrupt:
+        typer.echo("pivotctl: interrupted", err=True)
+        code = 130
     except Exception as exc:
         # typer vendors click, so its exception classes are matched by what they carry, not by import.
         if not (hasattr(exc, "format_message") and hasattr(exc, "exit_code")):

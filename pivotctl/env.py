@@ -12,6 +12,9 @@ import backends
 from backends.base import Actuator, State
 from pivotctl import rules
 from pivotctl.scene import Scene, load_scene
+from robots.cell import CellJoints
+from robots.limits import RobotLimits
+from robots.smoother import Smoother
 
 
 class TargetError(ValueError):
@@ -44,13 +47,17 @@ class PivotEnv(gym.Env):
     :param target_range: (min, max) target in degrees; the scene's task range when None.
     :param observation: ``"full"`` or the paper's ``"paper"``.
     :param init_noise: half-width of the uniform perturbation of the initial angles, deg.
+    :param smoothing: robot limits to shape the setpoints with, as on the robot (train as you deploy):
+        each action becomes a target of :class:`robots.smoother.Smoother`, whose setpoints reach the
+        cell once per driver cycle. None (the paper) applies each action at once.
     """
 
     metadata = {"render_modes": []}
 
     def __init__(self, scene: Scene | None = None, part: str = "1", backend: str = "mujoco",
                  actuator: Actuator = "position", target_range: tuple[float, float] | None = None,
-                 observation: rules.ObservationMode = "full", init_noise: float = 0.5) -> None:
+                 observation: rules.ObservationMode = "full", init_noise: float = 0.5,
+                 smoothing: RobotLimits | None = None) -> None:
         self.scene = scene if scene is not None else load_scene()
         task = self.scene.task
         lo, hi = target_range if target_range is not None else (task.target_min_deg, task.target_max_deg)
@@ -73,6 +80,13 @@ class PivotEnv(gym.Env):
         self._steps = 0
         self._hold = 0
         self._worst_error = 0.0
+        self.smoother: Smoother | None = None
+        if smoothing is not None:
+            if actuator != "position":
+                raise ValueError("setpoint smoothing needs the position actuator")
+            self.smoother, self._joints = Smoother(smoothing), CellJoints(self.scene, part)
+            self._cycles = round(self.scene.sim.control_dt / smoothing.period)
+            self._cycle_physics_steps = round(smoothing.period / self.scene.sim.physics_dt)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
@@ -83,6 +97,8 @@ class PivotEnv(gym.Env):
             self.target = float(self.np_random.uniform(*self.target_range))
         arm0, part0 = self.np_random.uniform(-self.init_noise, self.init_noise, size=2)
         state = self.sim.reset(arm_angle=float(arm0), part_angle=float(part0), grip=1.0)
+        if self.smoother is not None:
+            self.smoother.reset(self._joints.from_command(*self.sim.commanded))
         error = rules.angle_error(state.part_angle, self.target)
         self._steps, self._hold, self._worst_error = 0, 0, abs(error)
         return rules.observation(state, self.target, self.observation_mode), self._info(state, error)
@@ -92,8 +108,7 @@ class PivotEnv(gym.Env):
         if not (math.isfinite(arm) and math.isfinite(grip)):
             raise ValueError(f"action must be finite, got {action!r}")
         arm, grip = min(max(arm, -1.0), 1.0), min(max(grip, -1.0), 1.0)
-        self.sim.command(arm * self._arm_scale, (grip + 1.0) / 2.0)
-        state = self.sim.step()
+        state = self._actuate(arm * self._arm_scale, (grip + 1.0) / 2.0)
         self._steps += 1
         error = rules.angle_error(state.part_angle, self.target)
         self._hold = rules.next_hold(self._hold, error, self.target) if state.held else 0
@@ -104,6 +119,17 @@ class PivotEnv(gym.Env):
         truncated = not terminated and rules.truncated(self._steps, self._max_steps)
         obs = rules.observation(state, self.target, self.observation_mode)
         return obs, reward, terminated, truncated, self._info(state, error)
+
+    def _actuate(self, arm: float, grip: float) -> State:
+        """Apply the commands for one control step, through the smoother if there is one."""
+        if self.smoother is None:
+            self.sim.command(arm, grip)
+            return self.sim.step()
+        self.smoother.set_target(self._joints.from_command(arm, grip))
+        for _ in range(self._cycles):
+            self.sim.command(*self._joints.to_command(self.smoother.update()))
+            state = self.sim.advance(self._cycle_physics_steps)
+        return state
 
     def check_target(self, target: float) -> float:
         """``target`` as a float, or :class:`TargetError` if it lies outside the target range."""

@@ -80,6 +80,11 @@ def error_vs_target(panels: Mapping[str, Mapping[str, Sequence[Mapping]]], out: 
             cells = sorted(cells, key=lambda c: c["target"])
             ax.errorbar([c["target"] for c in cells], [c["error_mean"] for c in cells],
                         yerr=[c["error_std"] for c in cells], marker="o", ms=4, capsize=3, label=label)
+        # The final error of a dropped part is its angle as it left the grasp: mark the cells that had drops.
+        dropped = [c for cells in series.values() for c in cells if c.get("drop_rate", 0) > 0]
+        if dropped:
+            ax.scatter([c["target"] for c in dropped], [c["error_mean"] for c in dropped], s=80, marker="x",
+                       color="tab:red", zorder=3, label="runs with drops")
         ax.axhline(0.0, color="0.4", lw=0.6)
         ax.set_title(name)
         ax.set_xlabel("target angle (deg)")

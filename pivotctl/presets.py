@@ -36,6 +36,9 @@ class TrainConfig:
     log_std_init: tuple[float, float] = (-0.5, -1.0)
     """Initial log standard deviation of the Gaussian policy per action (arm, grip): the arm explores
     widely (0.61 of its range), the grip less (0.37), since a grip loosened too far drops the part."""
+    sde_sample_freq: int | None = None
+    """With a number, explore with gSDE (state-dependent noise, redrawn every this many steps)
+    instead of fresh noise each step: a smoothed arm averages per-step noise away."""
     normalize_reward: bool = True
     """Scale rewards by a running estimate of the return's spread (VecNormalize)."""
     total_steps: int = 600_000
@@ -62,6 +65,7 @@ PRESETS: dict[str, TrainConfig] = {
         eval_every=200_000, checkpoint_every=400_000,
     ),
     "default": TrainConfig(),
+    "smoothed": TrainConfig(log_std_init=(-2.0, -2.0), sde_sample_freq=16),
     "smoke": TrainConfig(
         n_envs=2, rollout_steps=512, batch_size=256, n_epochs=2, total_steps=2048, eval_every=1024, eval_runs=1,
         checkpoint_every=1024,

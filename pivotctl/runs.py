@@ -29,6 +29,7 @@ from pivotctl import rules
 from pivotctl.env import PivotEnv
 from pivotctl.presets import TrainConfig
 from pivotctl.scene import SceneError, scene_from_dict
+from robots.limits import LimitsError, cell_limits
 
 RUN_FILE = "run.json"
 POLICY = "policy.zip"
@@ -59,10 +60,14 @@ class EnvSpec:
     observation: str = "full"
     target_range: tuple[float, float] = (-40.0, 40.0)
     init_noise: float = 0.5
+    smoothing: dict[str, Any] | None = None
+    """The robot limits of the ruckig setpoint smoothing (a limits file's tables), or None for none."""
 
     def make(self) -> PivotEnv:
         """A fresh env as trained on."""
-        kwargs = dataclasses.asdict(self) | {"scene": scene_from_dict(self.scene), "target_range": tuple(self.target_range)}
+        scene = scene_from_dict(self.scene)
+        smoothing = None if self.smoothing is None else cell_limits(scene, self.smoothing)
+        kwargs = dataclasses.asdict(self) | {"scene": scene, "target_range": tuple(self.target_range), "smoothing": smoothing}
         return PivotEnv(**kwargs)
 
     def contract(self) -> dict[str, Any]:
@@ -146,8 +151,10 @@ def env_spec(run: dict[str, Any]) -> EnvSpec:
     """The env spec recorded in a run file."""
     try:
         spec = EnvSpec(**run["env"])
-        scene_from_dict(spec.scene)
-    except (KeyError, TypeError, SceneError) as exc:
+        scene = scene_from_dict(spec.scene)
+        if spec.smoothing is not None:
+            cell_limits(scene, spec.smoothing)
+    except (KeyError, TypeError, SceneError, LimitsError) as exc:
         raise RunError(f"the run file's env is not valid: {exc}") from None
     return spec
 

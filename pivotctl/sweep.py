@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import multiprocessing
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
@@ -114,15 +115,20 @@ def cells(policy: str, spec: EnvSpec, backends: Sequence[str], parts: Sequence[s
 
 
 def sweep(todo: Sequence[Cell], workers: int = 1) -> list[CellResult]:
-    """Run ``todo`` on ``workers`` processes (in this one for 1); results in the order of ``todo``."""
+    """Run ``todo`` on ``workers`` processes (in this one for 1); results in the order of ``todo``.
+
+    Workers are spawned, not forked: a child forked from a process whose torch thread pool has run
+    can wait forever on that pool's locks.
+    """
     if workers <= 1:
         return [run_cell(c) for c in todo]
-    with ProcessPoolExecutor(max_workers=workers) as pool:
+    with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
         return list(pool.map(run_cell, todo))
 
 
 def summary(results: Sequence[CellResult]) -> dict:
-    """Overall and per-backend success, and the cross-simulator gap in percentage points."""
+    """Overall, per-backend and per-part success; across backends the gap between their success
+    rates and the mean per-cell gap, in percentage points."""
     def rate(rows: Sequence[CellResult]) -> float:
         return float(np.average([r.success_rate for r in rows], weights=[r.runs for r in rows]))
 
@@ -131,4 +137,16 @@ def summary(results: Sequence[CellResult]) -> dict:
               "per_part": {p: rate([r for r in results if r.part == p]) for p in dict.fromkeys(r.part for r in results)}}
     if len(per_backend) > 1:
         report["gap_pp"] = 100 * (max(per_backend.values()) - min(per_backend.values()))
+        report["cell_gap_pp"] = _cell_gap(results)
     return report
+
+
+def _cell_gap(results: Sequence[CellResult]) -> float:
+    """Mean over the part x target cells of the spread of success between backends, in percentage points.
+
+    The overall gap can hide backends that fail on different cells; this one cannot.
+    """
+    by_cell: dict[tuple[str, float], list[float]] = {}
+    for r in results:
+        by_cell.setdefault((r.part, r.target), []).append(r.success_rate)
+    return float(100 * np.mean([max(rates) - min(rates) for rates in by_cell.values()]))

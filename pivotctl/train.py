@@ -50,16 +50,19 @@ def _new_model(venv: VecEnv, config: TrainConfig, seed: int, run_dir: Path) -> P
     arch = list(config.net_arch)
     lr = config.learning_rate
     learning_rate = (lambda progress_remaining: lr * progress_remaining) if config.lr_schedule == "linear" else lr
+    sde = config.sde_sample_freq is not None
     model = PPO(
         "MlpPolicy", venv, n_steps=config.n_steps, batch_size=config.batch_size, n_epochs=config.n_epochs,
         learning_rate=learning_rate, gamma=config.gamma, gae_lambda=config.gae_lambda,
         clip_range=config.clip_range, ent_coef=config.ent_coef, vf_coef=config.vf_coef,
         max_grad_norm=config.max_grad_norm, target_kl=config.target_kl,
+        use_sde=sde, sde_sample_freq=config.sde_sample_freq if sde else -1,
         policy_kwargs={"net_arch": {"pi": arch, "vf": arch}},
         tensorboard_log=str(run_dir / runs.TENSORBOARD), seed=seed, device="cpu", verbose=0,
     )
     with torch.no_grad():  # SB3 takes one initial log std for all actions; this run wants one per action
-        model.policy.log_std.copy_(torch.tensor(config.log_std_init, dtype=torch.float32))
+        # (with gSDE, one per action column of the exploration matrix)
+        model.policy.log_std.copy_(torch.tensor(config.log_std_init, dtype=torch.float32).expand_as(model.policy.log_std))
     return model
 
 

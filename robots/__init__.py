@@ -2,3 +2,6 @@
 
 Nothing here imports a simulator directly; the mock driver's plant is a backend from ``backends``.
 """
+
+DRIVERS = ("mock",)
+"""The drivers ``pivotctl deploy --driver`` can use; a real robot's driver joins them as one module."""

@@ -1,0 +1,133 @@
+"""The robot's limits: the driver's cycle and, per streamed joint, its range, velocity, acceleration and jerk.
+
+The cell streams two joints: the wrist joint ``R`` (rad) and the gripper's ``finger`` stroke (m,
+0 open to the scene's travel closed). The defaults describe a wrist like a UR e-series' at 500 Hz
+(RTDE servoj) and a small electric gripper; a TOML file overrides any of them::
+
+    period = 0.004          # s: ABB EGM at 250 Hz (with a scene whose control step is 8 or 12 ms)
+    [R]
+    max_velocity = 2.0      # rad/s
+    [finger]
+    max_jerk = 100.0        # m/s^3
+
+The cycle must be a whole number of physics steps and divide the control step, so that the
+policy acts every N cycles in deploy as in training. Position limits default to the cell's own
+(joint R's +-limit, the finger's travel), so the robot and the simulated cell never disagree
+about where a joint can go.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pivotctl.scene import Scene
+
+JOINTS = ("R", "finger")
+"""The streamed joints, in setpoint order."""
+
+
+class LimitsError(ValueError):
+    """A robot limits description that cannot be used."""
+
+
+@dataclass(frozen=True)
+class JointLimits:
+    """One joint's limits, in its own unit (rad for R, m for the finger)."""
+
+    lower: float
+    upper: float
+    max_velocity: float
+    max_acceleration: float
+    max_jerk: float
+
+
+_DEFAULT_RATES = {
+    # A wrist joint: 180 deg/s, 40 rad/s^2, 2000 rad/s^3; the arm gets across +-40 deg in about 0.5 s.
+    "R": {"max_velocity": math.pi, "max_acceleration": 40.0, "max_jerk": 2000.0},
+    # A finger: its 2.5 mm stroke in about 70 ms.
+    "finger": {"max_velocity": 0.05, "max_acceleration": 2.0, "max_jerk": 200.0},
+}
+DEFAULT_PERIOD = 0.002
+"""The driver's cycle, s (500 Hz, as UR RTDE servoj)."""
+
+
+@dataclass(frozen=True)
+class RobotLimits:
+    """The driver's fixed cycle and each joint's limits, in :data:`JOINTS` order."""
+
+    period: float
+    joints: dict[str, JointLimits]
+
+    def array(self, field: str) -> np.ndarray:
+        """One limit for every joint, as an array in setpoint order."""
+        return np.array([getattr(self.joints[name], field) for name in JOINTS])
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain tables, as in a limits file (for run files and reports)."""
+        return {"period": self.period} | {name: dataclasses.asdict(j) for name, j in self.joints.items()}
+
+
+def cell_limits(scene: Scene, overrides: dict[str, Any] | None = None, source: str = "limits") -> RobotLimits:
+    """The default limits for ``scene``'s cell with ``overrides`` (tables as in a limits file), validated."""
+    overrides = dict(overrides or {})
+    unknown = sorted(set(overrides) - {"period", *JOINTS})
+    if unknown:
+        raise LimitsError(f"unknown key {unknown[0]!r} in {source} (known: period, {', '.join(JOINTS)})")
+    period = _number(overrides.get("period", DEFAULT_PERIOD), "period", source)
+    ranges = {"R": (-math.radians(scene.arm.joint_limit_deg), math.radians(scene.arm.joint_limit_deg)),
+              "finger": (0.0, scene.gripper.travel)}
+    joints = {}
+    for name in JOINTS:
+        values = {"lower": ranges[name][0], "upper": ranges[name][1]} | _DEFAULT_RATES[name]
+        table = overrides.get(name, {})
+        if not isinstance(table, dict):
+            raise LimitsError(f"[{name}] in {source} must be a table")
+        for key, value in table.items():
+            if key not in values:
+                raise LimitsError(f"unknown key {name}.{key} in {source} (known: {', '.join(values)})")
+            values[key] = _number(value, f"{name}.{key}", source, positive=key.startswith("max_"))
+        if not values["lower"] < values["upper"]:
+            raise LimitsError(f"{name}.lower must be below {name}.upper in {source}")
+        joints[name] = JointLimits(**values)
+    _check_period(period, scene, source)
+    return RobotLimits(period=period, joints=joints)
+
+
+def load_limits(path: str | Path | None, scene: Scene) -> RobotLimits:
+    """The default limits for ``scene``, with the overrides of the TOML file at ``path`` if one is given."""
+    if path is None:
+        return cell_limits(scene)
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise LimitsError(f"robot limits file {path} does not exist") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise LimitsError(f"cannot read robot limits file {path}: {exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise LimitsError(f"malformed TOML in {path}: {exc}") from None
+    return cell_limits(scene, data, str(path))
+
+
+def _number(value: Any, key: str, source: str, positive: bool = True) -> float:
+    if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
+        raise LimitsError(f"{key} in {source} must be a finite number, got {value!r}")
+    if positive and value <= 0:
+        raise LimitsError(f"{key} in {source} must be positive, got {value}")
+    return float(value)
+
+
+def _check_period(period: float, scene: Scene, source: str) -> None:
+    """The cycle must be a whole number of physics steps, and the control step a whole number of cycles."""
+    physics, control = scene.sim.physics_dt, scene.sim.control_dt
+    for ratio, what in ((period / physics, f"a whole multiple of the physics step {physics} s"),
+                        (control / period, f"a whole fraction of the control step {control} s")):
+        if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
+            raise LimitsError(f"period {period} s in {source} must be {what}")

@@ -1,0 +1,139 @@
+"""pivotctl deploy: the policy in closed loop through the driver interface, as trained, and safe when it fails."""
+
+import json
+import math
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from pivotctl.cli import app
+from pivotctl.deploy import DeployLoop, MockSetup, mock_robot
+from pivotctl.policy import LearnedPolicy
+from pivotctl.rollout import rollout
+from pivotctl.runs import EnvSpec
+from pivotctl.scene import load_scene, scene_to_dict
+from pivotctl.scripted import ScriptedController
+from robots.limits import cell_limits
+from robots.smoother import Smoother
+
+runner = CliRunner()
+EXAMPLE = str(Path(__file__).parents[2] / "examples" / "policy-position-part1")
+SCENE = load_scene()
+LIMITS = cell_limits(SCENE)
+
+
+def loop(policy, setup: MockSetup | None = None):
+    robot, sensor, joints = mock_robot(SCENE, "1", LIMITS, setup or MockSetup())
+    return DeployLoop(policy, "full", SCENE, robot, sensor, joints, Smoother(LIMITS)), robot
+
+
+def scripted(target: float):
+    controller = ScriptedController(SCENE, "1")
+    controller.reset(target)
+    return controller.act
+
+
+@pytest.mark.parametrize("target", [-30.0, 15.0])
+def test_deploy_in_lock_step_is_the_smoothed_env_step_for_step(target):
+    deployed, _ = loop(scripted(target), MockSetup(seed=4))
+    report = deployed.run(target, duration=40.0)
+    env = EnvSpec(scene=scene_to_dict(SCENE), smoothing=LIMITS.to_dict()).make()
+    simulated = rollout(env, ScriptedController(SCENE, "1"), target, seed=4)
+    assert report.outcome == "success" and simulated.success
+    assert report.control_steps == simulated.steps and report.final_error == pytest.approx(simulated.final_error, abs=1e-9)
+
+
+def test_the_report_measures_the_stream_against_the_limits():
+    report = loop(scripted(25.0))[0].run(25.0, duration=40.0)
+    for name, s in report.setpoints.items():
+        for kind in ("velocity", "acceleration", "jerk"):
+            assert 0 < s[f"max_{kind}"] <= s[f"limit_{kind}"] * (1 + 1e-6), (name, kind)
+    assert report.timing["median_us"] > 0 and report.timing["smoother_p99_us"] >= report.timing["smoother_median_us"]
+    assert report.cycles >= 5 * report.control_steps
+
+
+def test_a_stalled_policy_trips_the_watchdog_and_the_robot_holds():
+    calls = []
+
+    def stalling(obs):
+        calls.append(obs)
+        if len(calls) == 20:
+            time.sleep(0.3)
+        return scripted(30.0)(obs)
+
+    deployed, robot = loop(stalling, MockSetup(realtime=True, watchdog=50))
+    report = deployed.run(30.0, duration=5.0)
+    assert report.outcome == "fault" and "watchdog: no setpoint for 50 cycles" in report.faults[0]
+    held = robot.read().position[0]
+    for _ in range(200):
+        robot.wait()
+    assert robot.read().position[0] == pytest.approx(held, abs=math.radians(1.0))
+
+
+def test_a_policy_that_returns_nan_stops_the_robot_smoothly():
+    calls = []
+
+    def failing(obs):
+        calls.append(obs)
+        return np.array([math.nan, 0.0]) if len(calls) > 30 else scripted(30.0)(obs)
+
+    deployed, robot = loop(failing)
+    report = deployed.run(30.0, duration=5.0)
+    assert report.outcome == "fault" and "not two finite numbers" in report.faults[0] and len(report.faults) == 1
+    assert robot.fault is None and robot.stopped and deployed.smoother.at_rest  # braked within the limits, no stop
+
+
+def test_ctrl_c_brakes_and_stops_cleanly():
+    calls = []
+
+    def interrupted(obs):
+        calls.append(obs)
+        if len(calls) == 30:
+            signal.raise_signal(signal.SIGINT)
+        return scripted(30.0)(obs)
+
+    deployed, robot = loop(interrupted)
+    report = deployed.run(30.0, duration=5.0)
+    assert report.outcome == "interrupted" and report.faults == []
+    assert robot.stopped and robot.fault is None and deployed.smoother.at_rest
+
+
+def test_unsmoothed_setpoints_are_refused_by_the_controller_with_its_reason():
+    result = runner.invoke(app, ["deploy", EXAMPLE, "--target", "20", "--smoothing", "none", "--json"])
+    assert result.exit_code == 1
+    report = json.loads(result.stdout)
+    assert report["outcome"] == "fault" and "protective stop: joint R first setpoint" in report["faults"][0]
+    assert "protective stop" in result.stderr
+
+
+def test_ctrl_c_in_the_cli_exits_130(monkeypatch):
+    calls = []
+    act = LearnedPolicy.act
+
+    def interrupted(self, obs):
+        calls.append(obs)
+        if len(calls) == 10:
+            signal.raise_signal(signal.SIGINT)
+        return act(self, obs)
+
+    monkeypatch.setattr(LearnedPolicy, "act", interrupted)
+    result = runner.invoke(app, ["deploy", EXAMPLE, "--target", "20", "--json"])
+    assert result.exit_code == 130 and json.loads(result.stdout)["outcome"] == "interrupted"
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["missing-run"], "no policy at"),
+    ([EXAMPLE, "--target", "55"], "outside the policy's target range"),
+    ([EXAMPLE, "--driver", "rtde"], "unknown driver 'rtde'"),
+    ([EXAMPLE, "--plant", "gazebo"], "unknown plant 'gazebo'"),
+    ([EXAMPLE, "--part", "9"], "unknown part '9'"),
+    ([EXAMPLE, "--latency", "-1"], "--latency must be zero or positive"),
+])
+def test_bad_deploy_input_gets_one_line_and_exit_code_2(args, message):
+    result = runner.invoke(app, ["deploy", *args])
+    assert result.exit_code == 2 and message in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1

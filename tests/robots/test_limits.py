@@ -1,0 +1,48 @@
+"""Robot limits: defaults from the cell, TOML overrides, and clear errors."""
+
+import math
+
+import pytest
+
+from pivotctl.scene import load_scene
+from robots.limits import JOINTS, LimitsError, cell_limits, load_limits
+
+SCENE = load_scene()
+
+
+def test_position_limits_default_to_the_cells_own_ranges():
+    limits = cell_limits(SCENE)
+    assert limits.period == 0.002 and tuple(limits.joints) == JOINTS
+    assert limits.joints["R"].upper == pytest.approx(math.radians(SCENE.arm.joint_limit_deg))
+    assert (limits.joints["finger"].lower, limits.joints["finger"].upper) == (0.0, SCENE.gripper.travel)
+
+
+def test_a_file_overrides_only_the_values_it_names(tmp_path):
+    path = tmp_path / "slow.toml"
+    path.write_text("period = 0.01\n[R]\nmax_velocity = 2.0\n")
+    limits = load_limits(path, SCENE)
+    assert limits.period == 0.01 and limits.joints["R"].max_velocity == 2.0
+    assert limits.joints["R"].max_jerk == cell_limits(SCENE).joints["R"].max_jerk
+    assert cell_limits(SCENE, limits.to_dict()) == limits
+
+
+@pytest.mark.parametrize(("text", "message"), [
+    ("period = ", "malformed TOML"),
+    ("speed = 1", "unknown key 'speed'"),
+    ("[R]\nmax_speed = 1", "unknown key R.max_speed"),
+    ("[R]\nmax_jerk = -5", "must be positive"),
+    ("[finger]\nlower = 0.003", "finger.lower must be below"),
+    ("[R]\nmax_velocity = 'fast'", "must be a finite number"),
+    ("period = 0.003", "whole multiple of the physics step"),
+    ("period = 0.008", "whole fraction of the control step"),
+])
+def test_bad_limits_are_refused_naming_the_problem(tmp_path, text, message):
+    path = tmp_path / "robot.toml"
+    path.write_text(text)
+    with pytest.raises(LimitsError, match=message):
+        load_limits(path, SCENE)
+
+
+def test_a_missing_file_is_refused():
+    with pytest.raises(LimitsError, match="does not exist"):
+        load_limits("nope.toml", SCENE)

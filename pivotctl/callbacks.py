@@ -67,14 +67,16 @@ class PeriodicEval(BaseCallback):
 
     Logs success rate and mean error (TensorBoard and ``evaluations.csv``) and keeps the best policy
     so far (highest success, then lowest error) as ``best.zip`` beside the latest. With
-    ``stop_at``, learning ends once an evaluation reaches that success rate.
+    ``stop_at``, learning ends once an evaluation reaches that success rate. With ``at_start``, a
+    fresh run is also evaluated before its first step (a policy pretrained on demonstrations).
     """
 
     FIELDS = ("step", "wall_time", "episodes", "success_rate", "drop_rate", "mean_abs_error", "mean_steps_to_success")
 
     def __init__(self, spec: EnvSpec, run_dir: Path, targets: Sequence[float], runs_per_target: int, every: int,
-                 seed: int = 0, stop_at: float | None = None) -> None:
+                 seed: int = 0, stop_at: float | None = None, at_start: bool = False) -> None:
         super().__init__()
+        self.at_start = at_start
         self.spec, self.run_dir, self.targets = spec, run_dir, tuple(targets)
         self.runs_per_target, self.every, self.seed, self.stop_at = runs_per_target, every, seed, stop_at
         self.latest: Summary | None = None
@@ -93,6 +95,8 @@ class PeriodicEval(BaseCallback):
 
     def _on_training_start(self) -> None:
         self._next = (self.num_timesteps // self.every + 1) * self.every
+        if self.at_start and self.num_timesteps == 0:
+            self.run()
 
     def _on_step(self) -> bool:
         if self.num_timesteps >= self._next:

@@ -117,9 +117,12 @@ class DeployLoop:
         self.limits: RobotLimits = driver.limits
         self.cycles_per_step = round(scene.sim.control_dt / self.limits.period)
         self._setpoint = np.zeros(len(JOINTS))
-        self._sent: list[np.ndarray] = []
-        self._compute: list[float] = []
-        self._smoothing: list[float] = []
+        self.sent: list[np.ndarray] = []
+        """The setpoints streamed, after the held one the stream started from."""
+        self.compute_times: list[float] = []
+        """Per cycle, seconds from the cycle's start to its setpoint's write."""
+        self.smoother_times: list[float] = []
+        """Per cycle, seconds the smoother took."""
 
     def run(self, target: float, duration: float) -> DeployReport:
         """Pivot to ``target`` (deg) within ``duration`` seconds."""
@@ -128,7 +131,7 @@ class DeployLoop:
         if self.smoother is not None:
             self.smoother.reset(start.commanded)  # seeded from the held setpoint once; then it follows itself
         self._setpoint = start.commanded.copy()
-        self._sent = [start.commanded.copy()]
+        self.sent = [start.commanded.copy()]
         steps, hold, error, outcome, faults = 0, 0, None, "timeout", []
         try:
             for step in range(math.ceil(duration / scene.sim.control_dt) + 1):
@@ -156,7 +159,7 @@ class DeployLoop:
         return DeployReport(
             outcome=outcome, target=target, final_error=error,
             time_to_success=steps * scene.sim.control_dt if outcome == "success" else None,
-            control_steps=steps, cycles=len(self._sent) - 1, setpoints=self._setpoint_stats(),
+            control_steps=steps, cycles=len(self.sent) - 1, setpoints=self._setpoint_stats(),
             timing=self._timing(), faults=faults, notes=self._notes())
 
     def _observe(self) -> State:
@@ -182,10 +185,10 @@ class DeployLoop:
         begin = time.perf_counter()
         if self.smoother is not None:
             self._setpoint = self.smoother.update()
-            self._smoothing.append(time.perf_counter() - begin)
+            self.smoother_times.append(time.perf_counter() - begin)
         self.driver.write(self._setpoint)
-        self._compute.append(time.perf_counter() - begin)
-        self._sent.append(self._setpoint)
+        self.compute_times.append(time.perf_counter() - begin)
+        self.sent.append(self._setpoint)
         self.driver.wait()
 
     def _brake_and_stop(self) -> list[str]:
@@ -199,7 +202,7 @@ class DeployLoop:
                         break
                     self._setpoint = self.smoother.update()
                     self.driver.write(self._setpoint)
-                    self._sent.append(self._setpoint)
+                    self.sent.append(self._setpoint)
                     self.driver.wait()
         except (DriverFault, SmootherError) as exc:
             faults.append(str(exc))
@@ -208,7 +211,7 @@ class DeployLoop:
         return faults
 
     def _setpoint_stats(self) -> dict[str, dict[str, float]]:
-        sent, dt = np.array(self._sent), self.limits.period
+        sent, dt = np.array(self.sent), self.limits.period
         stats = {}
         for i, name in enumerate(JOINTS):
             limits = self.limits.joints[name]
@@ -220,8 +223,8 @@ class DeployLoop:
         return stats
 
     def _timing(self) -> dict[str, float]:
-        compute = np.array(self._compute) * 1e6
-        smoothing = np.array(self._smoothing) * 1e6
+        compute = np.array(self.compute_times) * 1e6
+        smoothing = np.array(self.smoother_times) * 1e6
         period_us = self.limits.period * 1e6
 
         def percentiles(values: np.ndarray, prefix: str) -> dict[str, float]:

@@ -36,9 +36,11 @@ class TrainConfig:
     log_std_init: tuple[float, float] = (-0.5, -1.0)
     """Initial log standard deviation of the Gaussian policy per action (arm, grip): the arm explores
     widely (0.61 of its range), the grip less (0.37), since a grip loosened too far drops the part."""
-    sde_sample_freq: int | None = None
-    """With a number, explore with gSDE (state-dependent noise, redrawn every this many steps)
-    instead of fresh noise each step: a smoothed arm averages per-step noise away."""
+    demos: int = 0
+    """Scripted episodes (at random targets) the policy imitates before PPO starts (behaviour
+    cloning, :mod:`pivotctl.demos`); 0 starts from a random policy."""
+    demo_noise: tuple[float, float] = (0.1, 0.03)
+    """Standard deviation of the noise on the executed demonstration actions (arm, grip)."""
     normalize_reward: bool = True
     """Scale rewards by a running estimate of the return's spread (VecNormalize)."""
     total_steps: int = 600_000
@@ -65,7 +67,7 @@ PRESETS: dict[str, TrainConfig] = {
         eval_every=200_000, checkpoint_every=400_000,
     ),
     "default": TrainConfig(),
-    "smoothed": TrainConfig(log_std_init=(-2.0, -2.0), sde_sample_freq=16),
+    "smoothed": TrainConfig(demos=180, log_std_init=(-2.0, -3.5), learning_rate=3e-5),
     "smoke": TrainConfig(
         n_envs=2, rollout_steps=512, batch_size=256, n_epochs=2, total_steps=2048, eval_every=1024, eval_runs=1,
         checkpoint_every=1024,
@@ -73,7 +75,10 @@ PRESETS: dict[str, TrainConfig] = {
 }
 """``paper``: the paper's MLP 32-24-10, gamma 0.99, 8000 steps per rollout, 500 rollouts = 4M steps
 (SpinningUp's lambda 0.97 and early stop on KL). ``default``: tuned for wall time on two cores.
-``smoke``: a few thousand steps with tiny rollouts, to check the whole pipeline in seconds."""
+``smoothed``: for ``--smoothing ruckig``, where the arm cannot flick the part round: the policy
+first imitates 180 noisy scripted episodes, then PPO refines it with little exploration (the grip's
+window between turning and dropping is narrow) and a low learning rate. ``smoke``: a few thousand
+steps with tiny rollouts, to check the whole pipeline in seconds."""
 
 EVAL_TARGETS: tuple[float, ...] = (-40.0, -30.0, -20.0, -10.0, 0.0, 10.0, 20.0, 30.0, 40.0)
 """The fixed target set of the periodic evaluation, deg."""

@@ -19,7 +19,7 @@ from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
-from pivotctl import runs
+from pivotctl import demos, runs
 from pivotctl.callbacks import EpisodeLog, PeriodicEval, ProgressBar, StopOnSignal, catch_signals
 from pivotctl.evaluation import Summary
 from pivotctl.plots import reward_curves
@@ -50,19 +50,16 @@ def _new_model(venv: VecEnv, config: TrainConfig, seed: int, run_dir: Path) -> P
     arch = list(config.net_arch)
     lr = config.learning_rate
     learning_rate = (lambda progress_remaining: lr * progress_remaining) if config.lr_schedule == "linear" else lr
-    sde = config.sde_sample_freq is not None
     model = PPO(
         "MlpPolicy", venv, n_steps=config.n_steps, batch_size=config.batch_size, n_epochs=config.n_epochs,
         learning_rate=learning_rate, gamma=config.gamma, gae_lambda=config.gae_lambda,
         clip_range=config.clip_range, ent_coef=config.ent_coef, vf_coef=config.vf_coef,
         max_grad_norm=config.max_grad_norm, target_kl=config.target_kl,
-        use_sde=sde, sde_sample_freq=config.sde_sample_freq if sde else -1,
         policy_kwargs={"net_arch": {"pi": arch, "vf": arch}},
         tensorboard_log=str(run_dir / runs.TENSORBOARD), seed=seed, device="cpu", verbose=0,
     )
     with torch.no_grad():  # SB3 takes one initial log std for all actions; this run wants one per action
-        # (with gSDE, one per action column of the exploration matrix)
-        model.policy.log_std.copy_(torch.tensor(config.log_std_init, dtype=torch.float32).expand_as(model.policy.log_std))
+        model.policy.log_std.copy_(torch.tensor(config.log_std_init, dtype=torch.float32))
     return model
 
 
@@ -73,7 +70,8 @@ def resume_settings(run_dir: Path) -> tuple[EnvSpec, str, TrainConfig, int]:
         raise RunError(f"{run_dir} has no checkpoint to resume from")
     try:
         saved = run["config"]
-        config = TrainConfig(**(saved | {"net_arch": tuple(saved["net_arch"]), "log_std_init": tuple(saved["log_std_init"])}))
+        tuples = {key: tuple(saved[key]) for key in ("net_arch", "log_std_init", "demo_noise") if key in saved}
+        config = TrainConfig(**(saved | tuples))
         return runs.env_spec(run), run["preset"], config, int(run["seed"])
     except (KeyError, TypeError, ValueError) as exc:
         raise RunError(f"{run_dir}/{runs.RUN_FILE} does not describe a training run: {exc}") from None
@@ -106,13 +104,17 @@ def train(spec: EnvSpec, preset: str, config: TrainConfig, seed: int, run_dir: P
         if config.normalize_reward:
             venv = VecNormalize(venv, norm_obs=False, norm_reward=True, gamma=config.gamma)
         model, provenance = _new_model(venv, config, seed, run_dir), {"command": command, "resumes": []}
+        if config.demos:
+            observations, actions = demos.collect(spec, config.demos, seed=50_000 + seed, noise=config.demo_noise)
+            loss = demos.clone(model, observations, actions, seed=seed)
+            console.print(f"imitated {config.demos} scripted episodes ({len(actions):,} steps, loss {loss:.4f})")
 
     def record(status: str) -> None:
         runs.write_run_file(run_dir, spec, preset, config, seed, model.num_timesteps, status, **provenance)
 
     record("running")
     evaluation = PeriodicEval(spec, run_dir, EVAL_TARGETS, config.eval_runs, config.eval_every, seed=10_000 + seed,
-                              stop_at=stop_at_success)
+                              stop_at=stop_at_success, at_start=config.demos > 0)
     stop = StopOnSignal()
     callbacks = CallbackList([
         EpisodeLog(run_dir),

@@ -1,0 +1,54 @@
+"""Scripted demonstrations and behaviour cloning: the warm start of training with smoothed setpoints."""
+
+import dataclasses
+import json
+
+import numpy as np
+import torch
+
+from pivotctl import runs
+from pivotctl.demos import clone, collect
+from pivotctl.presets import preset
+from pivotctl.scene import load_scene, scene_to_dict
+from pivotctl.train import _new_model, _vec_env, train
+from robots.limits import cell_limits
+
+SCENE = load_scene()
+SMOOTHED = runs.EnvSpec(scene=scene_to_dict(SCENE), smoothing=cell_limits(SCENE).to_dict())
+
+
+def test_demonstrations_pair_each_observation_with_the_scripted_action():
+    observations, actions = collect(SMOOTHED, 2, seed=0)
+    assert observations.shape == (len(actions), 8) and actions.shape == (len(actions), 2)
+    assert np.abs(actions).max() <= 1.0 and len(actions) > 100
+
+
+def test_noisy_demonstrations_visit_other_states_but_record_clean_actions():
+    clean, _ = collect(SMOOTHED, 1, seed=0)
+    noisy, actions = collect(SMOOTHED, 1, seed=0, noise=(0.1, 0.03))
+    assert not np.allclose(clean[5:20], noisy[5:20])
+    assert np.abs(actions).max() <= 1.0
+
+
+def test_cloning_fits_the_policy_mean_to_the_demonstrations(tmp_path):
+    torch.manual_seed(0)
+    observations, actions = collect(SMOOTHED, 3, seed=1)
+    config = preset("smoke")
+    model = _new_model(_vec_env(SMOOTHED, config, 0), config, 0, tmp_path)
+
+    def error() -> float:
+        predicted, _ = model.predict(observations, deterministic=True)
+        return float(np.mean((predicted - actions) ** 2))
+
+    before = error()
+    clone(model, observations, actions, epochs=30)
+    assert error() < before / 10
+
+
+def test_a_run_with_demonstrations_is_evaluated_before_its_first_step(tmp_path):
+    config = dataclasses.replace(preset("smoke"), demos=2, eval_runs=1)
+    spec = runs.EnvSpec(scene=scene_to_dict(SCENE))
+    train(spec, "smoke", config, seed=0, run_dir=tmp_path / "run")
+    steps = [row.split(",")[0] for row in (tmp_path / "run" / runs.EVALUATIONS).read_text().splitlines()[1:]]
+    assert steps[0] == "0" and len(steps) >= 2
+    assert json.loads((tmp_path / "run" / runs.RUN_FILE).read_text())["config"]["demos"] == 2

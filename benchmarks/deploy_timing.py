@@ -7,7 +7,7 @@ overrun cycles (compute over the 2 ms budget) and late cycles (the mock's clock 
 boundary before the setpoint arrived). The baseline, measured in the same run, is ruckig's own
 ``update`` on the same limits and target stream, without the smoother's checks.
 
-    python benchmarks/deploy_timing.py [--policy examples/policy-position-part1] [--duration 10]
+    python benchmarks/deploy_timing.py [--policy examples/policy-smoothed-part1] [--duration 10] [--repeats 3]
 """
 
 from __future__ import annotations
@@ -49,8 +49,9 @@ def bare_ruckig(limits, targets: np.ndarray, cycles_per_target: int) -> np.ndarr
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--policy", default="examples/policy-position-part1")
+    parser.add_argument("--policy", default="examples/policy-smoothed-part1")
     parser.add_argument("--duration", type=float, default=10.0, help="longest run per target, s")
+    parser.add_argument("--repeats", type=int, default=3, help="runs per target, from different seeds")
     args = parser.parse_args()
     policy = load_policy(args.policy)
     spec = policy.spec
@@ -59,7 +60,7 @@ def main() -> None:
     print(f"machine: {platform.machine()} python {platform.python_version()}; period {limits.period * 1e3:.0f} ms, "
           f"real time, targets {TARGETS}")
     smoothing, compute, late, cycles, outcomes, streamed = [], [], 0, 0, [], []
-    for i, target in enumerate(TARGETS):
+    for i, target in enumerate(TARGETS * args.repeats):
         robot, sensor, joints = mock_robot(scene, spec.part, limits, MockSetup(realtime=True, seed=i))
         loop = DeployLoop(policy.act, spec.observation, scene, robot, sensor, joints, Smoother(limits))
         report = loop.run(target, args.duration)
@@ -69,8 +70,8 @@ def main() -> None:
         streamed += loop.sent
         late += report.timing["late_cycles"]
         cycles += report.cycles
-        outcomes.append(f"{target:+.0f}: {report.outcome} ({report.cycles} cycles)")
-    print("runs: " + ", ".join(outcomes))
+        outcomes.append(report.outcome)
+    print(f"runs: {len(outcomes)}, {outcomes.count('success')} successes")
     smooth_us, compute_us = np.array(smoothing) * 1e6, np.array(compute) * 1e6
     baseline_us = bare_ruckig(limits, np.array(streamed)[:: round(scene.sim.control_dt / limits.period)],
                               round(scene.sim.control_dt / limits.period)) * 1e6

@@ -21,8 +21,10 @@ def main() -> None:
     parser.add_argument("--policy", default="examples/policy-position-part1")
     parser.add_argument("--runs", type=int, default=4, help="runs per cell")
     args = parser.parse_args()
-    policy = str(load_policy(args.policy).path)
-    todo = cells(policy, ["mujoco", "pybullet"], ["1", "2", "3"], [-40, -30, -20, -10, 0, 10, 20, 30, 40], args.runs, 0)
+    learned = load_policy(args.policy)
+    policy = str(learned.path)
+    targets = [-40, -30, -20, -10, 0, 10, 20, 30, 40]
+    todo = cells(policy, learned.spec, ["mujoco", "pybullet"], ["1", "2", "3"], targets, args.runs, 0)
     rollouts = len(todo) * args.runs
     print(f"machine: {platform.machine()} python {platform.python_version()}; {len(todo)} cells x {args.runs} runs")
     rates = {}

@@ -37,7 +37,7 @@ from pivotctl.sweep import SCRIPTED, SweepError, cells, parse_targets, summary, 
 from pivotctl.train import TrainingError, resume_settings
 from pivotctl.train import train as run_training
 from robots import DRIVERS
-from robots.limits import LimitsError, cell_limits, load_limits
+from robots.limits import UNITS, LimitsError, cell_limits, load_limits
 from robots.mock import HISTORY
 from robots.smoother import Smoother
 
@@ -494,7 +494,8 @@ def deploy(
     part: Annotated[str | None, typer.Option(help="Catalog part held (default: the policy's).")] = None,
     smoothing: Annotated[str, typer.Option(help="ruckig, or none to stream the policy's setpoints unshaped "
                                                 "(a real controller refuses them).")] = "ruckig",
-    robot: RobotOption = None,
+    robot: Annotated[Path | None, typer.Option("--robot", help="TOML robot limits (default: those the policy was "
+                                                                "trained with, else the built-in ones).")] = None,
     plant: Annotated[str, typer.Option(help="Mock: the backend that simulates the robot and part.")] = "mujoco",
     realtime: Annotated[bool, typer.Option(help="Mock: run on the wall clock instead of in lock-step.")] = False,
     latency: Annotated[int, typer.Option(help="Mock: cycles from a setpoint to its effect.")] = 0,
@@ -513,9 +514,9 @@ def deploy(
 
     Examples:
 
-        pivotctl deploy examples/policy-position-part1 --target 30
+        pivotctl deploy examples/policy-smoothed-part1 --target 30
 
-        pivotctl deploy examples/policy-position-part1 --target -20 --realtime --latency 2 --json
+        pivotctl deploy examples/policy-smoothed-part1 --target -20 --realtime --latency 2 --json
 
         pivotctl deploy runs/a --target 10 --plant pybullet --sensor-noise 0.2 --sensor-delay 5
     """
@@ -572,7 +573,8 @@ def _print_deploy(report: DeployReport) -> None:
                   f"{report.cycles} cycles")
     table = Table("joint", "max velocity", "max acceleration", "max jerk", title="streamed setpoints against the limits")
     for name, s in report.setpoints.items():
-        table.add_row(name, *(f"{s['max_' + k]:.4g} / {s['limit_' + k]:.4g}" for k in ("velocity", "acceleration", "jerk")))
+        peaks = (f"{s['max_' + k]:.4g} / {s['limit_' + k]:.4g}" for k in ("velocity", "acceleration", "jerk"))
+        table.add_row(f"{name} ({UNITS[name]})", *peaks)
     console.print(table)
     t = report.timing
     if "median_us" in t:

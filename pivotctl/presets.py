@@ -67,7 +67,7 @@ PRESETS: dict[str, TrainConfig] = {
         eval_every=200_000, checkpoint_every=400_000,
     ),
     "default": TrainConfig(),
-    "smoothed": TrainConfig(demos=180, log_std_init=(-2.0, -3.5), learning_rate=3e-5),
+    "smoothed": TrainConfig(demos=180, log_std_init=(-1.5, -3.0)),
     "smoke": TrainConfig(
         n_envs=2, rollout_steps=512, batch_size=256, n_epochs=2, total_steps=2048, eval_every=1024, eval_runs=1,
         checkpoint_every=1024,
@@ -77,7 +77,7 @@ PRESETS: dict[str, TrainConfig] = {
 (SpinningUp's lambda 0.97 and early stop on KL). ``default``: tuned for wall time on two cores.
 ``smoothed``: for ``--smoothing ruckig``, where the arm cannot flick the part round: the policy
 first imitates 180 noisy scripted episodes, then PPO refines it with little exploration (the grip's
-window between turning and dropping is narrow) and a low learning rate. ``smoke``: a few thousand
+window between turning and dropping is narrow). ``smoke``: a few thousand
 steps with tiny rollouts, to check the whole pipeline in seconds."""
 
 EVAL_TARGETS: tuple[float, ...] = (-40.0, -30.0, -20.0, -10.0, 0.0, 10.0, 20.0, 30.0, 40.0)

@@ -31,6 +31,8 @@ from pivotctl.scene import Scene
 
 JOINTS = ("R", "finger")
 """The streamed joints, in setpoint order."""
+UNITS = {"R": "rad", "finger": "m"}
+"""Each joint's position unit (velocities per s, accelerations per s^2, jerks per s^3)."""
 
 
 class LimitsError(ValueError):

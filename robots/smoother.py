@@ -19,6 +19,8 @@ before they reach it. A target that is not finite is rejected: the smoother brak
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig, RuckigError, Synchronization
 
@@ -112,11 +114,11 @@ class Smoother:
             failure = self._step()
         if failure is not None:
             raise SmootherError(f"ruckig: {failure}")
-        setpoint = np.array(self._out.new_position)
-        if not np.isfinite(setpoint).all():
-            raise SmootherError(f"ruckig produced a non-finite setpoint {setpoint.tolist()}")
+        setpoint = self._out.new_position
+        if not all(map(math.isfinite, setpoint)):  # math, not numpy: this runs every cycle on two numbers
+            raise SmootherError(f"ruckig produced a non-finite setpoint {setpoint}")
         self._out.pass_to_input(self._inp)
-        return setpoint
+        return np.array(setpoint)
 
     def _step(self) -> str | None:
         """One ruckig update; why it failed, or None."""

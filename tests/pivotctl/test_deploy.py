@@ -14,6 +14,7 @@ from pivotctl.cli import app
 from pivotctl.deploy import DeployLoop, MockSetup, mock_robot
 from pivotctl.policy import LearnedPolicy
 from pivotctl.rollout import rollout
+from pivotctl.rules import success_band
 from pivotctl.runs import EnvSpec
 from pivotctl.scene import load_scene, scene_to_dict
 from pivotctl.scripted import ScriptedController
@@ -21,7 +22,8 @@ from robots.limits import cell_limits
 from robots.smoother import Smoother
 
 runner = CliRunner()
-EXAMPLE = str(Path(__file__).parents[2] / "examples" / "policy-position-part1")
+EXAMPLE = str(Path(__file__).parents[2] / "examples" / "policy-smoothed-part1")
+"""The example policy trained with ruckig smoothing, as it is deployed."""
 SCENE = load_scene()
 LIMITS = cell_limits(SCENE)
 
@@ -100,6 +102,18 @@ def test_ctrl_c_brakes_and_stops_cleanly():
     report = deployed.run(30.0, duration=5.0)
     assert report.outcome == "interrupted" and report.faults == []
     assert robot.stopped and robot.fault is None and deployed.smoother.at_rest
+
+
+@pytest.mark.parametrize("target", [-30.0, -20.0, 15.0, 25.0])
+def test_the_example_policy_pivots_on_the_mock_robot_as_eval_predicts(target):
+    deployed = runner.invoke(app, ["deploy", EXAMPLE, "--target", str(target), "--seed", "3", "--json"])
+    assert deployed.exit_code == 0, deployed.output
+    report = json.loads(deployed.stdout)
+    assert report["outcome"] == "success" and abs(report["final_error"]) <= success_band(target)
+    evaluated = runner.invoke(app, ["eval", EXAMPLE, "--targets", str(target), "--runs", "1", "--seed", "3", "--json"])
+    cell = json.loads(evaluated.stdout)["cells"][0]
+    assert cell["success_rate"] == 1.0
+    assert report["final_error"] == pytest.approx(cell["error_mean"], abs=success_band(target))
 
 
 def test_unsmoothed_setpoints_are_refused_by_the_controller_with_its_reason():

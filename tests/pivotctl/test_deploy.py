@@ -8,6 +8,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from typer.testing import CliRunner
 
 from pivotctl.cli import app
@@ -18,7 +20,10 @@ from pivotctl.rules import success_band
 from pivotctl.runs import EnvSpec
 from pivotctl.scene import load_scene, scene_to_dict
 from pivotctl.scripted import ScriptedController
+from robots.cell import CellJoints
+from robots.driver import Driver, JointState
 from robots.limits import cell_limits
+from robots.sensor import PartReading, PartSensor
 from robots.smoother import Smoother
 
 runner = CliRunner()
@@ -151,3 +156,62 @@ def test_bad_deploy_input_gets_one_line_and_exit_code_2(args, message):
     result = runner.invoke(app, ["deploy", *args])
     assert result.exit_code == 2 and message in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1
+
+
+class RecordingDriver(Driver):
+    """A driver that accepts everything and records it: what reaches a robot, with no robot to refuse it."""
+
+    def __init__(self):
+        self.limits, self.received = LIMITS, []
+        self._held = np.array([0.0, SCENE.gripper.travel])
+
+    def connect(self):
+        return self.read()
+
+    def read(self):
+        return JointState(time=0.0, position=self._held.copy(), velocity=np.zeros(2), commanded=self._held.copy())
+
+    def write(self, setpoint):
+        self.received.append(np.array(setpoint, dtype=float))
+
+    def wait(self):
+        pass
+
+    def stop(self):
+        pass
+
+    def close(self):
+        pass
+
+
+class StillPart(PartSensor):
+    def read(self):
+        return PartReading(angle=0.0, velocity=0.0, held=True)
+
+
+wild = st.floats(allow_nan=True, allow_infinity=True, width=32)
+outputs = st.lists(st.one_of(st.tuples(st.floats(-1, 1), st.floats(-1, 1)), st.tuples(wild, wild),
+                             st.sampled_from([(1.0, 1.0), (-1.0, -1.0), (50.0, -50.0)])), min_size=1, max_size=30)
+
+
+@settings(max_examples=100, deadline=None)
+@given(actions=outputs)
+def test_whatever_the_policy_outputs_the_stream_reaching_the_driver_stays_within_the_limits(actions):
+    replay = iter(actions)
+    driver = RecordingDriver()
+    deployed = DeployLoop(lambda obs: np.array(next(replay, actions[-1]), dtype=float), "full", SCENE, driver, StillPart(),
+                          CellJoints(SCENE, "1"), Smoother(LIMITS))
+    deployed.run(30.0, duration=0.01 * len(actions))
+    stream = np.array([driver.read().commanded, *driver.received])
+    assert np.isfinite(stream).all()  # a NaN is a fault: the loop brakes, and no NaN is ever sent
+    assert (stream >= LIMITS.array("lower")).all() and (stream <= LIMITS.array("upper")).all()
+    for order, name in ((1, "max_velocity"), (2, "max_acceleration"), (3, "max_jerk")):
+        if len(stream) > order:
+            peak = np.abs(np.diff(stream, order, axis=0)).max(axis=0) / LIMITS.period**order
+            assert (peak <= LIMITS.array(name) * (1 + 1e-6)).all(), name  # tolerance: ruckig meets limits to ~1e-11
+
+
+def test_the_pybullet_plant_runs_the_same_deploy():
+    result = runner.invoke(app, ["deploy", EXAMPLE, "--target", "20", "--plant", "pybullet", "--json"])
+    report = json.loads(result.stdout)
+    assert report["plant"] == "pybullet" and result.exit_code == 0 and report["outcome"] == "success"

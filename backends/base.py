@@ -85,6 +85,10 @@ class Backend(abc.ABC):
         """The current state record."""
 
     @abc.abstractmethod
+    def part_pose(self) -> tuple[tuple[float, float, float], tuple[float, float, float, float]]:
+        """The part's centre (m) and orientation (quaternion x, y, z, w) in the world frame."""
+
+    @abc.abstractmethod
     def grip_force(self) -> float:
         """Mean normal force of a fingertip on the part, N (0 when not touching)."""
 

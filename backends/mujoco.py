@@ -176,6 +176,11 @@ class MujocoBackend(Backend):
             held=dx * dx + dz * dz < self._drop * self._drop,
         )
 
+    def part_pose(self) -> tuple[tuple[float, float, float], tuple[float, float, float, float]]:
+        i = self._q_part
+        x, y, z, qw, qx, qy, qz = self.data.qpos[i:i + 7].tolist()
+        return (x, y, z), (qx, qy, qz, qw)
+
     def grip_force(self) -> float:
         d, force, total = self.data, np.zeros(6), 0.0
         for i in range(d.ncon):

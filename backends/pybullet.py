@@ -217,6 +217,10 @@ class PybulletBackend(Backend):
             held=dx * dx + dz * dz < self._drop2,
         )
 
+    def part_pose(self) -> tuple[tuple[float, float, float], tuple[float, float, float, float]]:
+        position, orientation = pybullet.getBasePositionAndOrientation(self._part, physicsClientId=self._client)
+        return tuple(position), tuple(orientation)
+
     def grip_force(self) -> float:
         # Only the fingertips of the arm have collision shapes, so every arm-part contact is a fingertip's.
         contacts = pybullet.getContactPoints(self._arm, self._part, physicsClientId=self._client)

@@ -17,7 +17,9 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from pivotctl import runs
 from pivotctl.evaluation import Summary, evaluate
+from pivotctl.recording import Recording, RolloutTrace
 from pivotctl.runs import EnvSpec
+from pivotctl.scene import scene_from_dict
 
 
 class _CsvLog:
@@ -65,7 +67,8 @@ class EpisodeLog(BaseCallback):
 class PeriodicEval(BaseCallback):
     """Every ``every`` env steps, evaluate the deterministic policy on fixed targets.
 
-    Logs success rate and mean error (TensorBoard and ``evaluations.csv``) and keeps the best policy
+    Logs success rate and mean error (TensorBoard and ``evaluations.csv``), records the first run of
+    each target to ``recordings/eval_<step>.rrd``, and keeps the best policy
     so far (highest success, then lowest error) as ``best.zip`` beside the latest. With
     ``stop_at``, learning ends once an evaluation reaches that success rate. With ``at_start``, a
     fresh run is also evaluated before its first step (a policy pretrained on demonstrations).
@@ -114,7 +117,20 @@ class PeriodicEval(BaseCallback):
         def act(obs: np.ndarray) -> np.ndarray:
             return self.model.predict(obs, deterministic=True)[0]
 
-        summary = Summary.of(evaluate(self.spec.make, act, self.targets, self.runs_per_target, self.seed))
+        step, per_target = self.num_timesteps, self.runs_per_target
+        scene = scene_from_dict(self.spec.scene)
+        prefix = f"train/step{step}/target"
+        recording = Recording(self.run_dir / runs.RECORDINGS / f"eval_{step}.rrd", f"{prefix}{self.targets[0]:g}")
+
+        def trace(i: int) -> RolloutTrace | None:  # the first run of each target
+            if i % per_target:
+                return None
+            return recording.trace(f"{prefix}{self.targets[i // per_target]:g}", scene, self.spec.part)
+
+        try:
+            summary = Summary.of(evaluate(self.spec.make, act, self.targets, per_target, self.seed, trace=trace))
+        finally:
+            recording.close()
         self.latest, self.last_step = summary, self.num_timesteps
         self.logger.record("eval/success_rate", summary.success_rate)
         self.logger.record("eval/mean_abs_error", summary.mean_abs_error)

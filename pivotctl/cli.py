@@ -28,6 +28,7 @@ from pivotctl.plots import ERROR_FIGURE, error_vs_target, errors_by_part, errors
 from pivotctl.policy import PolicyError, check_contract, load_policy
 from pivotctl.presets import PRESETS
 from pivotctl.presets import preset as make_preset
+from pivotctl.recording import Recording, RecordingError
 from pivotctl.rollout import rollout as run_rollout
 from pivotctl.rules import OBSERVATION_MODES
 from pivotctl.runs import EnvSpec, RunError
@@ -59,6 +60,8 @@ RobotOption = Annotated[Path | None, typer.Option("--robot", help="TOML robot li
 SmoothingOption = Annotated[str, typer.Option(help="Setpoint shaping: none (each action at once, as in the paper) "
                                                   "or ruckig (as on the robot).")]
 SMOOTHINGS = ("none", "ruckig")
+RecordOption = Annotated[Path | None, typer.Option("--record", help="Write the rollout to this Rerun .rrd file "
+                                                                     "(open it with: rerun FILE.rrd).")]
 
 
 def fail(message: str) -> NoReturn:
@@ -72,7 +75,7 @@ def bad_input() -> Iterator[None]:
     """Turn the errors that mean "bad input" into one line and exit code 2."""
     try:
         yield
-    except (SceneError, TargetError, RunError, PolicyError, SweepError, LimitsError,
+    except (SceneError, TargetError, RunError, PolicyError, SweepError, LimitsError, RecordingError,
             backends.UnknownBackendError) as exc:
         fail(str(exc))
 
@@ -91,6 +94,19 @@ def _smoothing(choice: str, robot: Path | None, scene: Scene) -> dict | None:
             fail("--robot sets the limits of --smoothing ruckig; give both or neither")
         return None
     return load_limits(robot, scene).to_dict()
+
+
+def _record_folder(folder: Path | None) -> str | None:
+    """``eval --record``'s folder, checked to be writable before the sweep starts."""
+    if folder is None:
+        return None
+    Recording.check_folder(folder)
+    return str(folder)
+
+
+def _check_rrd(path: Path | None) -> None:
+    if path is not None and path.suffix != ".rrd":
+        fail(f"--record must name a .rrd file, got {path}")
 
 
 def _versions() -> dict[str, str]:
@@ -144,6 +160,7 @@ def rollout(
     smoothing: SmoothingOption = "none",
     robot: RobotOption = None,
     seed: Annotated[int, typer.Option(help="Seed of the initial-state perturbation.")] = 0,
+    record: RecordOption = None,
     as_json: JsonOption = False,
 ) -> None:
     """Run one episode towards a target angle and report final error, steps, success and drop.
@@ -156,7 +173,7 @@ def rollout(
 
         pivotctl rollout --target -30 --part 2 --backend mujoco --json
 
-        pivotctl rollout --target 20 --smoothing ruckig
+        pivotctl rollout --target 20 --smoothing ruckig --record pivot.rrd
     """
     _check_choice("controller", controller, CONTROLLERS)
     _check_choice("backend", backend, backends.names())
@@ -165,7 +182,12 @@ def rollout(
         limits = _smoothing(smoothing, robot, cell)
         env = EnvSpec(scene=scene_to_dict(cell), part=part, backend=backend, smoothing=limits).make()
         env.check_target(target)
-        result = run_rollout(env, ScriptedController(cell, part), target, seed=seed)
+        _check_rrd(record)
+        recording = Recording(record, "rollout") if record else None
+        trace = recording.trace("rollout", cell, part) if recording else None
+        result = run_rollout(env, ScriptedController(cell, part), target, seed=seed, trace=trace)
+        if recording:
+            recording.close()
     report = {"controller": controller, "backend": backend, "part": part, "smoothing": smoothing,
               "seed": seed} | result.as_dict()
     if as_json:
@@ -405,6 +427,8 @@ def eval_command(
     robot: RobotOption = None,
     ignore_contract: Annotated[bool, typer.Option(help="Go on when the setup does not match the policy's contract.")] = False,
     out: Annotated[Path | None, typer.Option(help="Folder for results.json, results.csv and error_vs_target.png.")] = None,
+    record: Annotated[Path | None, typer.Option(help="Folder for Rerun recordings, one .rrd file per cell.")] = None,
+    record_every: Annotated[int, typer.Option(help="With --record: record runs 0, K, 2K, ... of each cell.")] = 1,
     min_success: Annotated[float | None, typer.Option(help="Exit 1 if overall success is below this (0-1).")] = None,
     as_json: JsonOption = False,
 ) -> None:
@@ -423,10 +447,12 @@ def eval_command(
         pivotctl eval --controller scripted --min-success 0.9 --json
 
         pivotctl eval examples/policy-position-part1 --smoothing ruckig
+
+        pivotctl eval examples/policy-position-part1 --targets -30,30 --record recordings --record-every 5
     """
     _check_choice("controller", controller, ("policy", SCRIPTED))
     chosen = backends.names() if backend == "all" else [_check_choice("backend", backend, backends.names())]
-    for name, value in (("--runs", runs), ("--workers", workers)):
+    for name, value in (("--runs", runs), ("--workers", workers), ("--record-every", record_every)):
         if value < 1:
             fail(f"{name} must be a positive whole number, got {value}")
     if min_success is not None and not 0 <= min_success <= 1:
@@ -446,7 +472,8 @@ def eval_command(
         limit = scene_from_dict(spec.scene).arm.joint_limit_deg
         if any(abs(t) > limit for t in grid):
             fail(f"targets must lie within +-{limit} deg")
-        results = sweep(cells(name, spec, chosen, wanted, grid, runs, seed), workers=workers)
+        todo = cells(name, spec, chosen, wanted, grid, runs, seed, record=_record_folder(record), record_every=record_every)
+        results = sweep(todo, workers=workers)
     report = {"policy": name, "runs": runs, "seed": seed, "summary": summary(results),
               "cells": [dataclasses.asdict(r) for r in results]}
     if out is not None:
@@ -504,6 +531,7 @@ def deploy(
     sensor_delay: Annotated[int, typer.Option(help="Mock: cycles by which the part sensor lags.")] = 0,
     watchdog: Annotated[int, typer.Option(help="Mock: cycles without a setpoint before a protective stop.")] = 50,
     seed: Annotated[int, typer.Option(help="Seed of the start perturbation and the noise.")] = 0,
+    record: RecordOption = None,
     as_json: JsonOption = False,
 ) -> None:
     """Pivot a part on a robot: the policy in closed loop through a position-streaming driver.
@@ -518,19 +546,18 @@ def deploy(
 
         pivotctl deploy examples/policy-smoothed-part1 --target -20 --realtime --latency 2 --json
 
+        pivotctl deploy examples/policy-smoothed-part1 --target 25 --record deploy.rrd
+
         pivotctl deploy runs/a --target 10 --plant pybullet --sensor-noise 0.2 --sensor-delay 5
     """
     _check_choice("driver", driver, DRIVERS)
     _check_choice("smoothing", smoothing, SMOOTHINGS)
     _check_choice("plant", plant, backends.names())
-    for name, value in (("--latency", latency), ("--sensor-delay", sensor_delay), ("--joint-noise", joint_noise),
-                        ("--sensor-noise", sensor_noise)):
-        if not value >= 0:
-            fail(f"{name} must be zero or positive, got {value}")
-    if watchdog < 1 or (duration is not None and not duration > 0):
-        fail("--watchdog must be at least 1 cycle and --duration positive")
-    if sensor_delay >= HISTORY:
-        fail(f"--sensor-delay must be below {HISTORY} cycles")
+    setup = MockSetup(plant=plant, realtime=realtime, latency=latency, joint_noise=joint_noise,
+                      sensor_noise=sensor_noise, sensor_delay=sensor_delay, watchdog=watchdog, seed=seed)
+    _check_mock(setup)
+    if duration is not None and not duration > 0:
+        fail(f"--duration must be positive, got {duration}")
     with bad_input():
         learned = load_policy(policy)
         spec = learned.spec
@@ -543,15 +570,18 @@ def deploy(
         if not lo <= target <= hi:
             fail(f"target {target} deg is outside the policy's target range [{lo}, {hi}] deg")
         limits = load_limits(robot, cell) if robot or spec.smoothing is None else cell_limits(cell, spec.smoothing)
-        setup = MockSetup(plant=plant, realtime=realtime, latency=latency, joint_noise=joint_noise,
-                          sensor_noise=sensor_noise, sensor_delay=sensor_delay, watchdog=watchdog, seed=seed)
+        _check_rrd(record)
+        recording = Recording(record, "deploy") if record else None
         arm, sensor, joints = mock_robot(cell, part, limits, setup, init_noise=spec.init_noise)
     loop = DeployLoop(learned.act, spec.observation, cell, arm, sensor, joints,
-                      Smoother(limits) if smoothing == "ruckig" else None)
+                      Smoother(limits) if smoothing == "ruckig" else None,
+                      trace=recording.trace("deploy", cell, part) if recording else None, part_pose=arm.plant.part_pose)
     try:
         report = loop.run(target, duration or cell.task.max_steps * cell.sim.control_dt)
     finally:
         arm.close()
+        if recording:
+            recording.close()
     if spec.smoothing is None and smoothing == "ruckig":
         report.notes.append("the policy was trained without setpoint smoothing")
     if as_json:
@@ -564,6 +594,17 @@ def deploy(
         raise typer.Exit(130)
     if report.outcome != "success":
         raise typer.Exit(1)
+
+
+def _check_mock(setup: MockSetup) -> None:
+    for name, value in (("--latency", setup.latency), ("--sensor-delay", setup.sensor_delay),
+                        ("--joint-noise", setup.joint_noise), ("--sensor-noise", setup.sensor_noise)):
+        if not value >= 0:
+            fail(f"{name} must be zero or positive, got {value}")
+    if setup.watchdog < 1:
+        fail(f"--watchdog must be at least 1 cycle, got {setup.watchdog}")
+    if setup.sensor_delay >= HISTORY:
+        fail(f"--sensor-delay must be below {HISTORY} cycles")
 
 
 def _print_deploy(report: DeployReport) -> None:

@@ -24,6 +24,7 @@ import backends
 from backends.base import State
 from pivotctl import rules
 from pivotctl.policy import PolicyError
+from pivotctl.recording import Pose, RolloutTrace
 from pivotctl.scene import Scene
 from robots.cell import CellJoints
 from robots.driver import Driver, DriverFault
@@ -108,15 +109,20 @@ class DeployLoop:
     :param joints: conversions between the task's units and the driver's joint vector.
     :param smoother: shapes the setpoints; None streams the policy's setpoints as they are (a real
         controller refuses them).
+    :param trace: records each control step, with the arm angle commanded (the policy's target),
+        smoothed (the setpoint streamed) and measured; ``part_pose`` gives the part's pose for its 3D view.
     """
 
     def __init__(self, policy: Policy, observation: rules.ObservationMode, scene: Scene, driver: Driver,
-                 sensor: PartSensor, joints: CellJoints, smoother: Smoother | None) -> None:
+                 sensor: PartSensor, joints: CellJoints, smoother: Smoother | None, trace: RolloutTrace | None = None,
+                 part_pose: Callable[[], Pose] | None = None) -> None:
         self.policy, self.observation, self.scene = policy, observation, scene
+        self.trace, self.part_pose = trace, part_pose
         self.driver, self.sensor, self.joints, self.smoother = driver, sensor, joints, smoother
         self.limits: RobotLimits = driver.limits
         self.cycles_per_step = round(scene.sim.control_dt / self.limits.period)
         self._setpoint = np.zeros(len(JOINTS))
+        self._target = np.zeros(len(JOINTS))
         self.sent: list[np.ndarray] = []
         """The setpoints streamed, after the held one the stream started from."""
         self.compute_times: list[float] = []
@@ -131,11 +137,13 @@ class DeployLoop:
         if self.smoother is not None:
             self.smoother.reset(start.commanded)  # seeded from the held setpoint once; then it follows itself
         self._setpoint = start.commanded.copy()
+        self._target = start.commanded.copy()
         self.sent = [start.commanded.copy()]
         steps, hold, error, outcome, faults = 0, 0, None, "timeout", []
         try:
             for step in range(math.ceil(duration / scene.sim.control_dt) + 1):
                 state = self._observe()
+                self._record(step, state, target)
                 error = rules.angle_error(state.part_angle, target)
                 if step > 0:
                     hold = rules.next_hold(hold, error, target) if state.held else 0
@@ -156,6 +164,8 @@ class DeployLoop:
         except KeyboardInterrupt:
             outcome = "interrupted"
         faults += [f for f in self._brake_and_stop() if f not in faults]
+        if self.trace is not None:
+            self.trace.close()
         return DeployReport(
             outcome=outcome, target=target, final_error=error,
             time_to_success=steps * scene.sim.control_dt if outcome == "success" else None,
@@ -169,12 +179,21 @@ class DeployLoop:
                      arm_velocity=math.degrees(joints.velocity[0]), finger_opening=self.joints.opening(joints.position[1]),
                      part_angle=part.angle, part_velocity=part.velocity, held=part.held)
 
+    def _record(self, step: int, state: State, target: float) -> None:
+        if self.trace is None:
+            return
+        pose = self.part_pose() if self.part_pose else ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
+        arm = {"arm_commanded": math.degrees(self._target[0]), "arm_smoothed": math.degrees(self._setpoint[0]),
+               "arm_measured": state.arm_angle}
+        self.trace.add(step, state, target, pose, arm=arm)
+
     def _act(self, obs: np.ndarray) -> None:
         action = np.asarray(self.policy(obs), dtype=float)
         if action.shape != (2,) or not np.isfinite(action).all():
             raise PolicyError(f"the policy returned {action.tolist()}, not two finite numbers; the robot holds")
         arm, grip = np.clip(action, -1.0, 1.0)
         target = self.joints.from_command(arm * self.scene.arm.joint_limit_deg, (grip + 1.0) / 2.0)
+        self._target = target
         if self.smoother is None:
             self._setpoint = target
         else:

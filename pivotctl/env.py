@@ -80,6 +80,8 @@ class PivotEnv(gym.Env):
         self._steps = 0
         self._hold = 0
         self._worst_error = 0.0
+        self.state: State | None = None
+        """The cell's state after the latest reset or step."""
         self.smoother: Smoother | None = None
         if smoothing is not None:
             if actuator != "position":
@@ -96,7 +98,7 @@ class PivotEnv(gym.Env):
         else:
             self.target = float(self.np_random.uniform(*self.target_range))
         arm0, part0 = self.np_random.uniform(-self.init_noise, self.init_noise, size=2)
-        state = self.sim.reset(arm_angle=float(arm0), part_angle=float(part0), grip=1.0)
+        state = self.state = self.sim.reset(arm_angle=float(arm0), part_angle=float(part0), grip=1.0)
         if self.smoother is not None:
             self.smoother.reset(self._joints.from_command(*self.sim.commanded))
         error = rules.angle_error(state.part_angle, self.target)
@@ -108,7 +110,7 @@ class PivotEnv(gym.Env):
         if not (math.isfinite(arm) and math.isfinite(grip)):
             raise ValueError(f"action must be finite, got {action!r}")
         arm, grip = min(max(arm, -1.0), 1.0), min(max(grip, -1.0), 1.0)
-        state = self._actuate(arm * self._arm_scale, (grip + 1.0) / 2.0)
+        state = self.state = self._actuate(arm * self._arm_scale, (grip + 1.0) / 2.0)
         self._steps += 1
         error = rules.angle_error(state.part_angle, self.target)
         self._hold = rules.next_hold(self._hold, error, self.target) if state.held else 0

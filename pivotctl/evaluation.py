@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pivotctl.env import PivotEnv
+from pivotctl.recording import RolloutTrace, record_env_step
 from pivotctl.rollout import RolloutResult
 
 BatchPolicy = Callable[[np.ndarray], np.ndarray]
@@ -43,15 +44,19 @@ class Summary:
 
 
 def evaluate(make_env: Callable[[], PivotEnv], policy: BatchPolicy, targets: Sequence[float], runs: int,
-             seed: int = 0) -> list[RolloutResult]:
+             seed: int = 0, trace: Callable[[int], RolloutTrace | None] | None = None) -> list[RolloutResult]:
     """Run ``runs`` episodes per target with ``policy``; episode ``i`` is reset with seed ``seed + i``.
 
-    Results come in the order target-major (all runs of the first target, then the next).
+    Results come in the order target-major (all runs of the first target, then the next). ``trace``
+    gives the recording of episode ``i``, or None for an episode not to record.
     """
     jobs = [(float(t), seed + i) for i, t in enumerate(t for t in targets for _ in range(runs))]
     envs = [make_env() for _ in jobs]
+    traces = [trace(i) if trace else None for i in range(len(jobs))]
     try:
         obs = np.stack([env.reset(seed=s, options={"target": t})[0] for env, (t, s) in zip(envs, jobs, strict=True)])
+        for i, env in enumerate(envs):
+            record_env_step(traces[i], 0, env)
         returns = np.zeros(len(envs))
         steps = np.zeros(len(envs), dtype=int)
         results: list[RolloutResult | None] = [None] * len(envs)
@@ -62,8 +67,11 @@ def evaluate(make_env: Callable[[], PivotEnv], policy: BatchPolicy, targets: Seq
                 obs[i], reward, terminated, truncated, info = envs[i].step(action)
                 returns[i] += reward
                 steps[i] += 1
+                record_env_step(traces[i], int(steps[i]), envs[i], float(reward))
                 if terminated or truncated:
                     results[i] = RolloutResult.at_end(envs[i], info, int(steps[i]), returns[i])
+                    if traces[i] is not None:
+                        traces[i].close()
             active = [i for i in active if results[i] is None]
     finally:
         for env in envs:

@@ -8,6 +8,7 @@ from typing import Protocol
 import numpy as np
 
 from pivotctl.env import PivotEnv
+from pivotctl.recording import RolloutTrace, record_env_step
 
 
 class Controller(Protocol):
@@ -54,14 +55,19 @@ class RolloutResult:
         return asdict(self)
 
 
-def rollout(env: PivotEnv, controller: Controller, target: float, seed: int | None = None) -> RolloutResult:
-    """Run ``controller`` on ``env`` for one episode towards ``target`` (deg)."""
+def rollout(env: PivotEnv, controller: Controller, target: float, seed: int | None = None,
+            trace: RolloutTrace | None = None) -> RolloutResult:
+    """Run ``controller`` on ``env`` for one episode towards ``target`` (deg), recorded to ``trace`` if given."""
     obs, info = env.reset(seed=seed, options={"target": target})
     controller.reset(env.target)
+    record_env_step(trace, 0, env)
     total, steps, done = 0.0, 0, False
     while not done:
         obs, reward, terminated, truncated, info = env.step(controller.act(obs))
         total += float(reward)
         steps += 1
+        record_env_step(trace, steps, env, float(reward))
         done = terminated or truncated
+    if trace is not None:
+        trace.close()
     return RolloutResult.at_end(env, info, steps, total)

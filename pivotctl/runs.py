@@ -9,6 +9,7 @@
       episodes.csv       one row per training episode: step, return, length, success, final error, target
       evaluations.csv    one row per periodic evaluation
       reward_curve.png   mean episode return against env steps (the paper's Fig. 2)
+      recordings/        eval_<steps>.rrd: the first run of each target of every periodic evaluation (Rerun)
       tb/                TensorBoard logs
 """
 
@@ -40,6 +41,7 @@ EPISODES = "episodes.csv"
 EVALUATIONS = "evaluations.csv"
 REWARD_CURVE = "reward_curve.png"
 TENSORBOARD = "tb"
+RECORDINGS = "recordings"
 CHECKPOINT_PREFIX = "pivot"
 FORMAT = "pivotctl-run/1"
 _VERSIONED = ("mujoco", "gymnasium", "stable-baselines3", "torch", "numpy")

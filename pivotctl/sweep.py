@@ -13,14 +13,17 @@ from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from functools import lru_cache
+from pathlib import Path
 
 import numpy as np
 
 from pivotctl.env import PivotEnv
 from pivotctl.evaluation import evaluate
 from pivotctl.policy import load_policy
+from pivotctl.recording import Recording, RolloutTrace
 from pivotctl.rollout import RolloutResult, rollout
 from pivotctl.runs import EnvSpec
+from pivotctl.scene import scene_from_dict
 from pivotctl.scripted import ScriptedController
 
 SCRIPTED = "scripted"
@@ -58,6 +61,15 @@ class Cell:
     target: float
     runs: int
     seed: int
+    record: str | None = None
+    """Folder to record this cell's rollouts to (one ``.rrd`` file per cell), or None."""
+    record_every: int = 1
+    """Record runs 0, K, 2K, ... of the cell."""
+
+    @property
+    def prefix(self) -> str:
+        """Where the cell's rollouts lie in a recording."""
+        return f"eval/{self.spec.backend}/part{self.spec.part}/target{self.target:g}"
 
 
 @dataclass(frozen=True)
@@ -96,22 +108,38 @@ def _policy(path: str):
 
 def run_cell(cell: Cell) -> CellResult:
     """Run one cell (in whichever process)."""
-    if cell.policy == SCRIPTED:
-        env: PivotEnv = cell.spec.make()
-        controller = ScriptedController(env.scene, cell.spec.part)
-        results = [rollout(env, controller, cell.target, seed=cell.seed + i) for i in range(cell.runs)]
-        env.close()
-    else:
-        results = evaluate(cell.spec.make, _policy(cell.policy).act_batch, [cell.target], cell.runs, seed=cell.seed)
+    recording = None
+    if cell.record is not None:
+        name = f"{cell.spec.backend}-part{cell.spec.part}-target{cell.target:g}.rrd"
+        recording = Recording(Path(cell.record) / name, f"{cell.prefix}/run0")
+    scene = scene_from_dict(cell.spec.scene)
+
+    def trace(i: int) -> RolloutTrace | None:
+        if recording is None or i % cell.record_every:
+            return None
+        return recording.trace(f"{cell.prefix}/run{i}", scene, cell.spec.part)
+
+    try:
+        if cell.policy == SCRIPTED:
+            env: PivotEnv = cell.spec.make()
+            controller = ScriptedController(env.scene, cell.spec.part)
+            results = [rollout(env, controller, cell.target, seed=cell.seed + i, trace=trace(i)) for i in range(cell.runs)]
+            env.close()
+        else:
+            results = evaluate(cell.spec.make, _policy(cell.policy).act_batch, [cell.target], cell.runs, seed=cell.seed,
+                               trace=trace)
+    finally:
+        if recording is not None:
+            recording.close()
     return CellResult.of(cell, results)
 
 
 def cells(policy: str, spec: EnvSpec, backends: Sequence[str], parts: Sequence[str], targets: Sequence[float],
-          runs: int, seed: int) -> list[Cell]:
+          runs: int, seed: int, record: str | None = None, record_every: int = 1) -> list[Cell]:
     """The sweep's cells: ``spec`` on each backend and part, each cell with seeds of its own."""
     grid = [(b, p, t) for b in backends for p in parts for t in targets]
-    return [Cell(policy, dataclasses.replace(spec, backend=b, part=p), t, runs, seed + i * _SEEDS_PER_CELL)
-            for i, (b, p, t) in enumerate(grid)]
+    return [Cell(policy, dataclasses.replace(spec, backend=b, part=p), t, runs, seed + i * _SEEDS_PER_CELL,
+                 record=record, record_every=record_every) for i, (b, p, t) in enumerate(grid)]
 
 
 def sweep(todo: Sequence[Cell], workers: int = 1) -> list[CellResult]:

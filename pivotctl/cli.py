@@ -136,7 +136,7 @@ def info(scene: SceneOption = None, as_json: JsonOption = False) -> None:
     if as_json:
         typer.echo(json.dumps(report))
         return
-    for section in ("arm", "gripper", "contact", "sim", "task"):
+    for section in ("arm", "gripper", "contact", "sim", "task", "randomize"):
         table = Table(title=section, show_header=False, title_justify="left")
         for key, value in report["scene"][section].items():
             table.add_row(key, str(value))
@@ -207,6 +207,8 @@ def train(
     part: Annotated[str, typer.Option(help="Catalog part to train on.")] = "1",
     scene: SceneOption = None,
     backend: Annotated[str, typer.Option(help="Simulator backend.")] = "mujoco",
+    observation: Annotated[str, typer.Option(help="Observation: full, paper (eq. 2 exactly) or part (full with "
+                                                   "the part's mass and size).")] = "full",
     smoothing: SmoothingOption = "none",
     robot: RobotOption = None,
     envs: Annotated[int | None, typer.Option(help="Parallel in-process envs (the preset's by default).")] = None,
@@ -229,7 +231,9 @@ def train(
 
         pivotctl train --actuator torque --steps 2000000 --out runs/torque
 
-        pivotctl train --smoothing ruckig --stop-at-success 0.95
+        pivotctl train --smoothing ruckig --preset smoothed --stop-at-success 0.8
+
+        pivotctl train --scene randomized.toml --observation part
 
         pivotctl train --resume runs/position-part1-seed0 --steps 3000000
     """
@@ -257,6 +261,7 @@ def train(
             cell = load_scene(scene)
             cell.part(part)
             spec = EnvSpec(scene=scene_to_dict(cell), part=part, backend=backend, actuator=actuator,
+                           observation=_check_choice("observation", observation, OBSERVATION_MODES),
                            smoothing=_smoothing(smoothing, robot, cell))
             if spec.smoothing is not None and actuator != "position":
                 fail("--smoothing ruckig shapes position setpoints; it needs --actuator position")
@@ -285,7 +290,8 @@ def train(
         raise typer.Exit(130)  # like a shell's Ctrl-C; the checkpoint is saved and --resume continues
 
 
-_FIXED_BY_RUN = ("preset", "actuator", "part", "scene", "backend", "smoothing", "robot", "envs", "seed", "out")
+_FIXED_BY_RUN = ("preset", "actuator", "part", "scene", "backend", "observation", "smoothing", "robot", "envs", "seed",
+                 "out")
 """``train`` options that a resumed run takes from its run file."""
 
 

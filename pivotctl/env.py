@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
+from collections import deque
 from typing import Any
 
 import gymnasium as gym
@@ -11,6 +13,7 @@ import numpy as np
 import backends
 from backends.base import Actuator, State
 from pivotctl import rules
+from pivotctl.randomization import draw
 from pivotctl.scene import Scene, load_scene
 from robots.cell import CellJoints
 from robots.limits import RobotLimits
@@ -50,6 +53,9 @@ class PivotEnv(gym.Env):
     :param smoothing: robot limits to shape the setpoints with, as on the robot (train as you deploy):
         each action becomes a target of :class:`robots.smoother.Smoother`, whose setpoints reach the
         cell once per driver cycle. None (the paper) applies each action at once.
+    :param randomize: draw the cell anew at every reset from the scene's ``[randomize]`` ranges
+        (part, friction, gains), delay actions by a drawn latency and add noise to the observed
+        angles; for training. Off, the env is the nominal cell.
     """
 
     metadata = {"render_modes": []}
@@ -57,7 +63,7 @@ class PivotEnv(gym.Env):
     def __init__(self, scene: Scene | None = None, part: str = "1", backend: str = "mujoco",
                  actuator: Actuator = "position", target_range: tuple[float, float] | None = None,
                  observation: rules.ObservationMode = "full", init_noise: float = 0.5,
-                 smoothing: RobotLimits | None = None) -> None:
+                 smoothing: RobotLimits | None = None, randomize: bool = False) -> None:
         self.scene = scene if scene is not None else load_scene()
         task = self.scene.task
         lo, hi = target_range if target_range is not None else (task.target_min_deg, task.target_max_deg)
@@ -70,6 +76,11 @@ class PivotEnv(gym.Env):
         self.observation_mode = observation
         self.init_noise = init_noise
         self.sim = backends.make(backend, self.scene, part=part, actuator=actuator)
+        self._backend_args = (backend, part, actuator)
+        self.randomize = randomize and self.scene.randomize.active
+        self.part = self.scene.part(part)
+        """The part held this episode (drawn when randomizing)."""
+        self._pending: deque[tuple[float, float]] = deque(maxlen=1)
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
         n = rules.observation_size(observation)
         bound = rules.OBSERVATION_BOUND
@@ -98,18 +109,44 @@ class PivotEnv(gym.Env):
         else:
             self.target = float(self.np_random.uniform(*self.target_range))
         arm0, part0 = self.np_random.uniform(-self.init_noise, self.init_noise, size=2)
+        if self.randomize:
+            self._redraw()
         state = self.state = self.sim.reset(arm_angle=float(arm0), part_angle=float(part0), grip=1.0)
+        hold = (float(arm0) / self._arm_scale, 1.0) if self.sim.actuator == "position" else (0.0, 1.0)
+        self._pending.extend([hold] * self._pending.maxlen)  # what the cell holds until the first actions arrive
         if self.smoother is not None:
             self.smoother.reset(self._joints.from_command(*self.sim.commanded))
         error = rules.angle_error(state.part_angle, self.target)
         self._steps, self._hold, self._worst_error = 0, 0, abs(error)
-        return rules.observation(state, self.target, self.observation_mode), self._info(state, error)
+        return self._observation(state), self._info(state, error)
+
+    def _redraw(self) -> None:
+        """A new cell for this episode: part, friction and gains drawn, and the action latency."""
+        backend, part, actuator = self._backend_args
+        variant = draw(self.scene, part, self.np_random)
+        self.sim.close()
+        self.sim = backends.make(backend, variant, part=part, actuator=actuator)
+        self.part = variant.part(part)
+        self._pending = deque(maxlen=int(self.np_random.integers(0, self.scene.randomize.latency_max + 1)) + 1)
+
+    @property
+    def latency(self) -> int:
+        """Control steps by which this episode's actions take effect."""
+        return self._pending.maxlen - 1
+
+    def _observation(self, state: State) -> np.ndarray:
+        noise = self.scene.randomize.observation_noise if self.randomize else 0.0
+        if noise:
+            arm, part = self.np_random.normal(0.0, noise, size=2)
+            state = dataclasses.replace(state, arm_angle=state.arm_angle + arm, part_angle=state.part_angle + part)
+        return rules.observation(state, self.target, self.observation_mode, self.part)
 
     def step(self, action):
         arm, grip = float(action[0]), float(action[1])
         if not (math.isfinite(arm) and math.isfinite(grip)):
             raise ValueError(f"action must be finite, got {action!r}")
-        arm, grip = min(max(arm, -1.0), 1.0), min(max(grip, -1.0), 1.0)
+        self._pending.append((min(max(arm, -1.0), 1.0), min(max(grip, -1.0), 1.0)))
+        arm, grip = self._pending[0]  # the action of ``latency`` steps ago
         state = self.state = self._actuate(arm * self._arm_scale, (grip + 1.0) / 2.0)
         self._steps += 1
         error = rules.angle_error(state.part_angle, self.target)
@@ -119,8 +156,7 @@ class PivotEnv(gym.Env):
                               self._hold_steps, self._max_steps)
         terminated = rules.terminated(self._hold, state.held, self._hold_steps)
         truncated = not terminated and rules.truncated(self._steps, self._max_steps)
-        obs = rules.observation(state, self.target, self.observation_mode)
-        return obs, reward, terminated, truncated, self._info(state, error)
+        return self._observation(state), reward, terminated, truncated, self._info(state, error)
 
     def _actuate(self, arm: float, grip: float) -> State:
         """Apply the commands for one control step, through the smoother if there is one."""

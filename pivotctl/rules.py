@@ -12,9 +12,10 @@ from typing import Literal
 import numpy as np
 
 from backends.base import State
+from pivotctl.scene import Part
 
-ObservationMode = Literal["paper", "full"]
-OBSERVATION_MODES: tuple[ObservationMode, ...] = ("paper", "full")
+ObservationMode = Literal["paper", "full", "part"]
+OBSERVATION_MODES: tuple[ObservationMode, ...] = ("paper", "full", "part")
 
 SUCCESS_REWARD = 10.0
 """Paid once when the part has stayed in the zone for the hold time; the episode then ends."""
@@ -24,6 +25,8 @@ SUCCESS_REWARD = 10.0
 _SCALE_ANGLE, _SCALE_OPENING, _SCALE_RATE = 1 / 45, 100.0, 1 / 200
 _FINE_ERROR = 3.0
 """Scale of the fine copy of the error in the ``full`` observation: the widest success band, deg."""
+_SCALE_SIZE = 1 / 0.2
+"""Part dimensions per 0.2 m in the ``part`` observation."""
 OBSERVATION_BOUND = 10.0
 """Scaled observations are clipped to +- this (2000 deg/s, 450 deg), reached only by a falling part."""
 
@@ -98,10 +101,10 @@ def angle_error(part_angle: float, target: float) -> float:
 
 def observation_size(mode: ObservationMode) -> int:
     """Length of the observation vector in ``mode``."""
-    return 5 if mode == "paper" else 8
+    return {"paper": 5, "full": 8, "part": 11}[mode]
 
 
-def observation(state: State, target: float, mode: ObservationMode = "full") -> np.ndarray:
+def observation(state: State, target: float, mode: ObservationMode = "full", part: Part | None = None) -> np.ndarray:
     """The observation vector, scaled to order one.
 
     ``paper`` is eq. 2: ``[theta_part - theta_tgt, d_dist, theta_dot_grp, theta_dot_part, drop]``.
@@ -113,6 +116,9 @@ def observation(state: State, target: float, mode: ObservationMode = "full") -> 
       cannot tell (the usual goal input of a goal-conditioned policy);
     - the error again at the zone's scale, per 3 deg and clipped to +-1: the coarse error spans
       +-80 deg, and a small MLP resolves the last degree far better from this second copy.
+
+    ``part`` appends to ``full`` the held part's mass (kg), length and width (per 0.2 m), so that
+    one policy can adapt to the part it holds.
     """
     values = [
         angle_error(state.part_angle, target) * _SCALE_ANGLE,
@@ -121,9 +127,13 @@ def observation(state: State, target: float, mode: ObservationMode = "full") -> 
         state.part_velocity * _SCALE_RATE,
         0.0 if state.held else 1.0,
     ]
-    if mode == "full":
+    if mode != "paper":
         error = values[0] / _SCALE_ANGLE
         values += [state.arm_angle * _SCALE_ANGLE, target * _SCALE_ANGLE, min(max(error / _FINE_ERROR, -1.0), 1.0)]
+    if mode == "part":
+        if part is None:
+            raise ValueError("the 'part' observation needs the part held")
+        values += [part.mass, part.length * _SCALE_SIZE, part.width * _SCALE_SIZE]
     bound = OBSERVATION_BOUND
     return np.array([min(max(v, -bound), bound) for v in values], dtype=np.float32)
 

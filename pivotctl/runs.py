@@ -65,12 +65,12 @@ class EnvSpec:
     smoothing: dict[str, Any] | None = None
     """The robot limits of the ruckig setpoint smoothing (a limits file's tables), or None for none."""
 
-    def make(self) -> PivotEnv:
-        """A fresh env as trained on."""
+    def make(self, randomize: bool = False) -> PivotEnv:
+        """A fresh env as trained on: the nominal cell, or with ``randomize`` as drawn for training."""
         scene = scene_from_dict(self.scene)
         smoothing = None if self.smoothing is None else cell_limits(scene, self.smoothing)
         kwargs = dataclasses.asdict(self) | {"scene": scene, "target_range": tuple(self.target_range), "smoothing": smoothing}
-        return PivotEnv(**kwargs)
+        return PivotEnv(**kwargs, randomize=randomize)
 
     def contract(self) -> dict[str, Any]:
         """What a policy trained on this env expects to see and is expected to do."""

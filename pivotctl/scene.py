@@ -10,6 +10,8 @@ A scene can be overridden from a TOML file whose tables mirror the dataclasses::
 
     [gripper]
     kp = 60000.0
+    [randomize]        # per training episode
+    part_mass = [0.4, 1.6]
     [parts.4]
     length = 0.15
     width = 0.09
@@ -144,6 +146,31 @@ class Task:
     """The part counts as dropped once its grasp point is this far (m) from the fingertips."""
 
 
+@dataclass(frozen=True)
+class Randomize:
+    """Domain randomization: each training episode draws the cell anew, uniformly within these ranges.
+
+    The ranges are factors on the nominal values (``(1.0, 1.0)`` leaves a value alone), except the
+    latency (control steps by which actions take effect, 0 to ``latency_max``) and the observation
+    noise (standard deviation of the angles the policy sees, deg).
+    """
+
+    part_mass: tuple[float, float] = (1.0, 1.0)
+    part_length: tuple[float, float] = (1.0, 1.0)
+    part_width: tuple[float, float] = (1.0, 1.0)
+    sliding: tuple[float, float] = (1.0, 1.0)
+    torsional: tuple[float, float] = (1.0, 1.0)
+    arm_kp: tuple[float, float] = (1.0, 1.0)
+    gripper_kp: tuple[float, float] = (1.0, 1.0)
+    latency_max: int = 0
+    observation_noise: float = 0.0
+
+    @property
+    def active(self) -> bool:
+        """Whether anything is randomized."""
+        return self != Randomize()
+
+
 PAPER_PARTS: dict[str, Part] = {
     "1": Part(length=0.215, width=0.120, thickness=0.004, mass=0.82),
     "2": Part(length=0.120, width=0.100, thickness=0.004, mass=0.38),
@@ -161,6 +188,7 @@ class Scene:
     contact: Contact = field(default_factory=Contact)
     sim: Sim = field(default_factory=Sim)
     task: Task = field(default_factory=Task)
+    randomize: Randomize = field(default_factory=Randomize)
     parts: dict[str, Part] = field(default_factory=lambda: dict(PAPER_PARTS))
 
     def part(self, name: str | int) -> Part:
@@ -172,7 +200,8 @@ class Scene:
 
 
 _NON_NEGATIVE = {"arm.damping", "gripper.clearance", "gripper.damping", "gripper.armature", "contact.torsional",
-                 "contact.rolling", "sim.noslip_iterations", "sim.settle_time"}
+                 "contact.rolling", "sim.noslip_iterations", "sim.settle_time", "randomize.latency_max",
+                 "randomize.observation_noise"}
 """Fields that may be zero; every other size, mass, gain and time must be positive."""
 _SIGNED = {"sim.gravity", "task.target_min_deg", "task.target_max_deg"}
 """Fields checked by the consistency rules rather than by sign."""
@@ -221,6 +250,10 @@ def _check_consistency(scene: Scene) -> None:
     lo, hi, limit = scene.task.target_min_deg, scene.task.target_max_deg, scene.arm.joint_limit_deg
     if not -limit <= lo < hi <= limit:
         raise SceneError(f"task target range [{lo}, {hi}] must be increasing and within the joint limit +-{limit} deg")
+    for f in dataclasses.fields(Randomize):
+        value = getattr(scene.randomize, f.name)
+        if isinstance(value, tuple) and not value[0] <= value[1]:
+            raise SceneError(f"randomize.{f.name} must be a range [low, high] with low <= high, got {list(value)}")
     if scene.task.hold_steps >= scene.task.max_steps:
         raise SceneError("task.hold_steps must be smaller than task.max_steps")
     for name, part in scene.parts.items():
@@ -281,7 +314,7 @@ def scene_from_dict(data: dict[str, Any], source: str = "scene") -> Scene:
     if unknown:
         raise SceneError(f"unknown table [{unknown[0]}] in {source} (known: {', '.join(sorted(sections))})")
     changes: dict[str, Any] = {}
-    for name in ("arm", "gripper", "contact", "sim", "task"):
+    for name in ("arm", "gripper", "contact", "sim", "task", "randomize"):
         if name in data:
             changes[name] = _merge(getattr(scene, name), data[name], name)
     if "parts" in data:

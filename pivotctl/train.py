@@ -42,8 +42,9 @@ class TrainResult:
 
 
 def _vec_env(spec: EnvSpec, config: TrainConfig, seed: int) -> VecEnv:
-    """In-process vector env of monitored PivotEnvs (Monitor supplies the episode statistics)."""
-    return make_vec_env(spec.make, n_envs=config.n_envs, seed=seed)
+    """In-process vector env of monitored PivotEnvs (Monitor supplies the episode statistics), each
+    drawing its cell per episode if the scene randomizes."""
+    return make_vec_env(lambda: spec.make(randomize=True), n_envs=config.n_envs, seed=seed)
 
 
 def _new_model(venv: VecEnv, config: TrainConfig, seed: int, run_dir: Path) -> PPO:

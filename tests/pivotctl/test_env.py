@@ -9,9 +9,13 @@ from stable_baselines3.common.env_checker import check_env as sb3_check_env
 import pivotctl
 from pivotctl import rules
 from pivotctl.env import PivotEnv, TargetError
+from pivotctl.scene import scene_from_dict
+
+RANDOMIZED = scene_from_dict({"randomize": {"part_mass": [0.5, 1.5], "latency_max": 2, "observation_noise": 0.2}})
 
 
-@pytest.mark.parametrize("kwargs", [{}, {"actuator": "torque"}, {"observation": "paper", "part": "3"}])
+@pytest.mark.parametrize("kwargs", [{}, {"actuator": "torque"}, {"observation": "paper", "part": "3"},
+                                    {"observation": "part", "scene": RANDOMIZED, "randomize": True}])
 def test_gymnasium_check_env_passes(kwargs):
     gym_check_env(PivotEnv(**kwargs), skip_render_check=True)
 

@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import signal
 import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -72,14 +72,17 @@ class PeriodicEval(BaseCallback):
     so far (highest success, then lowest error) as ``best.zip`` beside the latest. With
     ``stop_at``, learning ends once an evaluation reaches that success rate. With ``at_start``, a
     fresh run is also evaluated before its first step (a policy pretrained on demonstrations).
+    ``parts`` evaluates on each of these catalog parts (by default the run's own).
     """
 
     FIELDS = ("step", "wall_time", "episodes", "success_rate", "drop_rate", "mean_abs_error", "mean_steps_to_success")
 
     def __init__(self, spec: EnvSpec, run_dir: Path, targets: Sequence[float], runs_per_target: int, every: int,
-                 seed: int = 0, stop_at: float | None = None, at_start: bool = False) -> None:
+                 seed: int = 0, stop_at: float | None = None, at_start: bool = False,
+                 parts: Sequence[str] | None = None) -> None:
         super().__init__()
         self.at_start = at_start
+        self.parts = tuple(parts or (spec.part,))
         self.spec, self.run_dir, self.targets = spec, run_dir, tuple(targets)
         self.runs_per_target, self.every, self.seed, self.stop_at = runs_per_target, every, seed, stop_at
         self.latest: Summary | None = None
@@ -119,24 +122,29 @@ class PeriodicEval(BaseCallback):
 
         step, per_target = self.num_timesteps, self.runs_per_target
         scene = scene_from_dict(self.spec.scene)
-        prefix = f"train/step{step}/target"
-        recording = Recording(self.run_dir / runs.RECORDINGS / f"eval_{step}.rrd", f"{prefix}{self.targets[0]:g}")
-
-        def trace(i: int) -> RolloutTrace | None:  # the first run of each target
-            if i % per_target:
-                return None
-            return recording.trace(f"{prefix}{self.targets[i // per_target]:g}", scene, self.spec.part)
-
+        recording = Recording(self.run_dir / runs.RECORDINGS / f"eval_{step}.rrd",
+                              f"train/step{step}/part{self.parts[0]}/target{self.targets[0]:g}")
+        results = []
         try:
-            summary = Summary.of(evaluate(self.spec.make, act, self.targets, per_target, self.seed, trace=trace))
+            for part in self.parts:
+                def trace(i: int, part: str = part) -> RolloutTrace | None:  # the first run of each target
+                    if i % per_target:
+                        return None
+                    return recording.trace(f"train/step{step}/part{part}/target{self.targets[i // per_target]:g}",
+                                           scene, part)
+
+                spec = dataclasses.replace(self.spec, part=part)
+                results += evaluate(spec.make, act, self.targets, per_target, self.seed, trace=trace)
         finally:
             recording.close()
+        summary = Summary.of(results)
         self.latest, self.last_step = summary, self.num_timesteps
         self.logger.record("eval/success_rate", summary.success_rate)
         self.logger.record("eval/mean_abs_error", summary.mean_abs_error)
         self.logger.record("eval/drop_rate", summary.drop_rate)
         log = _CsvLog(self.run_dir / runs.EVALUATIONS, self.FIELDS)
-        log.write({"step": self.num_timesteps, "wall_time": round(time.perf_counter() - self._start, 2)} | asdict(summary))
+        wall_time = round(time.perf_counter() - self._start, 2)
+        log.write({"step": self.num_timesteps, "wall_time": wall_time} | dataclasses.asdict(summary))
         log.close()
         score = (summary.success_rate, -summary.mean_abs_error)
         if self.best is None or score > self.best:

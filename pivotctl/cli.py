@@ -104,6 +104,11 @@ def _record_folder(folder: Path | None) -> str | None:
     return str(folder)
 
 
+def _split(text: str | None) -> tuple[str, ...] | None:
+    """A comma-separated option as a tuple of its items (None if not given)."""
+    return None if text is None else tuple(item.strip() for item in text.split(",") if item.strip())
+
+
 def _check_rrd(path: Path | None) -> None:
     if path is not None and path.suffix != ".rrd":
         fail(f"--record must name a .rrd file, got {path}")
@@ -219,6 +224,8 @@ def train(
     eval_every: Annotated[int | None, typer.Option(help="Env steps between periodic evaluations.")] = None,
     checkpoint_every: Annotated[int | None, typer.Option(help="Env steps between checkpoints.")] = None,
     eval_runs: Annotated[int | None, typer.Option(help="Episodes per target in each periodic evaluation.")] = None,
+    eval_parts: Annotated[str | None, typer.Option(help="Comma-separated parts of the periodic evaluation "
+                                                        "(default: the training part).")] = None,
     stop_at_success: Annotated[float | None, typer.Option(help="End early once an evaluation reaches this "
                                                                 "success rate (0-1).")] = None,
     as_json: JsonOption = False,
@@ -244,7 +251,7 @@ def train(
     if stop_at_success is not None and not 0 < stop_at_success <= 1:
         fail(f"--stop-at-success must be in (0, 1], got {stop_at_success}")
     overrides = {"total_steps": steps, "n_envs": envs, "eval_every": eval_every, "checkpoint_every": checkpoint_every,
-                 "eval_runs": eval_runs}
+                 "eval_runs": eval_runs, "eval_parts": _split(eval_parts)}
     with bad_input():
         if resume is not None:
             fixed = [name for name in _FIXED_BY_RUN if _given(ctx, name)]
@@ -255,16 +262,8 @@ def train(
             run_dir = resume
             _check_writable(run_dir)
         else:
-            _check_choice("actuator", actuator, backends.ACTUATORS)
-            _check_choice("backend", backend, backends.names())
             _check_choice("preset", preset, tuple(PRESETS))
-            cell = load_scene(scene)
-            cell.part(part)
-            spec = EnvSpec(scene=scene_to_dict(cell), part=part, backend=backend, actuator=actuator,
-                           observation=_check_choice("observation", observation, OBSERVATION_MODES),
-                           smoothing=_smoothing(smoothing, robot, cell))
-            if spec.smoothing is not None and actuator != "position":
-                fail("--smoothing ruckig shapes position setpoints; it needs --actuator position")
+            spec = _new_spec(scene, part, backend, actuator, observation, smoothing, robot, overrides["eval_parts"] or ())
             config = make_preset(preset, **overrides)
             shaping = "-ruckig" if spec.smoothing is not None else ""
             run_dir = out or Path("runs") / f"{actuator}{shaping}-part{part}-seed{seed}"
@@ -288,6 +287,21 @@ def train(
                           f"{latest['mean_abs_error']:.2f} deg, drops {latest['drop_rate']:.0%}")
     if result.status == "interrupted":
         raise typer.Exit(130)  # like a shell's Ctrl-C; the checkpoint is saved and --resume continues
+
+
+def _new_spec(scene: Path | None, part: str, backend: str, actuator: str, observation: str, smoothing: str,
+              robot: Path | None, eval_parts: tuple[str, ...]) -> EnvSpec:
+    """The env of a new training run, every choice checked."""
+    _check_choice("actuator", actuator, backends.ACTUATORS)
+    _check_choice("backend", backend, backends.names())
+    _check_choice("observation", observation, OBSERVATION_MODES)
+    cell = load_scene(scene)
+    for name in (part, *eval_parts):
+        cell.part(name)
+    if smoothing == "ruckig" and actuator != "position":
+        fail("--smoothing ruckig shapes position setpoints; it needs --actuator position")
+    return EnvSpec(scene=scene_to_dict(cell), part=part, backend=backend, actuator=actuator,
+                   observation=observation, smoothing=_smoothing(smoothing, robot, cell))
 
 
 _FIXED_BY_RUN = ("preset", "actuator", "part", "scene", "backend", "observation", "smoothing", "robot", "envs", "seed",

@@ -50,6 +50,8 @@ class TrainConfig:
     """Env steps between periodic evaluations."""
     eval_runs: int = 2
     """Episodes per target in the periodic evaluation."""
+    eval_parts: tuple[str, ...] | None = None
+    """Catalog parts of the periodic evaluation; None: the run's own part."""
     checkpoint_every: int = 200_000
     """Env steps between checkpoints."""
 

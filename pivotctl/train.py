@@ -71,7 +71,8 @@ def resume_settings(run_dir: Path) -> tuple[EnvSpec, str, TrainConfig, int]:
         raise RunError(f"{run_dir} has no checkpoint to resume from")
     try:
         saved = run["config"]
-        tuples = {key: tuple(saved[key]) for key in ("net_arch", "log_std_init", "demo_noise") if key in saved}
+        tuples = {key: tuple(saved[key]) for key in ("net_arch", "log_std_init", "demo_noise", "eval_parts")
+                  if saved.get(key) is not None}
         config = TrainConfig(**(saved | tuples))
         return runs.env_spec(run), run["preset"], config, int(run["seed"])
     except (KeyError, TypeError, ValueError) as exc:
@@ -115,7 +116,7 @@ def train(spec: EnvSpec, preset: str, config: TrainConfig, seed: int, run_dir: P
 
     record("running")
     evaluation = PeriodicEval(spec, run_dir, EVAL_TARGETS, config.eval_runs, config.eval_every, seed=10_000 + seed,
-                              stop_at=stop_at_success, at_start=config.demos > 0)
+                              stop_at=stop_at_success, at_start=config.demos > 0, parts=config.eval_parts)
     stop = StopOnSignal()
     callbacks = CallbackList([
         EpisodeLog(run_dir),

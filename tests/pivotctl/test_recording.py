@@ -98,7 +98,7 @@ def test_training_records_its_periodic_evaluations(tmp_path):
     train(runs.EnvSpec(scene=scene_to_dict(load_scene())), "smoke", config, seed=0, run_dir=tmp_path / "run")
     recordings = sorted((tmp_path / "run" / runs.RECORDINGS).glob("eval_*.rrd"))
     assert [r.name for r in recordings] == ["eval_1024.rrd", "eval_2048.rrd"]
-    targets = {e.split("/")[3] for e in entities(recordings[0]) if e.startswith("/train/step1024/")}
+    targets = {e.split("/")[4] for e in entities(recordings[0]) if e.startswith("/train/step1024/part1/")}
     assert len(targets) == 9
     verify(recordings[-1])
 

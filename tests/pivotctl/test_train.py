@@ -203,3 +203,13 @@ def test_the_committed_example_policy_beats_the_scripted_baseline_on_the_fixed_t
     baseline = Summary.of([rollout(env, scripted, t, seed=30_000 + i) for i, t in enumerate(jobs)])
     assert learned.success_rate >= 0.95 and learned.success_rate >= baseline.success_rate
     assert learned.mean_steps_to_success <= baseline.mean_steps_to_success + 2
+
+
+def test_the_periodic_evaluation_can_cover_several_parts(tmp_path):
+    out = tmp_path / "run"
+    result = train("--out", str(out), "--eval-parts", "1,2", "--json")
+    assert result.exit_code == 0, result.output
+    rows = list(csv.DictReader((out / runs.EVALUATIONS).open()))
+    assert {int(r["episodes"]) for r in rows} == {2 * 9}  # the smoke preset's 1 run x 9 targets, on each part
+    assert json.loads((out / runs.RUN_FILE).read_text())["config"]["eval_parts"] == ["1", "2"]
+    assert train("--out", str(tmp_path / "bad"), "--eval-parts", "1,9").exit_code == 2

@@ -334,17 +334,20 @@ def scene_to_dict(scene: Scene) -> dict[str, Any]:
         "parts": {name: dataclasses.asdict(part) for name, part in scene.parts.items()}}
 
 
+def read_toml(path: Path, what: str, error: type[ValueError]) -> dict[str, Any]:
+    """The tables of the TOML file at ``path``; ``error`` naming ``what`` the file is if it cannot be read."""
+    try:
+        return tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise error(f"{what} {path} does not exist") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise error(f"cannot read {what} {path}: {exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise error(f"malformed TOML in {path}: {exc}") from None
+
+
 def load_scene(path: str | Path | None = None) -> Scene:
     """The default scene, with the overrides of the TOML file at ``path`` if one is given."""
     if path is None:
         return validate(Scene())
-    path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise SceneError(f"scene file {path} does not exist") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise SceneError(f"cannot read scene file {path}: {exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise SceneError(f"malformed TOML in {path}: {exc}") from None
-    return scene_from_dict(data, str(path))
+    return scene_from_dict(read_toml(Path(path), "scene file", SceneError), str(path))

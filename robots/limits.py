@@ -20,14 +20,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from pivotctl.scene import Scene
+from pivotctl.scene import Scene, read_toml
 
 JOINTS = ("R", "finger")
 """The streamed joints, in setpoint order."""
@@ -106,16 +105,7 @@ def load_limits(path: str | Path | None, scene: Scene) -> RobotLimits:
     """The default limits for ``scene``, with the overrides of the TOML file at ``path`` if one is given."""
     if path is None:
         return cell_limits(scene)
-    path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise LimitsError(f"robot limits file {path} does not exist") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise LimitsError(f"cannot read robot limits file {path}: {exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise LimitsError(f"malformed TOML in {path}: {exc}") from None
-    return cell_limits(scene, data, str(path))
+    return cell_limits(scene, read_toml(Path(path), "robot limits file", LimitsError), str(path))
 
 
 def _number(value: Any, key: str, source: str, positive: bool = True) -> float:

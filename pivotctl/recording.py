@@ -1,7 +1,7 @@
 """Rollouts recorded to Rerun ``.rrd`` files: the cell in 3D and the task's numbers, step by step.
 
 Each rollout lies under a prefix of its own (``rollout``, ``deploy``,
-``eval/mujoco/part1/target30/run0``, ``train/step100000/target30``), so a sweep's rollouts browse
+``eval/mujoco/part1/target30/run0``, ``train/step100000/part1/target30``), so a sweep's rollouts browse
 as a tree::
 
     PREFIX/cell/arm                    joint R's rotation, with the arm's box

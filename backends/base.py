@@ -73,12 +73,13 @@ class Backend(abc.ABC):
 
     def step(self, n: int = 1) -> State:
         """Advance ``n`` control steps and return the state after them."""
-        return self.advance(n * self.scene.sim.n_substeps)
+        self.advance(n * self.scene.sim.n_substeps)
+        return self.state()
 
     @abc.abstractmethod
-    def advance(self, physics_steps: int) -> State:
-        """Advance ``physics_steps`` physics steps and return the state after them (a driver's cycle
-        can be shorter than the control step)."""
+    def advance(self, physics_steps: int) -> None:
+        """Advance ``physics_steps`` physics steps (a driver's cycle can be shorter than the control
+        step); read :meth:`state` afterwards only when it is needed."""
 
     @abc.abstractmethod
     def state(self) -> State:

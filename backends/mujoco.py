@@ -148,9 +148,8 @@ class MujocoBackend(Backend):
             ctrl[0] = min(max(arm, -1.0), 1.0)
         ctrl[1] = ctrl[2] = min(max(grip, 0.0), 1.0) * self._travel
 
-    def advance(self, physics_steps: int) -> State:
+    def advance(self, physics_steps: int) -> None:
         mujoco.mj_step(self.model, self.data, nstep=physics_steps)
-        return self.state()
 
     def state(self) -> State:
         # From qpos, which mj_step leaves at the end of the step (xpos and xmat still describe its start).

@@ -188,11 +188,10 @@ class PybulletBackend(Backend):
             self._arm_drive = self.scene.arm.torque_gear * min(max(arm, -1.0), 1.0)
         self._finger_setpoint = min(max(grip, 0.0), 1.0) * self._travel
 
-    def advance(self, physics_steps: int) -> State:
+    def advance(self, physics_steps: int) -> None:
         for _ in range(physics_steps):
             self._physics_step()
         self._steps += physics_steps
-        return self.state()
 
     def state(self) -> State:
         c = self._client

@@ -166,8 +166,8 @@ class PivotEnv(gym.Env):
         self.smoother.set_target(self._joints.from_command(arm, grip))
         for _ in range(self._cycles):
             self.sim.command(*self._joints.to_command(self.smoother.update()))
-            state = self.sim.advance(self._cycle_physics_steps)
-        return state
+            self.sim.advance(self._cycle_physics_steps)
+        return self.sim.state()  # once per control step: the cycles in between need no reading
 
     def check_target(self, target: float) -> float:
         """``target`` as a float, or :class:`TargetError` if it lies outside the target range."""

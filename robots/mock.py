@@ -154,7 +154,8 @@ class MockDriver(Driver):
         arm, grip = self.joints.to_command(self._queue[0])
         self.plant.command(arm, grip)
         before = self._measured()[1]
-        self._states.append(self.plant.advance(self._physics_steps))
+        self.plant.advance(self._physics_steps)
+        self._states.append(self.plant.state())
         self._stroke_velocity = (self._measured()[1] - before) / self.period
         self.cycles += 1
         if self._streaming and not self.stopped and self._missed >= self.watchdog:

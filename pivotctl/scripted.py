@@ -1,19 +1,53 @@
 """A scripted pivoting controller that uses knowledge of the model: the reference to beat.
 
-It loosens the grip to twice the force at which the part would slide out, swings the arm so
+It loosens the grip to a few times the force at which the part would slide out, swings the arm so
 that gravity turns the part towards the target (the part hangs at ``-arm angle`` relative to the
 gripper), clamps as the part passes through the success zone, and holds.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from pivotctl import rules
 from pivotctl.scene import Part, Scene
 
+if TYPE_CHECKING:
+    from pivotctl.env import PivotEnv
 
-def loose_grip(scene: Scene, part: Part, margin: float = 2.0) -> float:
+
+@dataclass(frozen=True)
+class Tuning:
+    """How loose the grip goes and how fast the arm's push grows, for one kind of setpoint stream."""
+
+    margin: float
+    """Loose grip force over the force at which the part slides out."""
+    integral: float
+    """Extra arm setpoint per degree of error and control step, summed while loose."""
+    fine_margin: float
+    """The margin within ``fine_error`` deg of the target, where the part barely swings."""
+    fine_error: float = 2.0
+
+
+JUMPING = Tuning(margin=5.0, integral=0.2, fine_margin=2.0)
+"""Setpoints as the policy gives them: the arm's steps swing the part hard. With margin 2, parts 1 and
+3 slid out at +-30..40 deg; 4 to 6 pivoted parts 1-3 to every target on both simulators (5 is the
+middle). The push then grows 0.2 deg per degree of error each step: a learned policy imitates a
+push that grows this fast far better than one of 0.02 (92-97% against 71-89% of the fixed targets
+after cloning), and the controller still pivots parts 1-3 everywhere on both simulators. Within 2 deg
+of the target the grip loosens to margin 2: at 5, part 3 half a degree off target 0 stuck until the
+arm had tilted 15 deg (170 control steps), a slow ramp that cloned policies did not reproduce; at 2 it
+turns at once."""
+SMOOTHED = Tuning(margin=2.0, integral=0.02, fine_margin=2.0)
+"""Ruckig-smoothed setpoints, which turn the part gently: at margin 3 or more the friction left stops
+part 3 short at +-40 deg, where the arm is at its joint limit, and a push growing at 0.2 overshoots
+and drops a third of the parts."""
+
+
+def loose_grip(scene: Scene, part: Part, margin: float = JUMPING.margin) -> float:
     """Grip fraction whose nominal force is ``margin`` times the force at which ``part`` slides out.
 
     Two fingertips hold the weight by sliding friction: ``2 mu F > m g``. The finger servo turns the
@@ -29,21 +63,32 @@ class ScriptedController:
     """Loosen, swing, clamp, hold. Acts on ``full`` observations with the position actuator.
 
     :param scene: the cell the controller is tuned for.
-    :param part: catalog name of the part held.
+    :param part: the part held: a catalog name, or the part itself (as drawn for a randomized episode).
+    :param tuning: the grip margin and the growth of the push (:data:`JUMPING` or :data:`SMOOTHED`).
     :param gain: extra arm setpoint per degree of remaining error, which pushes the part past the
-        friction that would stop it short of hanging straight.
+        friction that would stop it short of hanging straight. Near the target that is too little
+        to break static friction, so a push summed from the error while loose adds to it.
     """
 
-    def __init__(self, scene: Scene, part: str = "1", gain: float = 0.6) -> None:
+    def __init__(self, scene: Scene, part: str | Part = "1", tuning: Tuning = JUMPING, gain: float = 0.3) -> None:
         self.limit = scene.arm.joint_limit_deg
-        self.grip_loose = loose_grip(scene, scene.part(part))
-        self.gain = gain
+        held = scene.part(part) if isinstance(part, str) else part
+        self.grip_loose = loose_grip(scene, held, tuning.margin)
+        self.grip_fine, self.fine_error = loose_grip(scene, held, tuning.fine_margin), tuning.fine_error
+        self.gain, self.integral = gain, tuning.integral
         self.target = 0.0
+        self.push = 0.0
         self.clamped_at: float | None = None
+
+    @classmethod
+    def for_env(cls, env: PivotEnv) -> ScriptedController:
+        """The controller for the part ``env`` holds this episode, tuned for how its setpoints move."""
+        return cls(env.scene, env.part, SMOOTHED if env.smoother is not None else JUMPING)
 
     def reset(self, target: float) -> None:
         """Start a new episode towards ``target`` (deg)."""
         self.target = target
+        self.push = 0.0
         self.clamped_at = None
 
     def act(self, obs: np.ndarray) -> np.ndarray:
@@ -59,6 +104,7 @@ class ScriptedController:
         if self.clamped_at is not None:
             arm, grip = self.clamped_at, 1.0
         else:
-            arm = float(np.clip(-self.target + self.gain * error, -self.limit, self.limit))
-            grip = self.grip_loose
+            self.push = float(np.clip(self.push + self.integral * error, -self.limit, self.limit))
+            arm = float(np.clip(-self.target + self.gain * error + self.push, -self.limit, self.limit))
+            grip = self.grip_fine if abs(error) < self.fine_error else self.grip_loose
         return np.array([arm / self.limit, 2.0 * grip - 1.0], dtype=np.float32)

@@ -122,7 +122,7 @@ def run_cell(cell: Cell) -> CellResult:
     try:
         if cell.policy == SCRIPTED:
             env: PivotEnv = cell.spec.make()
-            controller = ScriptedController(env.scene, cell.spec.part)
+            controller = ScriptedController.for_env(env)
             results = [rollout(env, controller, cell.target, seed=cell.seed + i, trace=trace(i)) for i in range(cell.runs)]
             env.close()
         else:

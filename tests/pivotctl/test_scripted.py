@@ -1,27 +1,57 @@
 """The scripted baseline: loosen, swing, clamp, hold."""
 
+import dataclasses
+
 import pytest
 
 from pivotctl.env import PivotEnv
 from pivotctl.rollout import rollout
 from pivotctl.scene import load_scene
-from pivotctl.scripted import ScriptedController, loose_grip
+from pivotctl.scripted import JUMPING, SMOOTHED, ScriptedController, Tuning, loose_grip
+from robots.limits import cell_limits
 
 TARGETS = [-40.0, -31.0, -20.0, -12.0, -5.0, 0.0, 3.0, 9.0, 18.0, 27.0, 35.0, 40.0]
 
 
-@pytest.fixture(scope="module")
-def env():
-    return PivotEnv(part="1")
+@pytest.fixture(scope="module", params=["1", "2", "3"])
+def env(request):
+    return PivotEnv(part=request.param)
 
 
 @pytest.mark.parametrize("target", TARGETS)
-def test_scripted_baseline_reaches_and_holds_the_zone_on_part_1(env, target):
-    result = rollout(env, ScriptedController(env.scene, "1"), target, seed=int(target) + 100)
+def test_scripted_baseline_reaches_and_holds_the_zone_on_every_catalog_part(env, target):
+    result = rollout(env, ScriptedController.for_env(env), target, seed=int(target) + 100)
     assert result.success and not result.dropped
     assert result.steps < env.scene.task.max_steps
     assert abs(result.final_error) <= 3.0
     assert result.time_to_success == pytest.approx(result.steps * env.scene.sim.control_dt)
+
+
+@pytest.mark.parametrize(("part", "target"), [("1", -40.0), ("3", 40.0), ("2", 0.0)])
+def test_scripted_baseline_also_pivots_on_pybullet(part, target):
+    env = PivotEnv(part=part, backend="pybullet")
+    result = rollout(env, ScriptedController.for_env(env), target, seed=7)
+    env.close()
+    assert result.success and not result.dropped
+
+
+def test_the_integral_push_breaks_static_friction_near_the_target():
+    """At target 0 the part starts up to 0.5 deg off, which the proportional push alone cannot turn."""
+    env = PivotEnv(part="1")
+    proportional = Tuning(JUMPING.margin, integral=0.0, fine_margin=JUMPING.margin)
+    for seed in (1, 5, 7):  # seeds whose initial error the proportional push leaves outside the zone
+        assert rollout(env, ScriptedController.for_env(env), 0.0, seed=seed).success
+        assert not rollout(env, ScriptedController(env.scene, "1", proportional), 0.0, seed=seed).success
+
+
+def test_smoothed_setpoints_get_the_looser_grip_and_the_drawn_part_its_own():
+    scene = load_scene()
+    smoothed = ScriptedController.for_env(PivotEnv(smoothing=cell_limits(scene)))
+    assert smoothed.grip_loose == loose_grip(scene, scene.part("1"), SMOOTHED.margin)
+    assert smoothed.integral == SMOOTHED.integral < JUMPING.integral
+    light = dataclasses.replace(scene.part("1"), mass=0.3)
+    assert ScriptedController(scene, light).grip_loose == loose_grip(scene, light, JUMPING.margin)
+    assert loose_grip(scene, light) < loose_grip(scene, scene.part("1"))
 
 
 def test_loose_grip_grows_with_the_part_mass():

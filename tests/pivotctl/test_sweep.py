@@ -3,6 +3,7 @@
 import json
 from pathlib import Path
 
+import matplotlib.pyplot as plt
 import pytest
 from typer.testing import CliRunner
 
@@ -54,7 +55,7 @@ def test_the_scripted_baseline_across_both_simulators_reports_the_gap():
 
 def test_min_success_gates_with_exit_code_1():
     passed = invoke(EXAMPLE, "--targets", "20", "--runs", "2", "--min-success", "0.5")
-    failed = invoke("--controller", "scripted", "--parts", "2", "--targets", "40", "--runs", "2", "--min-success", "0.5")
+    failed = invoke(EXAMPLE, "--parts", "2", "--targets", "40", "--runs", "2", "--min-success", "0.5")  # trained on part 1
     assert passed.exit_code == 0
     assert failed.exit_code == 1 and "below --min-success" in failed.stderr
 
@@ -107,6 +108,11 @@ def test_eval_results_plot_as_error_against_target(tmp_path):
                                  "--part", "2", "--out", str(out)])
     assert result.exit_code == 0, result.output
     assert out.stat().st_size > 10_000
+    rows = tmp_path / "fig4_compared.png"
+    result = runner.invoke(app, ["plot", str(tmp_path / "a"), str(tmp_path / "a"), "--label", "x", "--label", "y",
+                                 "--part", "all", "--out", str(rows)])
+    assert result.exit_code == 0, result.output
+    assert plt.imread(rows).shape[0] == 2 * plt.imread(tmp_path / "a" / "error_vs_target.png").shape[0]  # a row each
 
 
 @pytest.mark.parametrize(("make", "message"), [
@@ -114,9 +120,11 @@ def test_eval_results_plot_as_error_against_target(tmp_path):
     (lambda d: (d / "results.json").write_text('{"cells": [{"target": 1}]}'), "not a readable eval result"),
     (lambda d: (d / "results.json").write_text('{"cells": []}'), "covers part '1'"),
 ])
-def test_unreadable_eval_results_are_refused_by_plot(tmp_path, make, message):
+@pytest.mark.parametrize("part", ["1", "all"])
+def test_unreadable_eval_results_are_refused_by_plot(tmp_path, make, message, part):
     make(tmp_path)
-    result = runner.invoke(app, ["plot", str(tmp_path), "--out", str(tmp_path / "f.png")])
+    message = "has no cells" if part == "all" and "covers" in message else message
+    result = runner.invoke(app, ["plot", str(tmp_path), "--part", part, "--out", str(tmp_path / "f.png")])
     assert result.exit_code == 2 and message in result.stderr
 
 

@@ -16,6 +16,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from stable_baselines3.common.callbacks import BaseCallback
 
 from pivotctl import runs
+from pivotctl.demos import Imitation
 from pivotctl.evaluation import Summary, evaluate
 from pivotctl.recording import Recording, RolloutTrace
 from pivotctl.runs import EnvSpec
@@ -151,6 +152,23 @@ class PeriodicEval(BaseCallback):
             self.best = score
             runs.atomic_write(self.run_dir / runs.BEST, self.model.save)
         return summary
+
+
+class DemoAnchor(BaseCallback):
+    """A few imitation steps on the demonstrations after every PPO update (before each rollout but the first)."""
+
+    def __init__(self, imitation: Imitation, steps: int) -> None:
+        super().__init__()
+        self.imitation, self.steps = imitation, steps
+        self._first = True
+
+    def _on_rollout_start(self) -> None:
+        if not self._first:
+            self.imitation.steps(self.steps)
+        self._first = False
+
+    def _on_step(self) -> bool:
+        return True
 
 
 class ProgressBar(BaseCallback):

@@ -24,7 +24,7 @@ from pivotctl import runs
 from pivotctl.deploy import DeployLoop, DeployReport, MockSetup, mock_robot
 from pivotctl.env import TargetError
 from pivotctl.parity import compare as compare_backends
-from pivotctl.plots import ERROR_FIGURE, error_vs_target, errors_by_part, errors_by_policy, reward_curves
+from pivotctl.plots import ERROR_FIGURE, error_rows, error_vs_target, errors_by_part, errors_by_policy, reward_curves
 from pivotctl.policy import PolicyError, check_contract, load_policy
 from pivotctl.presets import PRESETS
 from pivotctl.presets import preset as make_preset
@@ -190,7 +190,7 @@ def rollout(
         _check_rrd(record)
         recording = Recording(record, "rollout") if record else None
         trace = recording.trace("rollout", cell, part) if recording else None
-        result = run_rollout(env, ScriptedController(cell, part), target, seed=seed, trace=trace)
+        result = run_rollout(env, ScriptedController.for_env(env), target, seed=seed, trace=trace)
         if recording:
             recording.close()
     report = {"controller": controller, "backend": backend, "part": part, "smoothing": smoothing,
@@ -211,7 +211,8 @@ def train(
     actuator: Annotated[str, typer.Option(help="Joint R actuation: position (industrial) or torque.")] = "position",
     part: Annotated[str, typer.Option(help="Catalog part to train on.")] = "1",
     scene: SceneOption = None,
-    backend: Annotated[str, typer.Option(help="Simulator backend.")] = "mujoco",
+    backend: Annotated[str, typer.Option(help="Simulator backend, or several comma-separated: the training envs "
+                                               "take them in turn, the first is evaluated on.")] = "mujoco",
     observation: Annotated[str, typer.Option(help="Observation: full, paper (eq. 2 exactly) or part (full with "
                                                    "the part's mass and size).")] = "full",
     smoothing: SmoothingOption = "none",
@@ -240,7 +241,9 @@ def train(
 
         pivotctl train --smoothing ruckig --preset smoothed --stop-at-success 0.8
 
-        pivotctl train --scene randomized.toml --observation part
+        pivotctl train --preset randomized --scene examples/randomized.toml --observation part
+
+        pivotctl train --backend mujoco,pybullet --scene examples/randomized.toml --observation part
 
         pivotctl train --resume runs/position-part1-seed0 --steps 3000000
     """
@@ -250,8 +253,10 @@ def train(
             fail(f"{name} must be a positive whole number, got {value}")
     if stop_at_success is not None and not 0 < stop_at_success <= 1:
         fail(f"--stop-at-success must be in (0, 1], got {stop_at_success}")
+    backends_ = _split(backend) or ()
     overrides = {"total_steps": steps, "n_envs": envs, "eval_every": eval_every, "checkpoint_every": checkpoint_every,
-                 "eval_runs": eval_runs, "eval_parts": _split(eval_parts)}
+                 "eval_runs": eval_runs, "eval_parts": _split(eval_parts),
+                 "train_backends": backends_ if len(backends_) > 1 else None}
     with bad_input():
         if resume is not None:
             fixed = [name for name in _FIXED_BY_RUN if _given(ctx, name)]
@@ -263,7 +268,10 @@ def train(
             _check_writable(run_dir)
         else:
             _check_choice("preset", preset, tuple(PRESETS))
-            spec = _new_spec(scene, part, backend, actuator, observation, smoothing, robot, overrides["eval_parts"] or ())
+            for name in backends_[1:]:
+                _check_choice("backend", name, backends.names())
+            spec = _new_spec(scene, part, backends_[0] if backends_ else backend, actuator, observation, smoothing, robot,
+                             overrides["eval_parts"] or ())
             config = make_preset(preset, **overrides)
             shaping = "-ruckig" if spec.smoothing is not None else ""
             run_dir = out or Path("runs") / f"{actuator}{shaping}-part{part}-seed{seed}"
@@ -345,7 +353,8 @@ def plot(
     sources: Annotated[list[Path], typer.Argument(help="Run folders, or eval --out folders.", metavar="SOURCE...")],
     out: Annotated[Path | None, typer.Option(help="PNG file to write.")] = None,
     label: Annotated[list[str] | None, typer.Option(help="Legend label per source, in order (repeat).")] = None,
-    part: Annotated[str, typer.Option(help="The part whose errors to compare (eval results only).")] = "1",
+    part: Annotated[str, typer.Option(help="The part whose errors to compare (eval results only), or 'all' for "
+                                            "a row per evaluation with a series per part (Fig. 4 each).")] = "1",
 ) -> None:
     """Compare training runs (the paper's Fig. 2) or evaluations (its Fig. 3) on one plot.
 
@@ -360,6 +369,8 @@ def plot(
         pivotctl plot runs/a runs/b --label position --label torque
 
         pivotctl plot evals/position evals/torque --label position --label torque --out fig3.png
+
+        pivotctl plot evals/paper evals/randomized --part all --out fig4_compared.png
     """
     if label and len(label) != len(sources):
         fail(f"give one --label per source ({len(sources)}), got {len(label)}")
@@ -373,10 +384,17 @@ def plot(
         try:
             if all(evaluations):
                 reports = [_read_results(s) for s in sources]
-                panels = errors_by_policy(reports, label or [str(s) for s in sources], part)
-                if not panels:
-                    fail(f"none of the evaluations covers part {part!r}")
-                path = error_vs_target(panels, out, f"Final error on part {part}")
+                labels = label or [str(s) for s in sources]
+                if part == "all":
+                    rows = {name: errors_by_part(report) for name, report in zip(labels, reports, strict=True)}
+                    if not all(rows.values()):
+                        fail("an evaluation to plot has no cells")
+                    path = error_rows(rows, out, "Final error on each part")
+                else:
+                    panels = errors_by_policy(reports, labels, part)
+                    if not panels:
+                        fail(f"none of the evaluations covers part {part!r}")
+                    path = error_vs_target(panels, out, f"Final error on part {part}")
             else:
                 for run_dir in sources:
                     runs.read_run_file(run_dir)
@@ -595,7 +613,8 @@ def deploy(
         arm, sensor, joints = mock_robot(cell, part, limits, setup, init_noise=spec.init_noise)
     loop = DeployLoop(learned.act, spec.observation, cell, arm, sensor, joints,
                       Smoother(limits) if smoothing == "ruckig" else None,
-                      trace=recording.trace("deploy", cell, part) if recording else None, part_pose=arm.plant.part_pose)
+                      trace=recording.trace("deploy", cell, part) if recording else None, part_pose=arm.plant.part_pose,
+                      part=cell.part(part))
     try:
         report = loop.run(target, duration or cell.task.max_steps * cell.sim.control_dt)
     finally:

@@ -19,17 +19,20 @@ from pivotctl.scripted import ScriptedController
 def collect(spec: EnvSpec, episodes: int, seed: int, noise: tuple[float, float] = (0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
     """Observations and scripted actions from ``episodes`` episodes at targets drawn across the range.
 
+    The episodes run in the cells training draws (a part, frictions and gains per episode if the scene
+    randomizes), and the controller loosens the grip for the part each one holds.
+
     With ``noise`` (standard deviations per action), the env is driven by the scripted action plus
     noise while the clean action is recorded (DART): the demonstrations then also show how to
     recover from the small mistakes an imitating policy makes.
     """
-    env = spec.make()
-    controller = ScriptedController(env.scene, spec.part)
+    env = spec.make(randomize=True)
     rng = np.random.default_rng(seed)
     observations, actions = [], []
     try:
         for i in range(episodes):
             obs, _ = env.reset(seed=seed + i)
+            controller = ScriptedController.for_env(env)
             controller.reset(env.target)
             done = False
             while not done:
@@ -44,21 +47,50 @@ def collect(spec: EnvSpec, episodes: int, seed: int, noise: tuple[float, float] 
     return np.array(observations), np.array(actions)
 
 
+class Imitation:
+    """Regression of a PPO policy's mean action onto demonstrated actions (mean squared error).
+
+    :meth:`fit` clones the demonstrations before PPO starts; :meth:`steps` takes a few minibatch steps
+    between PPO updates, which keeps PPO from drifting away from what it imitated (the demonstration
+    term of DAPG, Rajeswaran et al. 2018, applied as separate steps).
+    """
+
+    def __init__(self, model: PPO, observations: np.ndarray, actions: np.ndarray, learning_rate: float = 1e-3,
+                 seed: int = 0) -> None:
+        self.policy = model.policy
+        self.observations = torch.as_tensor(observations, dtype=torch.float32)
+        self.actions = torch.as_tensor(np.clip(actions, -1.0, 1.0), dtype=torch.float32)
+        parameters = [*self.policy.mlp_extractor.policy_net.parameters(), *self.policy.action_net.parameters()]
+        self.optimizer = torch.optim.Adam(parameters, lr=learning_rate)
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def _step(self, batch: torch.Tensor) -> float:
+        policy = self.policy
+        latent = policy.mlp_extractor.forward_actor(policy.extract_features(self.observations[batch],
+                                                                            policy.pi_features_extractor))
+        loss = torch.nn.functional.mse_loss(policy.action_net(latent), self.actions[batch])
+        self.optimizer.zero_grad()
+        loss.backward()
+        self.optimizer.step()
+        return float(loss.detach())
+
+    def fit(self, epochs: int = 100, batch_size: int = 512) -> float:
+        """``epochs`` passes over the demonstrations in shuffled minibatches; the last minibatch's loss."""
+        loss = 0.0
+        for _ in range(epochs):
+            for batch in torch.randperm(len(self.actions), generator=self.generator).split(batch_size):
+                loss = self._step(batch)
+        return loss
+
+    def steps(self, n: int, batch_size: int = 512) -> float:
+        """``n`` steps on minibatches drawn at random; the last one's loss."""
+        loss = 0.0
+        for _ in range(n):
+            loss = self._step(torch.randint(len(self.actions), (batch_size,), generator=self.generator))
+        return loss
+
+
 def clone(model: PPO, observations: np.ndarray, actions: np.ndarray, epochs: int = 100, batch_size: int = 512,
           learning_rate: float = 1e-3, seed: int = 0) -> float:
-    """Fit the mean action of ``model``'s policy to ``actions`` (mean squared error); the final loss."""
-    policy = model.policy
-    obs = torch.as_tensor(observations, dtype=torch.float32)
-    target = torch.as_tensor(np.clip(actions, -1.0, 1.0), dtype=torch.float32)
-    parameters = [*policy.mlp_extractor.policy_net.parameters(), *policy.action_net.parameters()]
-    optimizer = torch.optim.Adam(parameters, lr=learning_rate)
-    generator = torch.Generator().manual_seed(seed)
-    loss = torch.tensor(0.0)
-    for _ in range(epochs):
-        for batch in torch.randperm(len(obs), generator=generator).split(batch_size):
-            latent = policy.mlp_extractor.forward_actor(policy.extract_features(obs[batch], policy.pi_features_extractor))
-            loss = torch.nn.functional.mse_loss(policy.action_net(latent), target[batch])
-            optimizer.zero_grad()
-            loss.backward()
-            optimizer.step()
-    return float(loss.detach())
+    """Fit the mean action of ``model``'s policy to ``actions``; the final minibatch's loss."""
+    return Imitation(model, observations, actions, learning_rate, seed).fit(epochs, batch_size)

@@ -41,6 +41,10 @@ class TrainConfig:
     cloning, :mod:`pivotctl.demos`); 0 starts from a random policy."""
     demo_noise: tuple[float, float] = (0.1, 0.03)
     """Standard deviation of the noise on the executed demonstration actions (arm, grip)."""
+    demo_anchor: int = 0
+    """Imitation minibatch steps on the demonstrations after each PPO update (0: none). Without them
+    PPO lost a 97% cloned randomized policy within 100 000 steps (to 70%) even at a learning rate of
+    2e-5; with 20 it stayed at 95-97%."""
     normalize_reward: bool = True
     """Scale rewards by a running estimate of the return's spread (VecNormalize)."""
     total_steps: int = 600_000
@@ -52,6 +56,10 @@ class TrainConfig:
     """Episodes per target in the periodic evaluation."""
     eval_parts: tuple[str, ...] | None = None
     """Catalog parts of the periodic evaluation; None: the run's own part."""
+    train_backends: tuple[str, ...] | None = None
+    """Backends the training envs take in turn (env i runs on ``train_backends[i % len]``), so that
+    the policy meets each simulator's contact model; None: the env spec's backend alone. The periodic
+    evaluation and the demonstrations use the env spec's backend."""
     checkpoint_every: int = 200_000
     """Env steps between checkpoints."""
 
@@ -70,6 +78,8 @@ PRESETS: dict[str, TrainConfig] = {
     ),
     "default": TrainConfig(),
     "smoothed": TrainConfig(demos=180, log_std_init=(-1.5, -3.0)),
+    "randomized": TrainConfig(demos=600, demo_anchor=20, log_std_init=(-3.0, -4.5), total_steps=300_000,
+                              eval_every=50_000, eval_runs=4, eval_parts=("1", "2", "3")),
     "smoke": TrainConfig(
         n_envs=2, rollout_steps=512, batch_size=256, n_epochs=2, total_steps=2048, eval_every=1024, eval_runs=1,
         checkpoint_every=1024,
@@ -79,7 +89,11 @@ PRESETS: dict[str, TrainConfig] = {
 (SpinningUp's lambda 0.97 and early stop on KL). ``default``: tuned for wall time on two cores.
 ``smoothed``: for ``--smoothing ruckig``, where the arm cannot flick the part round: the policy
 first imitates 180 noisy scripted episodes, then PPO refines it with little exploration (the grip's
-window between turning and dropping is narrow). ``smoke``: a few thousand
+window between turning and dropping is narrow). ``randomized``: for a scene with ``[randomize]``
+and ``--observation part``: the policy imitates 600 noisy scripted episodes in randomized cells, then
+PPO explores little (arm 0.05, grip 0.011: with more, nearly every training episode dropped the
+part) and imitation steps between its updates hold it near the demonstrations; evaluated on parts
+1-3. ``smoke``: a few thousand
 steps with tiny rollouts, to check the whole pipeline in seconds."""
 
 EVAL_TARGETS: tuple[float, ...] = (-40.0, -30.0, -20.0, -10.0, 0.0, 10.0, 20.0, 30.0, 40.0)

@@ -20,7 +20,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
 from pivotctl import demos, runs
-from pivotctl.callbacks import EpisodeLog, PeriodicEval, ProgressBar, StopOnSignal, catch_signals
+from pivotctl.callbacks import DemoAnchor, EpisodeLog, PeriodicEval, ProgressBar, StopOnSignal, catch_signals
 from pivotctl.evaluation import Summary
 from pivotctl.plots import reward_curves
 from pivotctl.presets import EVAL_TARGETS, TrainConfig
@@ -43,8 +43,10 @@ class TrainResult:
 
 def _vec_env(spec: EnvSpec, config: TrainConfig, seed: int) -> VecEnv:
     """In-process vector env of monitored PivotEnvs (Monitor supplies the episode statistics), each
-    drawing its cell per episode if the scene randomizes."""
-    return make_vec_env(lambda: spec.make(randomize=True), n_envs=config.n_envs, seed=seed)
+    drawing its cell per episode if the scene randomizes, on the backends of ``config`` in turn."""
+    names = config.train_backends or (spec.backend,)
+    specs = iter([dataclasses.replace(spec, backend=names[i % len(names)]) for i in range(config.n_envs)])
+    return make_vec_env(lambda: next(specs).make(randomize=True), n_envs=config.n_envs, seed=seed)
 
 
 def _new_model(venv: VecEnv, config: TrainConfig, seed: int, run_dir: Path) -> PPO:
@@ -71,7 +73,7 @@ def resume_settings(run_dir: Path) -> tuple[EnvSpec, str, TrainConfig, int]:
         raise RunError(f"{run_dir} has no checkpoint to resume from")
     try:
         saved = run["config"]
-        tuples = {key: tuple(saved[key]) for key in ("net_arch", "log_std_init", "demo_noise", "eval_parts")
+        tuples = {key: tuple(saved[key]) for key in ("net_arch", "log_std_init", "demo_noise", "eval_parts", "train_backends")
                   if saved.get(key) is not None}
         config = TrainConfig(**(saved | tuples))
         return runs.env_spec(run), run["preset"], config, int(run["seed"])
@@ -106,9 +108,12 @@ def train(spec: EnvSpec, preset: str, config: TrainConfig, seed: int, run_dir: P
         if config.normalize_reward:
             venv = VecNormalize(venv, norm_obs=False, norm_reward=True, gamma=config.gamma)
         model, provenance = _new_model(venv, config, seed, run_dir), {"command": command, "resumes": []}
-        if config.demos:
-            observations, actions = demos.collect(spec, config.demos, seed=50_000 + seed, noise=config.demo_noise)
-            loss = demos.clone(model, observations, actions, seed=seed)
+    imitation = None
+    if config.demos and (not resume or config.demo_anchor):  # a resumed anchor collects the same episodes again
+        observations, actions = demos.collect(spec, config.demos, seed=50_000 + seed, noise=config.demo_noise)
+        imitation = demos.Imitation(model, observations, actions, seed=seed)
+        if not resume:
+            loss = imitation.fit()
             console.print(f"imitated {config.demos} scripted episodes ({len(actions):,} steps, loss {loss:.4f})")
 
     def record(status: str) -> None:
@@ -126,6 +131,7 @@ def train(spec: EnvSpec, preset: str, config: TrainConfig, seed: int, run_dir: P
                            save_vecnormalize=True),
         ProgressBar(config.total_steps, console, evaluation),
         stop,
+        *([DemoAnchor(imitation, config.demo_anchor)] if imitation is not None and config.demo_anchor else []),
     ])
     remaining = max(config.total_steps - model.num_timesteps, 0)
     with catch_signals(stop):  # also over the saving below, so a second Ctrl-C cannot cut a file in half

@@ -41,7 +41,7 @@ def test_cloning_fits_the_policy_mean_to_the_demonstrations(tmp_path):
         return float(np.mean((predicted - actions) ** 2))
 
     before = error()
-    clone(model, observations, actions, epochs=30)
+    clone(model, observations, actions, epochs=30, batch_size=64, learning_rate=3e-3)
     assert error() < before / 10
 
 

@@ -17,6 +17,7 @@ from typer.testing import CliRunner
 from pivotctl import runs
 from pivotctl.cli import app
 from pivotctl.policy import load_policy
+from pivotctl.train import _vec_env, resume_settings
 
 runner = CliRunner()
 
@@ -213,3 +214,17 @@ def test_the_periodic_evaluation_can_cover_several_parts(tmp_path):
     assert {int(r["episodes"]) for r in rows} == {2 * 9}  # the smoke preset's 1 run x 9 targets, on each part
     assert json.loads((out / runs.RUN_FILE).read_text())["config"]["eval_parts"] == ["1", "2"]
     assert train("--out", str(tmp_path / "bad"), "--eval-parts", "1,9").exit_code == 2
+
+
+def test_training_across_backends_spreads_the_envs_over_them(tmp_path):
+    out = tmp_path / "run"
+    result = train("--out", str(out), "--backend", "mujoco,pybullet", "--envs", "4", "--json")
+    assert result.exit_code == 0, result.output
+    run = json.loads((out / runs.RUN_FILE).read_text())
+    assert run["config"]["train_backends"] == ["mujoco", "pybullet"] and run["env"]["backend"] == "mujoco"
+    spec, _, config, seed = resume_settings(out)
+    venv = _vec_env(spec, config, seed)
+    assert [type(env.unwrapped.sim).__name__ for env in venv.envs] == ["MujocoBackend", "PybulletBackend"] * 2
+    venv.close()
+    bad = train("--out", str(tmp_path / "bad"), "--backend", "mujoco,gazebo")
+    assert bad.exit_code == 2 and "unknown backend 'gazebo'" in bad.stderr

@@ -25,7 +25,7 @@ from backends.base import State
 from pivotctl import rules
 from pivotctl.policy import PolicyError
 from pivotctl.recording import Pose, RolloutTrace
-from pivotctl.scene import Scene
+from pivotctl.scene import Part, Scene
 from robots.cell import CellJoints
 from robots.driver import Driver, DriverFault
 from robots.limits import JOINTS, RobotLimits
@@ -111,12 +111,14 @@ class DeployLoop:
         controller refuses them).
     :param trace: records each control step, with the arm angle commanded (the policy's target),
         smoothed (the setpoint streamed) and measured; ``part_pose`` gives the part's pose for its 3D view.
+    :param part: the part held, as the operator declares it: a policy with the ``part`` observation
+        sees its mass and size.
     """
 
     def __init__(self, policy: Policy, observation: rules.ObservationMode, scene: Scene, driver: Driver,
                  sensor: PartSensor, joints: CellJoints, smoother: Smoother | None, trace: RolloutTrace | None = None,
-                 part_pose: Callable[[], Pose] | None = None) -> None:
-        self.policy, self.observation, self.scene = policy, observation, scene
+                 part_pose: Callable[[], Pose] | None = None, part: Part | None = None) -> None:
+        self.policy, self.observation, self.scene, self.part = policy, observation, scene, part
         self.trace, self.part_pose = trace, part_pose
         self.driver, self.sensor, self.joints, self.smoother = driver, sensor, joints, smoother
         self.limits: RobotLimits = driver.limits
@@ -155,7 +157,7 @@ class DeployLoop:
                     break
                 if step * scene.sim.control_dt >= duration:
                     break
-                self._act(rules.observation(state, target, self.observation))
+                self._act(rules.observation(state, target, self.observation, self.part))
                 for _ in range(self.cycles_per_step):
                     self._cycle()
                 steps = step + 1

@@ -12,6 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from typer.testing import CliRunner
 
+from pivotctl import rules
 from pivotctl.cli import app
 from pivotctl.deploy import DeployLoop, MockSetup, mock_robot
 from pivotctl.policy import LearnedPolicy
@@ -19,7 +20,7 @@ from pivotctl.rollout import rollout
 from pivotctl.rules import success_band
 from pivotctl.runs import EnvSpec
 from pivotctl.scene import load_scene, scene_to_dict
-from pivotctl.scripted import ScriptedController
+from pivotctl.scripted import SMOOTHED, ScriptedController
 from robots.cell import CellJoints
 from robots.driver import Driver, JointState
 from robots.limits import cell_limits
@@ -39,7 +40,7 @@ def loop(policy, setup: MockSetup | None = None):
 
 
 def scripted(target: float):
-    controller = ScriptedController(SCENE, "1")
+    controller = ScriptedController(SCENE, "1", SMOOTHED)
     controller.reset(target)
     return controller.act
 
@@ -49,9 +50,23 @@ def test_deploy_in_lock_step_is_the_smoothed_env_step_for_step(target):
     deployed, _ = loop(scripted(target), MockSetup(seed=4))
     report = deployed.run(target, duration=40.0)
     env = EnvSpec(scene=scene_to_dict(SCENE), smoothing=LIMITS.to_dict()).make()
-    simulated = rollout(env, ScriptedController(SCENE, "1"), target, seed=4)
+    simulated = rollout(env, ScriptedController.for_env(env), target, seed=4)
     assert report.outcome == "success" and simulated.success
     assert report.control_steps == simulated.steps and report.final_error == pytest.approx(simulated.final_error, abs=1e-9)
+
+
+def test_a_policy_that_observes_the_part_sees_the_part_declared_held():
+    seen = []
+
+    def policy(obs):
+        seen.append(obs)
+        return np.array([0.0, 1.0])
+
+    robot, sensor, joints = mock_robot(SCENE, "3", LIMITS, MockSetup())
+    part = SCENE.part("3")
+    DeployLoop(policy, "part", SCENE, robot, sensor, joints, Smoother(LIMITS), part=part).run(10.0, duration=0.1)
+    expected = rules.observation(robot.plant.state(), 10.0, "part", part)[-3:]
+    assert len(seen) == 10 and all(np.allclose(obs[-3:], expected) for obs in seen)
 
 
 def test_the_report_measures_the_stream_against_the_limits():

@@ -70,33 +70,48 @@ def error_vs_target(panels: Mapping[str, Mapping[str, Sequence[Mapping]]], out: 
     to draw (``pivotctl eval`` results, with ``target``, ``error_mean`` and ``error_std``). Several
     policies in a panel make the paper's Fig. 3, several parts its Fig. 4. Writes a PNG to ``out``.
     """
-    fig, axes = plt.subplots(1, len(panels), figsize=(6 * len(panels), 4.2), dpi=120, sharey=True, squeeze=False)
-    for ax, (name, series) in zip(axes[0], panels.items(), strict=True):
-        targets = [c["target"] for cells in series.values() for c in cells]
-        grid = np.linspace(min(targets), max(targets), 400)
-        band = np.array([rules.success_band(t) for t in grid])
-        ax.fill_between(grid, -band, band, color="tab:green", alpha=0.3, lw=0, label="success zone")
-        for label, cells in series.items():
-            cells = sorted(cells, key=lambda c: c["target"])
-            ax.errorbar([c["target"] for c in cells], [c["error_mean"] for c in cells],
-                        yerr=[c["error_std"] for c in cells], marker="o", ms=4, capsize=3, label=label)
-        # The final error of a dropped part is its angle as it left the grasp: mark the cells that had drops.
-        dropped = [c for cells in series.values() for c in cells if c.get("drop_rate", 0) > 0]
-        if dropped:
-            ax.scatter([c["target"] for c in dropped], [c["error_mean"] for c in dropped], s=80, marker="x",
-                       color="tab:red", zorder=3, label="runs with drops")
-        ax.axhline(0.0, color="0.4", lw=0.6)
-        ax.set_title(name)
-        ax.set_xlabel("target angle (deg)")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize="small")
-    axes[0][0].set_ylabel("final error theta_part - theta_tgt (deg)")
+    return error_rows({"": panels}, out, title)
+
+
+def error_rows(rows: Mapping[str, Mapping[str, Mapping[str, Sequence[Mapping]]]], out: Path, title: str) -> Path:
+    """:func:`error_vs_target` with a row of panels per entry of ``rows`` (say a policy's Fig. 4 each),
+    the row's name before each panel's title; all panels share the error axis, for comparison."""
+    width = max(len(panels) for panels in rows.values())
+    fig, axes = plt.subplots(len(rows), width, figsize=(6 * width, 4.2 * len(rows)), dpi=120, sharey=True,
+                             squeeze=False)
+    for row_axes, (row, panels) in zip(axes, rows.items(), strict=True):
+        for ax, (name, series) in zip(row_axes, panels.items(), strict=False):
+            _error_panel(ax, series)
+            ax.set_title(f"{row}: {name}" if row else name)
+        for ax in row_axes[len(panels):]:
+            ax.set_visible(False)
+        row_axes[0].set_ylabel("final error theta_part - theta_tgt (deg)")
     fig.suptitle(title)
     fig.tight_layout()
     out = Path(out)
     fig.savefig(out)
     plt.close(fig)
     return out
+
+
+def _error_panel(ax: plt.Axes, series: Mapping[str, Sequence[Mapping]]) -> None:
+    targets = [c["target"] for cells in series.values() for c in cells]
+    grid = np.linspace(min(targets), max(targets), 400)
+    band = np.array([rules.success_band(t) for t in grid])
+    ax.fill_between(grid, -band, band, color="tab:green", alpha=0.3, lw=0, label="success zone")
+    for label, cells in series.items():
+        cells = sorted(cells, key=lambda c: c["target"])
+        ax.errorbar([c["target"] for c in cells], [c["error_mean"] for c in cells],
+                    yerr=[c["error_std"] for c in cells], marker="o", ms=4, capsize=3, label=label)
+    # The final error of a dropped part is its angle as it left the grasp: mark the cells that had drops.
+    dropped = [c for cells in series.values() for c in cells if c.get("drop_rate", 0) > 0]
+    if dropped:
+        ax.scatter([c["target"] for c in dropped], [c["error_mean"] for c in dropped], s=80, marker="x",
+                   color="tab:red", zorder=3, label="runs with drops")
+    ax.axhline(0.0, color="0.4", lw=0.6)
+    ax.set_xlabel("target angle (deg)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize="small")
 
 
 def errors_by_part(report: Mapping) -> dict[str, dict[str, list[Mapping]]]:

@@ -25,6 +25,8 @@ SUCCESS_REWARD = 10.0
 _SCALE_ANGLE, _SCALE_OPENING, _SCALE_RATE = 1 / 45, 100.0, 1 / 200
 _FINE_ERROR = 3.0
 """Scale of the fine copy of the error in the ``full`` observation: the widest success band, deg."""
+_ZONE_CLIP = 3.0
+"""Bound of the zone-relative error in the ``part`` observation, in zone half-widths."""
 _SCALE_SIZE = 1 / 0.2
 """Part dimensions per 0.2 m in the ``part`` observation."""
 OBSERVATION_BOUND = 10.0
@@ -101,7 +103,7 @@ def angle_error(part_angle: float, target: float) -> float:
 
 def observation_size(mode: ObservationMode) -> int:
     """Length of the observation vector in ``mode``."""
-    return {"paper": 5, "full": 8, "part": 11}[mode]
+    return {"paper": 5, "full": 8, "part": 12}[mode]
 
 
 def observation(state: State, target: float, mode: ObservationMode = "full", part: Part | None = None) -> np.ndarray:
@@ -118,7 +120,9 @@ def observation(state: State, target: float, mode: ObservationMode = "full", par
       +-80 deg, and a small MLP resolves the last degree far better from this second copy.
 
     ``part`` appends to ``full`` the held part's mass (kg), length and width (per 0.2 m), so that
-    one policy can adapt to the part it holds.
+    one policy can adapt to the part it holds, and the error per half-width of the success zone
+    (clipped to +-3): the zone is 0.3 deg wide at target 0 and 3 deg at +-40, and where to clamp is
+    one threshold on this value for every target.
     """
     values = [
         angle_error(state.part_angle, target) * _SCALE_ANGLE,
@@ -133,7 +137,8 @@ def observation(state: State, target: float, mode: ObservationMode = "full", par
     if mode == "part":
         if part is None:
             raise ValueError("the 'part' observation needs the part held")
-        values += [part.mass, part.length * _SCALE_SIZE, part.width * _SCALE_SIZE]
+        zone = min(max(error / success_band(target), -_ZONE_CLIP), _ZONE_CLIP)
+        values += [part.mass, part.length * _SCALE_SIZE, part.width * _SCALE_SIZE, zone]
     bound = OBSERVATION_BOUND
     return np.array([min(max(v, -bound), bound) for v in values], dtype=np.float32)
 

@@ -65,5 +65,7 @@ def test_the_part_observation_tells_the_policy_what_it_holds():
     env = PivotEnv(NOMINAL, part="3", observation="part")
     obs, _ = env.reset(seed=0)
     part = NOMINAL.part("3")
-    assert obs.shape == (11,) == env.observation_space.shape
-    assert obs[8:] == pytest.approx([part.mass, part.length / 0.2, part.width / 0.2])
+    assert obs.shape == (12,) == env.observation_space.shape
+    assert obs[8:11] == pytest.approx([part.mass, part.length / 0.2, part.width / 0.2])
+    error = rules.observation_fields(obs)["error"]
+    assert obs[11] == pytest.approx(max(-3.0, min(3.0, error / rules.success_band(env.target))))

@@ -1,6 +1,7 @@
 """pivotctl train: short real runs of PPO write every artifact, resume, reproduce and stop cleanly."""
 
 import csv
+import dataclasses
 import json
 import os
 import signal
@@ -228,3 +229,26 @@ def test_training_across_backends_spreads_the_envs_over_them(tmp_path):
     venv.close()
     bad = train("--out", str(tmp_path / "bad"), "--backend", "mujoco,gazebo")
     assert bad.exit_code == 2 and "unknown backend 'gazebo'" in bad.stderr
+
+
+RANDOMIZED = Path(__file__).parents[2] / "examples" / "policy-randomized"
+
+
+def test_the_randomized_example_was_made_by_pivotctl_train_with_randomization():
+    policy = load_policy(RANDOMIZED)
+    assert policy.run["command"][:4] == ["pivotctl", "train", "--preset", "randomized"]
+    assert policy.run["env"]["observation"] == "part" and policy.run["config"]["demo_anchor"] > 0
+    assert policy.run["env"]["scene"]["randomize"]["part_mass"] == [0.4, 1.6]
+
+
+@pytest.mark.parametrize(("backend", "part"), [("mujoco", "2"), ("mujoco", "3"), ("pybullet", "2")])
+def test_the_randomized_example_pivots_the_parts_the_paper_faithful_one_fails_on(backend, part):
+    """+-30 and +-40 deg, where the policy trained on part 1 alone drops the part or stops short."""
+    from pivotctl.evaluation import Summary, evaluate
+
+    def success(path: Path) -> float:
+        policy = load_policy(path)
+        spec = dataclasses.replace(policy.spec, part=part, backend=backend)
+        return Summary.of(evaluate(spec.make, policy.act_batch, (-40.0, -30.0, 30.0, 40.0), 2, seed=40_000)).success_rate
+
+    assert success(RANDOMIZED) >= 0.875 > success(EXAMPLE)

@@ -484,6 +484,8 @@ def eval_command(
 
         pivotctl eval --controller scripted --min-success 0.9 --json
 
+        pivotctl eval examples/policy-randomized --backend all --parts 1,2,3,4 --scene examples/held_out.toml
+
         pivotctl eval examples/policy-position-part1 --smoothing ruckig
 
         pivotctl eval examples/policy-position-part1 --targets -30,30 --record recordings --record-every 5

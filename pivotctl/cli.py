@@ -478,9 +478,9 @@ def eval_command(
 
     Examples:
 
-        pivotctl eval examples/policy-position-part1
+        pivotctl eval examples/policy-randomized
 
-        pivotctl eval examples/policy-position-part1 --backend all --parts 1,2,3 --runs 30 --workers 2 --out evals/ex
+        pivotctl eval examples/policy-randomized --backend all --parts 1,2,3 --runs 30 --workers 2 --out evals/ex
 
         pivotctl eval --controller scripted --min-success 0.9 --json
 

@@ -230,3 +230,10 @@ def test_the_pybullet_plant_runs_the_same_deploy():
     result = runner.invoke(app, ["deploy", EXAMPLE, "--target", "20", "--plant", "pybullet", "--json"])
     report = json.loads(result.stdout)
     assert report["plant"] == "pybullet" and result.exit_code == 0 and report["outcome"] == "success"
+
+
+def test_deploy_runs_a_policy_that_observes_the_part():
+    randomized = str(Path(__file__).parents[2] / "examples" / "policy-randomized")
+    result = runner.invoke(app, ["deploy", randomized, "--target", "-20", "--part", "3", "--json"])
+    assert result.exit_code == 0, result.output
+    assert json.loads(result.stdout)["outcome"] == "success"

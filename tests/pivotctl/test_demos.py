@@ -7,7 +7,7 @@ import numpy as np
 import torch
 
 from pivotctl import runs
-from pivotctl.demos import clone, collect
+from pivotctl.demos import Imitation, clone, collect
 from pivotctl.presets import preset
 from pivotctl.scene import load_scene, scene_to_dict
 from pivotctl.train import _new_model, _vec_env, train
@@ -52,3 +52,26 @@ def test_a_run_with_demonstrations_is_evaluated_before_its_first_step(tmp_path):
     steps = [row.split(",")[0] for row in (tmp_path / "run" / runs.EVALUATIONS).read_text().splitlines()[1:]]
     assert steps[0] == "0" and len(steps) >= 2
     assert json.loads((tmp_path / "run" / runs.RUN_FILE).read_text())["config"]["demos"] == 2
+
+
+def test_imitation_steps_between_updates_pull_the_policy_back_to_the_demonstrations(tmp_path):
+    observations, actions = collect(SMOOTHED, 2, seed=3)
+    config = preset("smoke")
+    model = _new_model(_vec_env(SMOOTHED, config, 0), config, 0, tmp_path)
+    imitation = Imitation(model, observations, actions, seed=0)
+    imitation.fit(epochs=20, batch_size=64)
+    with torch.no_grad():  # a PPO update that moved the policy away
+        for parameter in model.policy.action_net.parameters():
+            parameter.add_(0.2)
+    drifted = float(np.mean((model.predict(observations, deterministic=True)[0] - actions) ** 2))
+    imitation.steps(50, batch_size=64)
+    assert float(np.mean((model.predict(observations, deterministic=True)[0] - actions) ** 2)) < drifted / 2
+
+
+def test_a_run_with_an_imitation_anchor_resumes(tmp_path):
+    config = dataclasses.replace(preset("smoke"), demos=2, demo_anchor=2, eval_runs=1)
+    spec = runs.EnvSpec(scene=scene_to_dict(SCENE))
+    first = train(spec, "smoke", config, seed=0, run_dir=tmp_path / "run")
+    longer = dataclasses.replace(config, total_steps=config.total_steps + 1024)
+    resumed = train(spec, "smoke", longer, seed=0, run_dir=tmp_path / "run", resume=True)
+    assert first.status == resumed.status == "finished" and resumed.steps_done > first.steps_done

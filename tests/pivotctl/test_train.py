@@ -252,3 +252,19 @@ def test_the_randomized_example_pivots_the_parts_the_paper_faithful_one_fails_on
         return Summary.of(evaluate(spec.make, policy.act_batch, (-40.0, -30.0, 30.0, 40.0), 2, seed=40_000)).success_rate
 
     assert success(RANDOMIZED) >= 0.875 > success(EXAMPLE)
+
+
+def test_the_randomized_example_holds_on_a_part_it_never_saw():
+    """Part 4 of examples/part4.toml (150 x 90 x 4 mm, 0.45 kg), in MuJoCo, 2 runs per fixed target."""
+    from pivotctl.evaluation import Summary, evaluate
+    from pivotctl.presets import EVAL_TARGETS
+    from pivotctl.scene import load_scene, scene_to_dict
+
+    held_out = scene_to_dict(load_scene(Path(__file__).parents[2] / "examples" / "part4.toml"))
+
+    def success(path: Path) -> float:
+        policy = load_policy(path)
+        spec = dataclasses.replace(policy.spec, scene=held_out, part="4")
+        return Summary.of(evaluate(spec.make, policy.act_batch, EVAL_TARGETS, 2, seed=40_000)).success_rate
+
+    assert success(RANDOMIZED) >= 0.9 > success(EXAMPLE)

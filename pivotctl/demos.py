@@ -4,6 +4,8 @@ With smoothed setpoints the arm cannot flick the part round, so a policy has to 
 grip window in which the part turns without falling out, and at the same time tilt the arm the
 right way; random exploration drops the part or learns to hold it still. Starting PPO from a
 policy that imitates the scripted controller gives it that window, and PPO then improves on it.
+In randomized cells the same start, with imitation steps between the PPO updates, gives one policy
+for many parts (the ``randomized`` preset).
 """
 
 from __future__ import annotations
@@ -89,8 +91,3 @@ class Imitation:
             loss = self._step(torch.randint(len(self.actions), (batch_size,), generator=self.generator))
         return loss
 
-
-def clone(model: PPO, observations: np.ndarray, actions: np.ndarray, epochs: int = 100, batch_size: int = 512,
-          learning_rate: float = 1e-3, seed: int = 0) -> float:
-    """Fit the mean action of ``model``'s policy to ``actions``; the final minibatch's loss."""
-    return Imitation(model, observations, actions, learning_rate, seed).fit(epochs, batch_size)

@@ -1,8 +1,9 @@
 """``pivotctl train``: PPO (stable-baselines3) on the pivoting task, resumable.
 
-The loop, top to bottom: build the vector env from the env spec, build or load the PPO model, write
-the run file, learn with the run's callbacks (episode log, periodic evaluation, checkpoints,
-progress, stop on SIGINT/SIGTERM), then save the policy, a final checkpoint and the reward curve.
+The loop, top to bottom: build the vector env from the env spec, build or load the PPO model, clone
+the scripted demonstrations if the preset has them, write the run file, learn with the run's
+callbacks (episode log, periodic evaluation, checkpoints, progress, stop on SIGINT/SIGTERM,
+imitation steps between updates), then save the policy, a final checkpoint and the reward curve.
 """
 
 from __future__ import annotations

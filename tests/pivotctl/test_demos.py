@@ -7,7 +7,7 @@ import numpy as np
 import torch
 
 from pivotctl import runs
-from pivotctl.demos import Imitation, clone, collect
+from pivotctl.demos import Imitation, collect
 from pivotctl.presets import preset
 from pivotctl.scene import load_scene, scene_to_dict
 from pivotctl.train import _new_model, _vec_env, train
@@ -41,7 +41,7 @@ def test_cloning_fits_the_policy_mean_to_the_demonstrations(tmp_path):
         return float(np.mean((predicted - actions) ** 2))
 
     before = error()
-    clone(model, observations, actions, epochs=30, batch_size=64, learning_rate=3e-3)
+    Imitation(model, observations, actions, learning_rate=3e-3).fit(epochs=30, batch_size=64)
     assert error() < before / 10
 
 

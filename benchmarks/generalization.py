@@ -12,13 +12,14 @@ the nominal and the held-out cells. The README's generalization table and figure
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+from cross_simulator import evaluate  # the same sweep on both backends (benchmarks/ is on the path)
 
 DEFAULT_POLICIES = ["paper-faithful=examples/policy-position-part1", "randomized=examples/policy-randomized"]
 SETTINGS = {
@@ -29,15 +30,7 @@ SETTINGS = {
 """Each evaluation: the scene options and the parts swept."""
 
 
-def evaluate(policy: str, options: list[str], parts: str, runs: int, out: Path) -> dict:
-    """One ``pivotctl eval`` sweep on both backends; its report."""
-    command = ["pivotctl", "eval", policy, *options, "--backend", "all", "--parts", parts, "--targets", "-40:40:10",
-               "--runs", str(runs), "--workers", "2", "--out", str(out), "--json"]
-    subprocess.run(command, check=True, stdout=subprocess.DEVNULL)
-    return json.loads((out / "results.json").read_text())
-
-
-def per_cell(report: dict, backend: str, part: str) -> float:
+def part_success(report: dict, backend: str, part: str) -> float:
     """Success rate of ``part`` on ``backend`` over the sweep's targets."""
     cells = [c for c in report["cells"] if c["backend"] == backend and c["part"] == part]
     return sum(c["success_rate"] for c in cells) / len(cells)
@@ -59,14 +52,14 @@ def main() -> None:
         for name, (options, parts) in SETTINGS.items():
             out = work / f"{i}-{name.replace(' ', '_')}"
             start = time.perf_counter()
-            report = evaluate(path, options, parts, args.runs, out)
+            report = evaluate([path, *options], parts, args.runs, out)
             folders[name].append(out)
             s = report["summary"]
             print(f"{label}, {name} (parts {parts}, {time.perf_counter() - start:.0f} s): success {s['success_rate']:.1%}; "
                   + ", ".join(f"{b} {v:.1%}" for b, v in s["per_backend"].items())
                   + f"; gap {s['gap_pp']:.1f} pp overall, {s['cell_gap_pp']:.1f} pp per cell")
             for backend in s["per_backend"]:
-                rates = {part: per_cell(report, backend, part) for part in parts.split(",")}
+                rates = {part: part_success(report, backend, part) for part in parts.split(",")}
                 for part in rates:
                     rows = [c for c in report["cells"] if c["backend"] == backend and c["part"] == part]
                     print(f"  {backend:8s} part {part} ({rates[part]:.1%}): "

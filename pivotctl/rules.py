@@ -106,6 +106,22 @@ def observation_size(mode: ObservationMode) -> int:
     return {"paper": 5, "full": 8, "part": 12}[mode]
 
 
+def observation_layout(mode: ObservationMode) -> list[dict[str, object]]:
+    """What each element of the observation in ``mode`` is: its name, the unit of the raw value and the
+    factor that scales it (element = raw x scale, then clipped), for whoever feeds a policy outside pivotctl."""
+    layout: list[tuple[str, str, float]] = [
+        ("error", "deg", _SCALE_ANGLE), ("finger_opening", "m", _SCALE_OPENING), ("arm_velocity", "deg/s", _SCALE_RATE),
+        ("part_velocity", "deg/s", _SCALE_RATE), ("dropped", "1 if the part is not held", 1.0),
+    ]
+    if mode != "paper":
+        layout += [("arm_angle", "deg", _SCALE_ANGLE), ("target", "deg", _SCALE_ANGLE),
+                   ("fine_error", "deg, clipped to +-1 after scaling", 1 / _FINE_ERROR)]
+    if mode == "part":
+        layout += [("part_mass", "kg", 1.0), ("part_length", "m", _SCALE_SIZE), ("part_width", "m", _SCALE_SIZE),
+                   ("zone_error", f"half-widths of the success zone, clipped to +-{_ZONE_CLIP:g}", 1.0)]
+    return [{"name": name, "unit": unit, "scale": scale, "clip": OBSERVATION_BOUND} for name, unit, scale in layout]
+
+
 def observation(state: State, target: float, mode: ObservationMode = "full", part: Part | None = None) -> np.ndarray:
     """The observation vector, scaled to order one.
 

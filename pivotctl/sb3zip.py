@@ -1,0 +1,77 @@
+"""Read a stable-baselines3 ``.zip`` as data: its plain JSON fields and its weights, never its pickles.
+
+An SB3 zip holds ``data`` (JSON in which some values are base64 cloudpickle under ``":serialized:"``),
+``policy.pth`` and ``policy.optimizer.pth`` (tensors) and a version file. ``PPO.load`` unpickles every
+serialized field, so a crafted file runs code. Here the JSON is parsed with :mod:`json` and every
+serialized value is dropped unread; the tensors go through ``torch.load(weights_only=True)``, which
+only rebuilds tensors and plain containers. torch is imported only when weights are read.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import zipfile
+from pathlib import Path
+from typing import Any
+
+MAX_FILE_BYTES = 64 * 2**20
+"""Largest policy zip read, bytes (the example policies are 0.1-0.2 MB)."""
+MAX_MEMBER_BYTES = 64 * 2**20
+"""Largest uncompressed member read from it, bytes (a cap against zip bombs)."""
+DATA = "data"
+POLICY_WEIGHTS = "policy.pth"
+OPTIMIZER_STATE = "policy.optimizer.pth"
+
+
+class ZipError(ValueError):
+    """A file that is not a readable stable-baselines3 zip."""
+
+
+def _member(path: Path, name: str) -> bytes:
+    """The bytes of member ``name`` of the zip at ``path``, within the caps."""
+    try:
+        if path.stat().st_size > MAX_FILE_BYTES:
+            raise ZipError(f"{path} is larger than {MAX_FILE_BYTES // 2**20} MiB; not a policy file")
+        with zipfile.ZipFile(path) as archive:
+            try:
+                info = archive.getinfo(name)
+            except KeyError:
+                raise ZipError(f"{path} has no {name!r}; not a stable-baselines3 policy file") from None
+            if info.file_size > MAX_MEMBER_BYTES:
+                raise ZipError(f"{path}: {name} unpacks to more than {MAX_MEMBER_BYTES // 2**20} MiB")
+            with archive.open(info) as member:
+                content = member.read(MAX_MEMBER_BYTES + 1)
+    except (OSError, zipfile.BadZipFile, zipfile.LargeZipFile, NotImplementedError, EOFError, RuntimeError) as exc:
+        raise ZipError(f"{path} is not a readable zip: {exc}") from None
+    if len(content) > MAX_MEMBER_BYTES:
+        raise ZipError(f"{path}: {name} unpacks to more than {MAX_MEMBER_BYTES // 2**20} MiB")
+    return content
+
+
+def read_data(path: str | Path) -> dict[str, Any]:
+    """The ``data`` fields that are plain JSON (numbers, strings, lists); serialized ones are left out."""
+    path = Path(path)
+    try:
+        data = json.loads(_member(path, DATA))
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+        raise ZipError(f"{path}: its data is not JSON ({exc})") from None
+    if not isinstance(data, dict):
+        raise ZipError(f"{path}: its data is not a JSON object")
+    return {key: value for key, value in data.items()
+            if not (isinstance(value, dict) and ":serialized:" in value)}
+
+
+def read_weights(path: str | Path, name: str = POLICY_WEIGHTS) -> dict[str, Any]:
+    """A state dict from the zip, loaded with ``weights_only=True`` (tensors and containers only)."""
+    import torch
+
+    path = Path(path)
+    content = _member(path, name)
+    try:
+        state = torch.load(io.BytesIO(content), map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - torch raises many types for a corrupt or refused file
+        raise ZipError(f"{path}: {name} is not a plain tensor file ({type(exc).__name__}: {exc})"[:400]) from None
+    if not isinstance(state, dict):
+        raise ZipError(f"{path}: {name} does not hold a state dict")
+    return state

@@ -1,4 +1,4 @@
-"""stable-baselines3 callbacks for a training run: episode log, periodic evaluation, progress, stop."""
+"""stable-baselines3 callbacks for a training run: episode log, periodic evaluation, checkpoints, progress, stop."""
 
 from __future__ import annotations
 
@@ -13,7 +13,9 @@ from pathlib import Path
 import numpy as np
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.vec_env import VecNormalize
 
 from pivotctl import runs
 from pivotctl.demos import Imitation
@@ -152,6 +154,49 @@ class PeriodicEval(BaseCallback):
             self.best = score
             runs.atomic_write(self.run_dir / runs.BEST, self.model.save)
         return summary
+
+
+def normalization_stats(venv: VecNormalize) -> dict[str, float]:
+    """What reward normalization needs to continue, as plain numbers (see :func:`runs.write_normalization`)."""
+    return {"gamma": venv.gamma, "epsilon": venv.epsilon, "clip_reward": venv.clip_reward,
+            "ret_mean": float(venv.ret_rms.mean), "ret_var": float(venv.ret_rms.var),
+            "ret_count": float(venv.ret_rms.count)}
+
+
+def save_checkpoint(model: BaseAlgorithm, run_dir: Path) -> Path:
+    """Checkpoint ``model`` at its step count in ``run_dir/checkpoints``; the path of its zip.
+
+    Each file is written beside its place and renamed into it; the normalization statistics (JSON,
+    never a pickle) go first, so that a checkpoint zip is only ever seen with its statistics beside it.
+    """
+    steps = model.num_timesteps
+    path = runs.checkpoint_path(run_dir, steps)
+    path.parent.mkdir(exist_ok=True)
+    venv = model.get_vec_normalize_env()
+    if venv is not None:
+        runs.write_normalization(runs.checkpoint_vecnormalize(run_dir, steps), normalization_stats(venv))
+    runs.atomic_write(path, model.save)
+    return path
+
+
+class Checkpoint(BaseCallback):
+    """A checkpoint (:func:`save_checkpoint`) whenever the step count passes a multiple of ``every``.
+
+    Replaces SB3's ``CheckpointCallback``, which writes in place and pickles the normalization.
+    """
+
+    def __init__(self, run_dir: Path, every: int) -> None:
+        super().__init__()
+        self.run_dir, self.every = run_dir, every
+
+    def _on_training_start(self) -> None:
+        self._next = (self.num_timesteps // self.every + 1) * self.every
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps >= self._next:
+            self._next = (self.num_timesteps // self.every + 1) * self.every
+            save_checkpoint(self.model, self.run_dir)
+        return True
 
 
 class DemoAnchor(BaseCallback):

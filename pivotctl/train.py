@@ -1,27 +1,42 @@
 """``pivotctl train``: PPO (stable-baselines3) on the pivoting task, resumable.
 
-The loop, top to bottom: build the vector env from the env spec, build or load the PPO model, clone
-the scripted demonstrations if the preset has them, write the run file, learn with the run's
-callbacks (episode log, periodic evaluation, checkpoints, progress, stop on SIGINT/SIGTERM,
-imitation steps between updates), then save the policy, a final checkpoint and the reward curve.
+The loop, top to bottom: lock the run folder (one writer), build the vector env from the env spec,
+build the PPO model (on resume: fresh from the run's config, then given a checkpoint's weights,
+optimizer state and step count, read as data: nothing in a checkpoint is unpickled), clone the
+scripted demonstrations if the preset has them, write the run file, learn with the run's callbacks
+(episode log, periodic evaluation, checkpoints, progress, stop on SIGINT/SIGTERM, imitation steps
+between updates), then save the policy, a final checkpoint and the reward curve.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import torch
 from rich.console import Console
 from stable_baselines3 import PPO
-from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
+from stable_baselines3.common.callbacks import CallbackList
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
-from pivotctl import demos, runs
-from pivotctl.callbacks import DemoAnchor, EpisodeLog, PeriodicEval, ProgressBar, StopOnSignal, catch_signals
+from pivotctl import demos, runs, sb3zip
+from pivotctl.callbacks import (
+    Checkpoint,
+    DemoAnchor,
+    EpisodeLog,
+    PeriodicEval,
+    ProgressBar,
+    StopOnSignal,
+    catch_signals,
+    normalization_stats,
+    save_checkpoint,
+)
 from pivotctl.evaluation import Summary
 from pivotctl.plots import reward_curves
 from pivotctl.presets import EVAL_TARGETS, TrainConfig
@@ -50,10 +65,30 @@ def _vec_env(spec: EnvSpec, config: TrainConfig, seed: int) -> VecEnv:
     return make_vec_env(lambda: next(specs).make(randomize=True), n_envs=config.n_envs, seed=seed)
 
 
+def _normalized(venv: VecEnv, config: TrainConfig, stats: dict[str, float] | None = None) -> VecNormalize:
+    """``venv`` with its rewards normalized (never its observations: their scales are fixed in
+    :mod:`pivotctl.rules`), from fresh statistics or, on resume, from a checkpoint's ``stats``."""
+    if stats is None:
+        return VecNormalize(venv, norm_obs=False, norm_reward=True, gamma=config.gamma)
+    normalized = VecNormalize(venv, norm_obs=False, norm_reward=True, gamma=stats["gamma"], epsilon=stats["epsilon"],
+                              clip_reward=stats["clip_reward"])
+    normalized.ret_rms.mean = np.float64(stats["ret_mean"])
+    normalized.ret_rms.var = np.float64(stats["ret_var"])
+    normalized.ret_rms.count = stats["ret_count"]
+    return normalized
+
+
 def _new_model(venv: VecEnv, config: TrainConfig, seed: int, run_dir: Path) -> PPO:
+    """A PPO model for ``config``, freshly initialized from ``seed`` (which also seeds ``venv``).
+
+    SB3 gives the learning-rate schedule the remaining fraction of the run's total steps, recomputed
+    from the step count, so a resumed model follows the same decay; the last rollout may overshoot
+    the total, where the rate stays at zero rather than turning negative.
+    """
     arch = list(config.net_arch)
     lr = config.learning_rate
-    learning_rate = (lambda progress_remaining: lr * progress_remaining) if config.lr_schedule == "linear" else lr
+    learning_rate = ((lambda progress_remaining: lr * max(progress_remaining, 0.0)) if config.lr_schedule == "linear"
+                     else lr)
     model = PPO(
         "MlpPolicy", venv, n_steps=config.n_steps, batch_size=config.batch_size, n_epochs=config.n_epochs,
         learning_rate=learning_rate, gamma=config.gamma, gae_lambda=config.gae_lambda,
@@ -71,7 +106,9 @@ def resume_settings(run_dir: Path) -> tuple[EnvSpec, str, TrainConfig, int]:
     """Env spec, preset name, config and seed of the run in ``run_dir``, to continue it."""
     run = runs.read_run_file(run_dir)
     if runs.latest_checkpoint(run_dir) is None:
-        raise RunError(f"{run_dir} has no checkpoint to resume from")
+        stopped = run.get("status") == "running"
+        hint = f"; it stopped before its first one: start it over with --out {run_dir}" if stopped else ""
+        raise RunError(f"{run_dir} has no checkpoint to resume from{hint}")
     try:
         saved = run["config"]
         tuples = {key: tuple(saved[key]) for key in ("net_arch", "log_std_init", "demo_noise", "eval_parts", "train_backends")
@@ -94,20 +131,72 @@ def train(spec: EnvSpec, preset: str, config: TrainConfig, seed: int, run_dir: P
     ``command`` is recorded in the run file as the command line that made the run (or, with
     ``resume``, appended to its resumes). With ``stop_at_success``, training ends early once a
     periodic evaluation reaches that success rate.
+
+    The run folder is locked for the duration (:class:`runs.RunLock`): a second writer gets a
+    :class:`RunError` naming the first. A new run refuses a folder that holds a run, except one killed
+    before its first checkpoint, which starts over. A new run that fails before its first checkpoint
+    leaves nothing behind: the folder is removed if this call made it, else cleared of what it wrote.
     """
     command = command or ["pivotctl", "train"]
     console = console or Console(stderr=True)
-    start = time.perf_counter()
     torch.set_num_threads(1)  # small MLPs: one thread beats contention on two cores
-    run_dir.mkdir(parents=True, exist_ok=True)
+    created = [folder for folder in (run_dir, *run_dir.parents) if not folder.exists()]  # innermost first
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise RunError(f"cannot write to {run_dir}: {exc.strerror or exc}") from None
+    with runs.RunLock(run_dir) as lock:
+        if lock.took_over is not None:
+            _note(console, f"took over the lock of process {lock.took_over}, which is no longer running")
+        if not resume:
+            _claim(run_dir, console)
+        try:
+            return _train(spec, preset, config, seed, run_dir, resume, console, command, stop_at_success)
+        except BaseException:
+            if not resume and runs.latest_checkpoint(run_dir) is None:
+                _discard(run_dir, created)
+            raise
 
+
+def _note(console: Console, text: str) -> None:
+    """One line on the console (stderr), as written: no wrapping, no markup."""
+    console.print(text, soft_wrap=True, markup=False, highlight=False)
+
+
+def _claim(run_dir: Path, console: Console) -> None:
+    """Make the locked ``run_dir`` ready for a new run. One that holds a run is refused, unless that run
+    was killed before its first checkpoint (still ``running``, nothing to resume): it starts over."""
+    if not (run_dir / runs.RUN_FILE).exists():
+        return
+    if runs.read_run_file(run_dir).get("status") != "running" or runs.latest_checkpoint(run_dir) is not None:
+        raise RunError(f"{run_dir} already holds a run; continue it with --resume {run_dir} or choose another --out")
+    _note(console, f"{run_dir} holds a run that was stopped before its first checkpoint; starting it over")
+    runs.clear(run_dir)
+
+
+def _discard(run_dir: Path, created: list[Path]) -> None:
+    """Undo a new run that failed before its first checkpoint: remove the folders made for it (``created``,
+    innermost first; a parent only if empty), or clear what it wrote to a folder that was there before."""
+    if run_dir not in created:
+        runs.clear(run_dir)
+        return
+    shutil.rmtree(run_dir, ignore_errors=True)
+    for folder in created[1:]:
+        with contextlib.suppress(OSError):
+            folder.rmdir()
+
+
+def _train(spec: EnvSpec, preset: str, config: TrainConfig, seed: int, run_dir: Path, resume: bool,
+           console: Console, command: list[str], stop_at_success: float | None) -> TrainResult:
+    """The body of :func:`train`, in the locked and claimed ``run_dir``."""
+    start = time.perf_counter()
     if resume:
-        model, provenance = _resume(spec, config, seed, run_dir, command)
-        console.print(f"resuming {run_dir} at step {model.num_timesteps:,}")
+        model, provenance = _resume(spec, config, seed, run_dir, command, console)
+        _note(console, f"resuming {run_dir} at step {model.num_timesteps:,}")
     else:
         venv = _vec_env(spec, config, seed)
         if config.normalize_reward:
-            venv = VecNormalize(venv, norm_obs=False, norm_reward=True, gamma=config.gamma)
+            venv = _normalized(venv, config)
         model, provenance = _new_model(venv, config, seed, run_dir), {"command": command, "resumes": []}
     imitation = None
     if config.demos and (not resume or config.demo_anchor):  # a resumed anchor collects the same episodes again
@@ -127,9 +216,7 @@ def train(spec: EnvSpec, preset: str, config: TrainConfig, seed: int, run_dir: P
     callbacks = CallbackList([
         EpisodeLog(run_dir),
         evaluation,
-        CheckpointCallback(save_freq=max(config.checkpoint_every // config.n_envs, 1),
-                           save_path=str(run_dir / runs.CHECKPOINTS), name_prefix=runs.CHECKPOINT_PREFIX,
-                           save_vecnormalize=True),
+        Checkpoint(run_dir, config.checkpoint_every),
         ProgressBar(config.total_steps, console, evaluation),
         stop,
         *([DemoAnchor(imitation, config.demo_anchor)] if imitation is not None and config.demo_anchor else []),
@@ -162,25 +249,73 @@ def train(spec: EnvSpec, preset: str, config: TrainConfig, seed: int, run_dir: P
     )
 
 
-def _resume(spec: EnvSpec, config: TrainConfig, seed: int, run_dir: Path, command: list[str]) -> tuple[PPO, dict]:
-    """The model of the newest checkpoint, its env, and the run's provenance with this resume added.
+def _resume(spec: EnvSpec, config: TrainConfig, seed: int, run_dir: Path, command: list[str],
+            console: Console) -> tuple[PPO, dict]:
+    """The model of the newest checkpoint that loads, its env, and the run's provenance with this resume added.
 
-    The logs are cut back to the checkpoint's step (a run killed after it logged more than it saved
-    would otherwise log those episodes twice), and the envs are seeded anew from the step count so
-    that the resumed run does not replay the targets and noise of its start.
+    A checkpoint that does not load (truncated, its statistics missing or corrupt, or not this run's)
+    is skipped for the one before it, and named on stderr with the reason. The logs are cut back to
+    the checkpoint's step (a run killed after it logged more than it saved would otherwise log those
+    episodes twice), and the model and envs are seeded anew from the step count so that the resumed
+    run does not replay the targets and noise of its start.
     """
     run = runs.read_run_file(run_dir)
-    steps, checkpoint = runs.latest_checkpoint(run_dir)  # type: ignore[misc]
-    venv = _vec_env(spec, config, seed + steps)
-    try:
-        if config.normalize_reward:
-            venv = VecNormalize.load(str(runs.checkpoint_vecnormalize(run_dir, steps)), venv)
-        model = PPO.load(checkpoint, env=venv, device="cpu", tensorboard_log=str(run_dir / runs.TENSORBOARD))
-    except Exception as exc:  # noqa: BLE001 - a truncated or foreign checkpoint, in whatever way it fails
-        raise RunError(f"cannot resume from {checkpoint}: {type(exc).__name__}: {exc}") from None
+    skipped = []
+    for steps, checkpoint in runs.checkpoints(run_dir):
+        try:
+            model = _load_checkpoint(spec, config, seed + steps, run_dir, steps, checkpoint)
+            break
+        except Exception as exc:  # noqa: BLE001 - a truncated, corrupt or foreign checkpoint, in whatever way it fails
+            reason = str(exc) if isinstance(exc, ValueError) else f"{type(exc).__name__}: {exc}"
+            skipped.append(f"{checkpoint.name}: {' '.join(reason.split())[:300]}")
+    else:
+        newest = f" (the newest, {skipped[0]})" if skipped else ""
+        raise RunError(f"cannot resume {run_dir}: no checkpoint of it loads{newest}")
+    for line in skipped:
+        _note(console, f"skipped checkpoint {line}")
     for log in (runs.EPISODES, runs.EVALUATIONS):
         runs.truncate_log(run_dir / log, steps)
     return model, {"command": run.get("command", []), "resumes": run.get("resumes", []) + [command]}
+
+
+def _load_checkpoint(spec: EnvSpec, config: TrainConfig, seed: int, run_dir: Path, steps: int, checkpoint: Path) -> PPO:
+    """A model built fresh for ``config`` and given the checkpoint's weights, optimizer state, counters
+    and normalization statistics, all read as data (JSON, and tensors with ``weights_only``)."""
+    counters = _counters(sb3zip.read_data(checkpoint), steps)
+    stats = _checkpoint_stats(run_dir, steps) if config.normalize_reward else None
+    state = {"policy": sb3zip.read_weights(checkpoint, sb3zip.POLICY_WEIGHTS),
+             "policy.optimizer": sb3zip.read_weights(checkpoint, sb3zip.OPTIMIZER_STATE)}
+    venv = _vec_env(spec, config, seed)
+    try:
+        model = _new_model(venv if stats is None else _normalized(venv, config, stats), config, seed, run_dir)
+        model.set_parameters(state, exact_match=True, device="cpu")
+    except BaseException:
+        venv.close()
+        raise
+    model.num_timesteps, model._n_updates, model._episode_num = counters
+    return model
+
+
+def _counters(data: dict, steps: int) -> tuple[int, int, int]:
+    """The step, update and episode counts of a checkpoint's data, checked, the step against its name."""
+    counts = []
+    for key in ("num_timesteps", "_n_updates", "_episode_num"):
+        value = data.get(key)
+        if type(value) is not int or value < 0:
+            raise RunError(f"its {key} is {value!r}, not a whole number of at least 0")
+        counts.append(value)
+    if counts[0] != steps:
+        raise RunError(f"it holds step {counts[0]}, not the {steps} of its name")
+    return counts[0], counts[1], counts[2]
+
+
+def _checkpoint_stats(run_dir: Path, steps: int) -> dict[str, float]:
+    """The normalization statistics of the checkpoint at ``steps``, from JSON; never from a pickle."""
+    path = runs.checkpoint_vecnormalize(run_dir, steps)
+    pickled = path.with_suffix(".pkl")
+    if not path.exists() and pickled.exists():
+        raise RunError(f"its normalization statistics are only a pickle ({pickled.name}), and pickles are not loaded")
+    return runs.read_normalization(path)
 
 
 def _save(model: PPO, run_dir: Path) -> None:
@@ -188,11 +323,8 @@ def _save(model: PPO, run_dir: Path) -> None:
 
     Each file is written beside its place and then moved there, so none is ever left half written.
     """
-    checkpoint = run_dir / runs.CHECKPOINTS / f"{runs.CHECKPOINT_PREFIX}_{model.num_timesteps}_steps.zip"
-    checkpoint.parent.mkdir(exist_ok=True)
+    runs.atomic_write(run_dir / runs.POLICY, model.save)
     venv = model.get_vec_normalize_env()
-    for path in (run_dir / runs.POLICY, checkpoint):
-        runs.atomic_write(path, model.save)
     if venv is not None:
-        for path in (run_dir / runs.VECNORMALIZE, runs.checkpoint_vecnormalize(run_dir, model.num_timesteps)):
-            runs.atomic_write(path, lambda tmp: venv.save(str(tmp)))
+        runs.write_normalization(run_dir / runs.VECNORMALIZE, normalization_stats(venv))
+    save_checkpoint(model, run_dir)

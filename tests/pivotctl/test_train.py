@@ -1,21 +1,27 @@
 """pivotctl train: short real runs of PPO write every artifact, resume, reproduce and stop cleanly."""
 
+import base64
 import csv
 import dataclasses
+import io
 import json
 import os
+import pickle
+import shutil
 import signal
 import subprocess
 import sys
 import time
+import zipfile
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import torch
 from typer.testing import CliRunner
 
-from pivotctl import runs
+from pivotctl import runs, sb3zip
 from pivotctl.cli import app
 from pivotctl.policy import load_policy
 from pivotctl.train import _vec_env, resume_settings
@@ -114,8 +120,8 @@ def test_the_same_seed_with_one_env_gives_identical_first_rollouts(tmp_path):
         assert train("--envs", "1", "--steps", "512", "--seed", "3", "--out", str(tmp_path / name)).exit_code == 0
     a, b = episodes(tmp_path / "a"), episodes(tmp_path / "b")
     assert a and [(r["return"], r["length"]) for r in a] == [(r["return"], r["length"]) for r in b]
-    pa = load_policy(tmp_path / "a").model.policy.state_dict()
-    pb = load_policy(tmp_path / "b").model.policy.state_dict()
+    pa = load_policy(tmp_path / "a").module.state_dict()
+    pb = load_policy(tmp_path / "b").module.state_dict()
     assert all(torch.equal(pa[k], pb[k]) for k in pa)
 
 
@@ -268,3 +274,243 @@ def test_the_randomized_example_holds_on_a_part_it_never_saw():
         return Summary.of(evaluate(spec.make, policy.act_batch, EVAL_TARGETS, 2, seed=40_000)).success_rate
 
     assert success(RANDOMIZED) >= 0.9 > success(EXAMPLE)
+
+
+# Run folders: resume reads checkpoints as data, every file is written atomically, one writer at a time.
+
+@pytest.fixture(scope="module")
+def checkpointed(tmp_path_factory):
+    """A smoke run checkpointed every 512 steps (512, 1024, 1536, 2048), evaluated at its end only, and
+    how it wrote its files: the paths given to ``runs.atomic_write`` and to SB3's ``save``, and any
+    final name that held a partial zip while a zip was being saved for it."""
+    from stable_baselines3.common.base_class import BaseAlgorithm
+
+    atomic_write, save = runs.atomic_write, BaseAlgorithm.save
+    writes = SimpleNamespace(path=tmp_path_factory.mktemp("checkpointed") / "run", atomic=[], saved_to=[], partial=[])
+
+    def recording_atomic_write(path, write):
+        writes.atomic.append(Path(path))
+        atomic_write(path, write)
+
+    def recording_save(self, path, *args, **kwargs):
+        path = Path(path)
+        writes.saved_to.append(path)
+        final = path.with_name(path.name.removesuffix(".tmp"))
+        if final.exists() and not zipfile.is_zipfile(final):
+            writes.partial.append(final)
+        save(self, path, *args, **kwargs)
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(runs, "atomic_write", recording_atomic_write)
+        patch.setattr(BaseAlgorithm, "save", recording_save)
+        result = train("--out", str(writes.path), "--checkpoint-every", "512", "--eval-every", "100000")
+    assert result.exit_code == 0, result.output
+    return writes
+
+
+@pytest.fixture
+def copied(checkpointed, tmp_path):
+    """A copy of the checkpointed run for one test to change."""
+    return Path(shutil.copytree(checkpointed.path, tmp_path / "run"))
+
+
+def resume(run_dir, *args):
+    return runner.invoke(app, ["train", "--resume", str(run_dir), *args])
+
+
+def same(a, b) -> bool:
+    """Whether two state dicts (tensors in nested dicts and lists) are equal."""
+    if isinstance(a, torch.Tensor):
+        return isinstance(b, torch.Tensor) and torch.equal(a, b)
+    if isinstance(a, dict):
+        return isinstance(b, dict) and a.keys() == b.keys() and all(same(a[k], b[k]) for k in a)
+    if isinstance(a, list | tuple):
+        return isinstance(b, list | tuple) and len(a) == len(b) and all(map(same, a, b))
+    return a == b
+
+
+def state(path) -> dict:
+    """The policy weights and optimizer state in an SB3 zip."""
+    return {name: sb3zip.read_weights(path, name) for name in (sb3zip.POLICY_WEIGHTS, sb3zip.OPTIMIZER_STATE)}
+
+
+class _WritesMarker:
+    """The stand-in for the code a crafted pickle runs: unpickled, it creates the marker file."""
+
+    def __init__(self, marker: Path) -> None:
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return open, (self.marker, "w")
+
+
+def _rewrite(zip_path: Path, members: dict[str, bytes]) -> None:
+    """Replace members of a zip, keeping the others."""
+    with zipfile.ZipFile(zip_path) as archive:
+        kept = {name: archive.read(name) for name in archive.namelist()}
+    with zipfile.ZipFile(zip_path, "w") as archive:
+        for name, content in (kept | members).items():
+            archive.writestr(name, content)
+
+
+def _poison_data(checkpoint: Path, marker: Path) -> str:
+    """Give the checkpoint's ``data`` crafted serialized values, as SB3 writes them; the new data."""
+    data = json.loads(zipfile.ZipFile(checkpoint).read(sb3zip.DATA))
+    crafted = {":type:": "<class 'function'>", ":serialized:": base64.b64encode(pickle.dumps(_WritesMarker(marker))).decode()}
+    for key in ("policy_class", "ep_info_buffer", "lr_schedule", "_last_obs"):
+        data[key] = crafted
+    _rewrite(checkpoint, {sb3zip.DATA: json.dumps(data)})
+    return json.dumps(data)
+
+
+def test_resume_runs_no_code_from_a_poisoned_checkpoint(copied, tmp_path):
+    from stable_baselines3.common.save_util import json_to_data
+
+    marker = tmp_path / "code-ran"
+    found = dict(runs.checkpoints(copied))
+    saved = state(found[1024])
+    for checkpoint in found.values():
+        data = _poison_data(checkpoint, marker)
+    json_to_data(data)  # the poison is live: what PPO.load does with the data runs it
+    assert marker.exists()
+    marker.unlink()
+    weights = io.BytesIO()
+    torch.save(_WritesMarker(marker), weights)
+    _rewrite(found[2048], {sb3zip.POLICY_WEIGHTS: weights.getvalue()})  # the newest: pickled "weights" too
+    pickled = pickle.dumps(_WritesMarker(marker))
+    runs.checkpoint_vecnormalize(copied, 1536).unlink()  # the next: its statistics only a pickle
+    for steps in (1536, 1024):
+        runs.checkpoint_vecnormalize(copied, steps).with_suffix(".pkl").write_bytes(pickled)
+    (copied / "vecnormalize.pkl").write_bytes(pickled)
+    result = resume(copied, "--steps", "1024")
+    assert result.exit_code == 0, result.output
+    assert not marker.exists()
+    assert "skipped checkpoint pivot_2048_steps.zip: " in result.stderr
+    assert "policy.pth is not a plain tensor file" in result.stderr
+    assert ("skipped checkpoint pivot_1536_steps.zip: its normalization statistics are only a pickle "
+            "(pivot_vecnormalize_1536_steps.pkl), and pickles are not loaded") in result.stderr
+    assert f"resuming {copied} at step 1,024" in result.stderr
+    assert same(state(copied / runs.POLICY), saved)
+
+
+def test_a_run_whose_statistics_are_only_pickles_is_refused_in_one_line(copied, tmp_path):
+    marker = tmp_path / "code-ran"
+    for steps, _ in runs.checkpoints(copied):
+        stats = runs.checkpoint_vecnormalize(copied, steps)
+        stats.unlink()
+        stats.with_suffix(".pkl").write_bytes(pickle.dumps(_WritesMarker(marker)))
+    result = resume(copied)
+    assert result.exit_code == 2 and len(result.stderr.strip().splitlines()) == 1
+    assert "pickles are not loaded" in result.stderr and "no checkpoint of it loads" in result.stderr
+    assert not marker.exists()
+
+
+def test_resume_gives_the_model_the_saved_weights_optimizer_state_and_statistics(copied):
+    steps, checkpoint = runs.latest_checkpoint(copied)
+    saved, stats = state(checkpoint), runs.read_normalization(runs.checkpoint_vecnormalize(copied, steps))
+    result = resume(copied, "--steps", str(steps), "--json")  # nothing left to learn: saved as loaded
+    assert result.exit_code == 0, result.output
+    assert json.loads(result.stdout)["steps_done"] == steps
+    assert same(state(copied / runs.POLICY), saved)
+    assert runs.read_normalization(copied / runs.VECNORMALIZE) == stats
+
+
+def test_resume_falls_back_past_checkpoints_that_do_not_load(copied):
+    found = dict(runs.checkpoints(copied))
+    content = found[2048].read_bytes()
+    found[2048].write_bytes(content[: len(content) // 2])  # truncated
+    runs.checkpoint_vecnormalize(copied, 1536).write_text('{"format": "pivotctl-vecnormalize/1", "gamma": 0.')
+    runs.checkpoint_vecnormalize(copied, 1024).unlink()
+    saved = state(found[512])
+    result = resume(copied, "--steps", "512", "--json")  # nothing left to learn: saved as loaded
+    assert result.exit_code == 0, result.output
+    skipped = [line for line in result.stderr.splitlines() if line.startswith("skipped checkpoint")]
+    assert [line.split(":")[0] for line in skipped] == [f"skipped checkpoint pivot_{n}_steps.zip" for n in (2048, 1536, 1024)]
+    assert "not a stable-baselines3 policy file" in skipped[0] or "not a readable zip" in skipped[0]
+    assert "not a readable statistics file" in skipped[1]
+    assert "pivot_vecnormalize_1024_steps.json" in skipped[2]
+    assert f"resuming {copied} at step 512" in result.stderr
+    assert same(state(copied / runs.POLICY), saved)
+    assert max(int(r["step"]) for r in episodes(copied)) <= 512  # the log cut back to the checkpoint
+
+
+def test_after_resume_the_learning_rate_decays_with_the_step_count_as_before(copied):
+    """A checkpoint is written during a rollout, so it holds the rate of the update after the rollout before."""
+    config = resume_settings(copied)[2]
+    rollout = config.n_steps * config.n_envs
+
+    def rate(steps: int) -> float:
+        return sb3zip.read_weights(runs.checkpoint_path(copied, steps), sb3zip.OPTIMIZER_STATE)["param_groups"][0]["lr"]
+
+    def expected(steps: int, total: int) -> float:
+        return config.learning_rate * (1 - (steps - 1) // rollout * rollout / total)
+
+    assert config.lr_schedule == "linear" and rate(1024) == pytest.approx(expected(1024, config.total_steps))
+    result = resume(copied, "--steps", "3000", "--checkpoint-every", "256")  # rollouts end at 2560 and 3072
+    assert result.exit_code == 0, result.output
+    assert rate(2816) == pytest.approx(expected(2816, 3000))
+    assert rate(2816) != pytest.approx(rate(2304))  # the resumed run's own update, not the state it loaded
+    assert rate(3072) == 0.0  # past the total the rate stays at zero; it does not turn negative
+
+
+def test_every_checkpoint_is_written_beside_its_place_and_renamed_into_it(checkpointed):
+    out = checkpointed.path
+    assert checkpointed.saved_to and all(path.name.endswith(".tmp") for path in checkpointed.saved_to)
+    assert not checkpointed.partial
+    checkpoints = list((out / runs.CHECKPOINTS).iterdir())
+    assert {p.name for p in checkpoints} == {f"pivot_{n}_steps.zip" for n in (512, 1024, 1536, 2048)} | {
+        f"pivot_vecnormalize_{n}_steps.json" for n in (512, 1024, 1536, 2048)}
+    finals = {*checkpoints, *(out / name for name in (runs.POLICY, runs.BEST, runs.VECNORMALIZE, runs.RUN_FILE))}
+    assert finals <= set(checkpointed.atomic)
+    assert not list(out.rglob("*.tmp"))
+
+
+def test_a_second_writer_and_a_resume_are_refused_while_a_run_holds_its_folder(copied):
+    with runs.RunLock(copied):  # as another process would hold it (flock locks each open of the file apart)
+        for result in (resume(copied), train("--out", str(copied))):
+            assert result.exit_code == 2 and len(result.stderr.strip().splitlines()) == 1
+            assert f"in use: process {os.getpid()} is writing to it" in result.stderr
+
+
+def test_a_run_killed_before_its_first_checkpoint_starts_over_in_place(tmp_path):
+    out = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, "-m", "pivotctl", "train", "--preset", "smoke", "--steps", "1000000",
+                             "--checkpoint-every", "1000000", "--eval-every", "1000000", "--out", str(out)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while not ((out / runs.EPISODES).is_file() and len(episodes(out)) >= 3) and time.time() < deadline:
+        time.sleep(0.5)
+    second = train("--out", str(out))
+    assert second.exit_code == 2 and f"process {proc.pid} is writing to it" in second.stderr
+    proc.kill()
+    proc.wait(timeout=60)
+    assert runs.read_run_file(out)["status"] == "running" and runs.latest_checkpoint(out) is None
+    assert (out / runs.LOCK).read_text().strip() == str(proc.pid)
+    result = train("--out", str(out), "--steps", "512", "--eval-every", "100000")
+    assert result.exit_code == 0, result.output
+    assert f"took over the lock of process {proc.pid}, which is no longer running" in result.stderr
+    assert "stopped before its first checkpoint; starting it over" in result.stderr
+    steps = [int(r["step"]) for r in episodes(out)]
+    assert steps == sorted(steps) and steps[-1] <= 512  # the killed run's log is gone (it began the same way)
+    assert len(list((out / runs.TENSORBOARD).iterdir())) == 1  # one run's TensorBoard logs, not two
+    assert runs.read_run_file(out)["status"] == "finished" and (out / runs.LOCK).read_text() == ""
+
+
+def test_a_new_run_that_fails_before_its_first_checkpoint_leaves_no_folder(tmp_path, monkeypatch):
+    import pivotctl.train
+
+    run_files = []
+
+    def failing(spec, run_dir, *args, **kwargs):  # the periodic evaluation's setup, after the run file is written
+        run_files.append((run_dir / runs.RUN_FILE).is_file())
+        raise RuntimeError("no evaluation today")
+
+    monkeypatch.setattr(pivotctl.train, "PeriodicEval", failing)
+    result = train("--out", str(tmp_path / "new" / "run"))
+    assert isinstance(result.exception, RuntimeError) and run_files == [True]
+    assert list(tmp_path.iterdir()) == []  # the folders it made are gone
+    existing = tmp_path / "existing"
+    existing.mkdir()
+    (existing / "notes.txt").write_text("mine")
+    assert isinstance(train("--out", str(existing)).exception, RuntimeError) and run_files == [True, True]
+    assert sorted(p.name for p in existing.iterdir()) == [runs.LOCK, "notes.txt"]  # what it wrote is gone

@@ -6,17 +6,26 @@ and the part from its sensor, builds the observation the policy was trained on, 
 policy's action to the smoother as its new target. The success rules are the env's: the hold
 counts control steps in the zone, and the run ends once it reaches the hold time.
 
-It ends on success, timeout, a dropped part, a fault (the driver's protective stop, a policy that
-returns NaN, a smoother failure) or Ctrl-C; in every case the smoother brakes the setpoints to a
-stand-still, where the robot can still follow them, and the driver is stopped.
+It ends on success, timeout, a dropped part, a fault or Ctrl-C. A fault is any exception inside the
+loop (the driver's protective stop, a reading that is not finite, a policy that raises or returns
+NaN, a smoother failure); the report names where it arose and its type, in one line. In every case
+the setpoints brake to a stand-still within the limits, where the robot can still follow them, and
+the driver is stopped. The smoother brakes; if it fails while braking, or if its state has moved past
+the last setpoint the driver took, a jerk-limited brake of the loop's own (no ruckig) continues from
+the setpoints sent. The brake takes at most :data:`BRAKE_TIME`; while it runs (in the main thread),
+SIGINT and SIGTERM are only recorded, so a second Ctrl-C cannot cut it short. During the loop the
+first of them ends the run as Ctrl-C does.
 """
 
 from __future__ import annotations
 
 import math
+import signal
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
+from types import FrameType, TracebackType
 
 import numpy as np
 
@@ -27,16 +36,60 @@ from pivotctl.policy import PolicyError
 from pivotctl.recording import Pose, RolloutTrace
 from pivotctl.scene import Part, Scene
 from robots.cell import CellJoints
-from robots.driver import Driver, DriverFault
+from robots.driver import Driver
 from robots.limits import JOINTS, RobotLimits
 from robots.mock import MockDriver
 from robots.sensor import MockPartSensor, PartSensor
-from robots.smoother import Smoother, SmootherError
+from robots.smoother import REST_VELOCITY, Smoother
 
 Policy = Callable[[np.ndarray], np.ndarray]
 """Maps an observation to an action in [-1, 1]^2."""
 BRAKE_TIME = 2.0
 """Longest the setpoints may take to come to rest at the end, s."""
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+"""The signals that end a run, and that the brake defers."""
+
+
+class ReadingError(ValueError):
+    """A driver or sensor reading, or the observation built from them, that the policy must not see."""
+
+
+def describe(exc: BaseException) -> str:
+    """An exception as one line: its type and its message with the line breaks folded."""
+    message = " ".join(str(exc).split())
+    return f"{type(exc).__name__}: {message}" if message else type(exc).__name__
+
+
+class _StopSignals:
+    """SIGINT and SIGTERM during a run: while ``armed`` the first ends the loop as Ctrl-C; the rest are only recorded.
+
+    Python runs signal handlers in the main thread only; elsewhere the run keeps the process's handlers
+    (and a stop signal reaches the main thread, not the loop). Signals the process ignores stay ignored.
+    """
+
+    def __init__(self) -> None:
+        self.armed = False
+        """Whether a stop signal raises KeyboardInterrupt (only while the control steps run)."""
+        self.deferred: list[str] = []
+        """The signals that arrived unarmed."""
+        self._previous: dict[int, object] = {}
+
+    def __enter__(self) -> _StopSignals:
+        if threading.current_thread() is threading.main_thread():
+            for sig in STOP_SIGNALS:
+                if signal.getsignal(sig) is not signal.SIG_IGN:
+                    self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, kind: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, signal.SIG_DFL if handler is None else handler)  # None: set outside Python
+
+    def _handle(self, signum: int, frame: FrameType | None) -> None:
+        if self.armed:
+            self.armed = False  # one KeyboardInterrupt: a second signal while it unwinds is deferred
+            raise KeyboardInterrupt
+        self.deferred.append(signal.Signals(signum).name)
 
 
 @dataclass
@@ -131,52 +184,84 @@ class DeployLoop:
         """Per cycle, seconds from the cycle's start to its setpoint's write."""
         self.smoother_times: list[float] = []
         """Per cycle, seconds the smoother took."""
+        self._steps, self._error = 0, None
+        self._where = "driver"
+        """What the loop is calling: where a fault arose."""
+        self._brake_notes: list[str] = []
 
     def run(self, target: float, duration: float) -> DeployReport:
-        """Pivot to ``target`` (deg) within ``duration`` seconds."""
+        """Pivot to ``target`` (deg) within ``duration`` seconds; whatever fails inside is a fault in the report."""
+        self.sent, self._steps, self._error, self._where, self._brake_notes = [], 0, None, "driver", []
+        faults: list[str] = []
+        with _StopSignals() as signals:
+            try:
+                try:
+                    signals.armed = True
+                    outcome = self._control(target, duration)
+                finally:  # a signal before this disarms is a KeyboardInterrupt still caught below; none after it is
+                    signals.armed = False
+            except KeyboardInterrupt:
+                outcome = "interrupted"
+            except Exception as exc:  # any failure: the robot must still brake and stop
+                outcome, faults = "fault", [f"{self._where}: {describe(exc)}"]
+            faults += self._brake_and_stop(faults)
+        notes = self._notes() + self._brake_notes
+        if signals.deferred:
+            notes.append(f"{', '.join(signals.deferred)} deferred: the robot braked and stopped first")
+        if self.trace is not None:
+            try:
+                self.trace.close()
+            except Exception as exc:  # the robot has stopped; a recording that cannot be written is one more fault
+                faults.append(f"recording: {describe(exc)}")
+        return DeployReport(
+            outcome=outcome, target=target, final_error=self._error,
+            time_to_success=self._steps * self.scene.sim.control_dt if outcome == "success" else None,
+            control_steps=self._steps, cycles=max(len(self.sent) - 1, 0), setpoints=self._setpoint_stats(),
+            timing=self._timing(), faults=faults, notes=notes)
+
+    def _control(self, target: float, duration: float) -> str:
+        """Connect, then run control steps until the run ends; the outcome (success, timeout or dropped)."""
         scene, task = self.scene, self.scene.task
+        self._where = "driver"
         start = self.driver.connect()
+        if not np.isfinite(start.commanded).all():
+            raise ReadingError(f"the held setpoint {start.commanded.tolist()} is not finite")
+        self.sent = [start.commanded.copy()]
         if self.smoother is not None:
+            self._where = "smoother"
             self.smoother.reset(start.commanded)  # seeded from the held setpoint once; then it follows itself
         self._setpoint = start.commanded.copy()
         self._target = start.commanded.copy()
-        self.sent = [start.commanded.copy()]
-        steps, hold, error, outcome, faults = 0, 0, None, "timeout", []
-        try:
-            for step in range(math.ceil(duration / scene.sim.control_dt) + 1):
-                state = self._observe()
-                self._record(step, state, target)
-                error = rules.angle_error(state.part_angle, target)
-                if step > 0:
-                    hold = rules.next_hold(hold, error, target) if state.held else 0
-                if not state.held:
-                    outcome = "dropped"
-                    break
-                if rules.succeeded(hold, task.hold_steps):
-                    outcome = "success"
-                    break
-                if step * scene.sim.control_dt >= duration:
-                    break
-                self._act(rules.observation(state, target, self.observation, self.part))
-                for _ in range(self.cycles_per_step):
-                    self._cycle()
-                steps = step + 1
-        except (DriverFault, PolicyError, SmootherError) as exc:
-            outcome, faults = "fault", [str(exc)]
-        except KeyboardInterrupt:
-            outcome = "interrupted"
-        faults += [f for f in self._brake_and_stop() if f not in faults]
-        if self.trace is not None:
-            self.trace.close()
-        return DeployReport(
-            outcome=outcome, target=target, final_error=error,
-            time_to_success=steps * scene.sim.control_dt if outcome == "success" else None,
-            control_steps=steps, cycles=len(self.sent) - 1, setpoints=self._setpoint_stats(),
-            timing=self._timing(), faults=faults, notes=self._notes())
+        hold = 0
+        for step in range(math.ceil(duration / scene.sim.control_dt) + 1):
+            state = self._observe()
+            self._record(step, state, target)
+            self._error = error = rules.angle_error(state.part_angle, target)
+            if step > 0:
+                hold = rules.next_hold(hold, error, target) if state.held else 0
+            if not state.held:
+                return "dropped"
+            if rules.succeeded(hold, task.hold_steps):
+                return "success"
+            if step * scene.sim.control_dt >= duration:
+                break
+            self._act(rules.observation(state, target, self.observation, self.part))
+            for _ in range(self.cycles_per_step):
+                self._cycle()
+            self._steps = step + 1
+        return "timeout"
 
     def _observe(self) -> State:
         """The state record the policy's observation is built from: joints from the driver, the part from its sensor."""
-        joints, part = self.driver.read(), self.sensor.read()
+        self._where = "driver"
+        joints = self.driver.read()
+        if not (np.isfinite(joints.position).all() and np.isfinite(joints.velocity).all()):
+            raise ReadingError(f"the joint reading {joints.position.tolist()} moving at {joints.velocity.tolist()} "
+                               "per s is not finite")
+        self._where = "part sensor"
+        part = self.sensor.read()
+        if not (math.isfinite(part.angle) and math.isfinite(part.velocity)):
+            raise ReadingError(f"the part reading {part.angle} deg at {part.velocity} deg/s is not finite")
         return State(time=joints.time, arm_angle=math.degrees(joints.position[0]),
                      arm_velocity=math.degrees(joints.velocity[0]), finger_opening=self.joints.opening(joints.position[1]),
                      part_angle=part.angle, part_velocity=part.velocity, held=part.held)
@@ -184,12 +269,17 @@ class DeployLoop:
     def _record(self, step: int, state: State, target: float) -> None:
         if self.trace is None:
             return
+        self._where = "recording"
         pose = self.part_pose() if self.part_pose else ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
         arm = {"arm_commanded": math.degrees(self._target[0]), "arm_smoothed": math.degrees(self._setpoint[0]),
                "arm_measured": state.arm_angle}
         self.trace.add(step, state, target, pose, arm=arm)
 
     def _act(self, obs: np.ndarray) -> None:
+        self._where = "observation"
+        if not np.isfinite(obs).all():
+            raise ReadingError(f"the observation {obs.tolist()} is not finite")
+        self._where = "policy"
         action = np.asarray(self.policy(obs), dtype=float)
         if action.shape != (2,) or not np.isfinite(action).all():
             raise PolicyError(f"the policy returned {action.tolist()}, not two finite numbers; the robot holds")
@@ -199,40 +289,77 @@ class DeployLoop:
         if self.smoother is None:
             self._setpoint = target
         else:
+            self._where = "smoother"
             self.smoother.set_target(target)
 
     def _cycle(self) -> None:
         """Send this cycle's setpoint and wait for the next cycle."""
         begin = time.perf_counter()
         if self.smoother is not None:
+            self._where = "smoother"
             self._setpoint = self.smoother.update()
             self.smoother_times.append(time.perf_counter() - begin)
+        self._where = "driver"
         self.driver.write(self._setpoint)
         self.compute_times.append(time.perf_counter() - begin)
         self.sent.append(self._setpoint)
         self.driver.wait()
 
-    def _brake_and_stop(self) -> list[str]:
-        """Bring the setpoints to rest within the limits, then stop the driver; the faults met on the way."""
-        faults = []
+    def _brake_and_stop(self, known: list[str]) -> list[str]:
+        """Bring the setpoints to rest within the limits in at most :data:`BRAKE_TIME`, and stop the driver.
+
+        The faults met on the way, less those in ``known`` (a protective stop refuses the brake's setpoints
+        with the reason it already gave). Without a smoother nothing brakes: the steps were the policy's own.
+        """
+        faults, cycles = [], round(BRAKE_TIME / self.limits.period)
         try:
-            if self.smoother is not None:
-                self.smoother.hold()
-                for _ in range(round(BRAKE_TIME / self.limits.period)):
-                    if self.smoother.at_rest:
-                        break
-                    self._setpoint = self.smoother.update()
-                    self.driver.write(self._setpoint)
-                    self.sent.append(self._setpoint)
-                    self.driver.wait()
-        except (DriverFault, SmootherError) as exc:
-            faults.append(str(exc))
-        finally:
+            if self.smoother is not None and self.sent and not self._brake(self.smoother, cycles):
+                faults.append(f"brake: not at rest after {BRAKE_TIME:g} s; the driver's stop holds the robot")
+        except Exception as exc:  # the driver failed while braking: all that is left is to stop it
+            reason = f"{self._where}: {describe(exc)}"
+            faults += [] if reason in known else [f"brake: {reason}"]
+        try:
             self.driver.stop()
+        except Exception as exc:  # reported, not raised: the caller gets its report either way
+            faults.append(f"stop: driver: {describe(exc)}")
         return faults
 
+    def _brake(self, smoother: Smoother, cycles: int) -> bool:
+        """Stream at most ``cycles`` setpoints to a stand-still; whether they reached it.
+
+        The smoother brakes if its state is the last setpoint sent (after a write that failed it is one cycle
+        ahead); if it is not, or if it fails while braking, :func:`_jerk_limited_stop` brakes from the setpoints sent.
+        """
+        if np.array_equal(smoother.position, self.sent[-1]):
+            smoother.hold()
+            while cycles > 0 and not smoother.at_rest:
+                self._where = "smoother"
+                try:
+                    setpoint = smoother.update()
+                except Exception as exc:  # ruckig may fail on any limits; the fallback needs none of it
+                    self._brake_notes.append(f"the smoother failed while braking ({describe(exc)}); "
+                                             "the fallback brake took over")
+                    break
+                self._send(setpoint)
+                cycles -= 1
+            else:  # no failure: the smoother's brake is the whole brake
+                return smoother.at_rest
+        else:
+            self._brake_notes.append("the smoother had moved past the last setpoint sent; the fallback brake took over")
+        setpoints, at_rest = _jerk_limited_stop(self.sent[-3:], self.limits, cycles)
+        for setpoint in setpoints:
+            self._send(setpoint)
+        return at_rest
+
+    def _send(self, setpoint: np.ndarray) -> None:
+        """One braking cycle: send ``setpoint`` and wait for the next cycle."""
+        self._where = "driver"
+        self.driver.write(setpoint)
+        self.sent.append(setpoint)
+        self.driver.wait()
+
     def _setpoint_stats(self) -> dict[str, dict[str, float]]:
-        sent, dt = np.array(self.sent), self.limits.period
+        sent, dt = np.array(self.sent).reshape(-1, len(JOINTS)), self.limits.period  # none sent if connect failed
         stats = {}
         for i, name in enumerate(JOINTS):
             limits = self.limits.joints[name]
@@ -272,3 +399,39 @@ class DeployLoop:
 
 def _peak(values: np.ndarray) -> float:
     return float(np.abs(values).max()) if len(values) else 0.0
+
+
+def _jerk_limited_stop(recent: list[np.ndarray], limits: RobotLimits, cycles: int) -> tuple[list[np.ndarray], bool]:
+    """At most ``cycles`` setpoints that bring the stream ending in ``recent`` to rest, and whether they reach it.
+
+    The brake without ruckig, for when it failed: it works on the finite differences by which the
+    controller (and the report) measure a stream, so it continues from what was sent. Each cycle every
+    joint takes the acceleration from which a ramp back to zero at the jerk limit ends at zero velocity,
+    or the nearest one that the jerk and acceleration limits allow from the last cycle's. Pure arithmetic
+    on finite numbers: it cannot fail. Setpoints stay within the joint range, the one place a limit may
+    give way (a controller refuses a setpoint beyond it).
+    """
+    dt = limits.period
+    step = limits.array("max_jerk") * dt  # the most the acceleration may change in one cycle
+    top = limits.array("max_acceleration")
+    lower, upper = limits.array("lower"), limits.array("upper")
+    before, last, position = ([recent[0]] * 2 + list(recent))[-3:]
+    velocity = (position - last) / dt
+    acceleration = (velocity - (last - before) / dt) / dt
+
+    def at_rest() -> bool:
+        return bool(np.abs(velocity).max() < REST_VELOCITY and np.abs(acceleration).max() < REST_VELOCITY / dt)
+
+    setpoints = []
+    while len(setpoints) < cycles and not at_rest():
+        # In units of step * dt, the velocity shed by u steps of acceleration (n <= u < n + 1) and the ramp from there
+        # back to zero at the jerk limit is u (n + 1) - n (n + 1) / 2; the acceleration wanted sheds all that is left.
+        left = np.abs(velocity) / (step * dt)
+        n = np.floor((np.sqrt(8 * left + 1) - 1) / 2)
+        wanted = -np.sign(velocity) * step * (left + n * (n + 1) / 2) / (n + 1)
+        chosen = np.clip(wanted, np.maximum(acceleration - step, -top), np.minimum(acceleration + step, top))
+        following = np.clip(position + (velocity + chosen * dt) * dt, lower, upper)
+        moved = (following - position) / dt
+        velocity, acceleration, position = moved, (moved - velocity) / dt, following
+        setpoints.append(position)
+    return setpoints, at_rest()

@@ -1,9 +1,12 @@
 """pivotctl deploy: the policy in closed loop through the driver interface, as trained, and safe when it fails."""
 
+import dataclasses
 import json
 import math
+import shutil
 import signal
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -14,8 +17,8 @@ from typer.testing import CliRunner
 
 from pivotctl import rules
 from pivotctl.cli import app
-from pivotctl.deploy import DeployLoop, MockSetup, mock_robot
-from pivotctl.policy import LearnedPolicy
+from pivotctl.deploy import BRAKE_TIME, DeployLoop, MockSetup, mock_robot
+from pivotctl.policy import LearnedPolicy, load_policy
 from pivotctl.rollout import rollout
 from pivotctl.rules import success_band
 from pivotctl.runs import EnvSpec
@@ -23,7 +26,7 @@ from pivotctl.scene import load_scene, scene_to_dict
 from pivotctl.scripted import SMOOTHED, ScriptedController
 from robots.cell import CellJoints
 from robots.driver import Driver, JointState
-from robots.limits import cell_limits
+from robots.limits import RobotLimits, cell_limits
 from robots.sensor import PartReading, PartSensor
 from robots.smoother import Smoother
 
@@ -176,8 +179,10 @@ def test_bad_deploy_input_gets_one_line_and_exit_code_2(args, message):
 class RecordingDriver(Driver):
     """A driver that accepts everything and records it: what reaches a robot, with no robot to refuse it."""
 
-    def __init__(self):
-        self.limits, self.received = LIMITS, []
+    def __init__(self, limits: RobotLimits = LIMITS):
+        self.limits, self.received = limits, []
+        self.stopped_after: int | None = None
+        """How many setpoints had arrived when stop was called."""
         self._held = np.array([0.0, SCENE.gripper.travel])
 
     def connect(self):
@@ -193,7 +198,7 @@ class RecordingDriver(Driver):
         pass
 
     def stop(self):
-        pass
+        self.stopped_after = len(self.received)
 
     def close(self):
         pass
@@ -237,3 +242,203 @@ def test_deploy_runs_a_policy_that_observes_the_part():
     result = runner.invoke(app, ["deploy", randomized, "--target", "-20", "--part", "3", "--json"])
     assert result.exit_code == 0, result.output
     assert json.loads(result.stdout)["outcome"] == "success"
+
+
+def full_speed(fail_at: int | None = None, failure: Callable[[], None] | None = None):
+    """A policy that swings the arm to its limit and half opens the gripper; ``failure()`` at call ``fail_at``."""
+    calls = []
+
+    def policy(obs):
+        calls.append(obs)
+        if len(calls) == fail_at:
+            failure()
+        return np.array([1.0, 0.0])
+
+    policy.calls = calls
+    return policy
+
+
+def assert_braked(driver: RecordingDriver, moving: bool = True):
+    """The stream that reached ``driver`` ends at rest within the limits, and the driver was stopped after it."""
+    limits, dt = driver.limits, driver.limits.period
+    stream = np.array([driver.read().commanded, *driver.received])
+    stream = np.concatenate([stream, stream[-1:].repeat(3, axis=0)])  # then the robot holds the last setpoint
+    assert driver.stopped_after == len(driver.received)
+    assert np.isfinite(stream).all()
+    assert (stream >= limits.array("lower")).all() and (stream <= limits.array("upper")).all()
+    for order, name in ((1, "max_velocity"), (2, "max_acceleration"), (3, "max_jerk")):
+        if len(stream) > order:
+            peak = np.abs(np.diff(stream, order, axis=0)).max(axis=0) / dt**order
+            assert (peak <= limits.array(name) * (1 + 1e-6)).all(), name
+    if moving:  # it braked from speed, not from a stand-still
+        assert np.abs(np.diff(stream[:, 0])).max() / dt > 0.2 * limits.joints["R"].max_velocity
+
+
+def boom():
+    raise RuntimeError("boom")
+
+
+def test_a_part_reading_that_is_not_finite_is_a_fault_the_policy_never_sees():
+    class FailingSensor(StillPart):
+        reads = 0
+
+        def read(self):
+            self.reads += 1
+            return PartReading(angle=math.nan, velocity=0.0, held=True) if self.reads > 6 else super().read()
+
+    policy, driver = full_speed(), RecordingDriver()
+    report = DeployLoop(policy, "full", SCENE, driver, FailingSensor(), CellJoints(SCENE, "1"), Smoother(LIMITS)).run(
+        30.0, duration=1.0)
+    assert report.outcome == "fault" and report.faults == ["part sensor: ReadingError: the part reading nan deg at 0.0 "
+                                                           "deg/s is not finite"]
+    assert len(policy.calls) == 6 and all(np.isfinite(obs).all() for obs in policy.calls)
+    assert_braked(driver)
+
+
+def test_a_policy_that_raises_is_a_fault_and_the_robot_brakes():
+    driver = RecordingDriver()
+    report = DeployLoop(full_speed(5, boom), "full", SCENE, driver, StillPart(), CellJoints(SCENE, "1"),
+                        Smoother(LIMITS)).run(30.0, duration=1.0)
+    assert report.outcome == "fault" and report.faults == ["policy: RuntimeError: boom"] and report.control_steps == 4
+    assert_braked(driver)
+
+
+def test_a_network_that_cannot_take_the_observation_is_a_fault():
+    learned = load_policy(EXAMPLE)  # trained on the full observation; fed the paper's, which is shorter
+    assert rules.observation_size("paper") != rules.observation_size(learned.spec.observation)
+    robot, sensor, joints = mock_robot(SCENE, "1", LIMITS, MockSetup())
+    report = DeployLoop(learned.act, "paper", SCENE, robot, sensor, joints, Smoother(LIMITS)).run(30.0, duration=1.0)
+    assert report.outcome == "fault" and len(report.faults) == 1 and report.faults[0].startswith("policy: ")
+    assert robot.stopped and robot.fault is None and report.cycles == 0
+
+
+def test_ruckig_failing_on_extreme_limits_is_a_fault_and_the_robot_stays_at_rest():
+    # A wrist limited to 1e-12 rad/s (and /s^2, /s^3) passes the limits' checks, but ruckig cannot plan any move with it.
+    crawl = dataclasses.replace(LIMITS.joints["R"], max_velocity=1e-12, max_acceleration=1e-12, max_jerk=1e-12)
+    limits = dataclasses.replace(LIMITS, joints=LIMITS.joints | {"R": crawl})
+    driver = RecordingDriver(limits)
+    report = DeployLoop(full_speed(), "full", SCENE, driver, StillPart(), CellJoints(SCENE, "1"), Smoother(limits)).run(
+        30.0, duration=1.0)
+    assert report.outcome == "fault" and len(report.faults) == 1 and report.faults[0].startswith("smoother: ")
+    assert len(report.faults[0].splitlines()) == 1
+    assert_braked(driver, moving=False)
+
+
+def test_a_driver_write_that_raises_is_a_fault_and_the_brake_goes_on_from_what_was_sent():
+    class FlakyDriver(RecordingDriver):
+        writes = 0
+
+        def write(self, setpoint):
+            self.writes += 1
+            if self.writes == 25:
+                raise OSError("connection reset by peer")
+            super().write(setpoint)
+
+    driver = FlakyDriver()
+    report = DeployLoop(full_speed(), "full", SCENE, driver, StillPart(), CellJoints(SCENE, "1"), Smoother(LIMITS)).run(
+        30.0, duration=1.0)
+    assert report.outcome == "fault" and report.faults == ["driver: OSError: connection reset by peer"]
+    assert any("fallback brake" in note for note in report.notes)
+    assert_braked(driver)  # the smoother was a cycle ahead of what the robot got; continuing it would jump
+
+
+def test_the_fallback_brake_takes_over_when_the_smoother_fails_while_braking():
+    class FailsToBrake(Smoother):
+        def update(self):
+            if self.holding:
+                raise ValueError("-101 is not a valid Result.")
+            return super().update()
+
+    driver = RecordingDriver()
+    report = DeployLoop(full_speed(5, boom), "full", SCENE, driver, StillPart(), CellJoints(SCENE, "1"),
+                        FailsToBrake(LIMITS)).run(30.0, duration=1.0)
+    assert report.outcome == "fault" and report.faults == ["policy: RuntimeError: boom"]
+    assert any("smoother failed while braking (ValueError" in note for note in report.notes)
+    assert_braked(driver)
+
+
+def test_a_second_ctrl_c_or_a_sigterm_cannot_cut_the_brake_short():
+    handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    interrupted_at = []
+
+    class SignalledWhileBraking(RecordingDriver):
+        def wait(self):
+            braked = len(self.received) - interrupted_at[0] if interrupted_at else 0
+            if braked in (3, 6):
+                signal.raise_signal(signal.SIGINT if braked == 3 else signal.SIGTERM)
+
+    driver = SignalledWhileBraking()
+
+    def ctrl_c():
+        interrupted_at.append(len(driver.received))
+        signal.raise_signal(signal.SIGINT)
+
+    report = DeployLoop(full_speed(5, ctrl_c), "full", SCENE, driver, StillPart(), CellJoints(SCENE, "1"),
+                        Smoother(LIMITS)).run(30.0, duration=1.0)
+    assert report.outcome == "interrupted" and report.faults == []
+    assert "SIGINT, SIGTERM deferred: the robot braked and stopped first" in report.notes
+    assert len(driver.received) - interrupted_at[0] > 6  # the brake went on past both signals
+    assert_braked(driver)
+    assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == handlers
+
+
+def test_the_brake_is_bounded_in_time():
+    # An arm that takes 2.5 s to reach 0.125 rad/s at 0.05 rad/s^2 needs as long again to stop.
+    sluggish = dataclasses.replace(LIMITS.joints["R"], max_acceleration=0.05, max_jerk=10.0)
+    limits = dataclasses.replace(LIMITS, joints=LIMITS.joints | {"R": sluggish})
+    driver = RecordingDriver(limits)
+    report = DeployLoop(full_speed(250, boom), "full", SCENE, driver, StillPart(), CellJoints(SCENE, "1"),
+                        Smoother(limits)).run(30.0, duration=5.0)
+    assert report.faults == ["policy: RuntimeError: boom",
+                             f"brake: not at rest after {BRAKE_TIME:g} s; the driver's stop holds the robot"]
+    assert len(driver.received) == 249 * 5 + round(BRAKE_TIME / limits.period) == driver.stopped_after
+
+
+@pytest.mark.parametrize(("change", "message"), [
+    (lambda env: env["scene"]["sim"].update(control_dt=0.02), "control_dt: trained 0.01, requested 0.02"),
+    (lambda env: env.update(observation="paper"), "observation: trained 'full', requested 'paper'"),
+], ids=["control_dt", "observation"])
+def test_deploy_refuses_a_run_file_whose_env_breaks_the_policy_contract(tmp_path, change, message):
+    run_dir = tmp_path / "policy"
+    shutil.copytree(EXAMPLE, run_dir)
+    run = json.loads((run_dir / "run.json").read_text())
+    change(run["env"])
+    (run_dir / "run.json").write_text(json.dumps(run))
+    result = runner.invoke(app, ["deploy", str(run_dir), "--target", "20"])
+    assert result.exit_code == 2 and message in result.stderr and "--ignore-contract" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
+
+
+def test_deploy_goes_on_against_the_contract_only_when_asked(tmp_path):
+    run_dir = tmp_path / "policy"
+    shutil.copytree(EXAMPLE, run_dir)
+    run = json.loads((run_dir / "run.json").read_text())
+    run["env"]["scene"]["sim"]["control_dt"] = 0.02
+    (run_dir / "run.json").write_text(json.dumps(run))
+    result = runner.invoke(app, ["deploy", str(run_dir), "--target", "20", "--duration", "0.1", "--ignore-contract",
+                                 "--json"])
+    assert result.exit_code == 1 and json.loads(result.stdout)["outcome"] == "timeout"
+    assert result.stderr.startswith("pivotctl: warning: contract differs, going on as asked: control_dt")
+
+
+def test_a_fault_in_the_cli_is_one_line_and_exit_code_1(monkeypatch):
+    calls = []
+    policy_type = type(load_policy(EXAMPLE))
+    act = policy_type.act
+
+    def failing(self, obs):
+        calls.append(obs)
+        if len(calls) == 10:
+            raise RuntimeError("CUDA error: an illegal memory access was encountered\nsecond line")
+        return act(self, obs)
+
+    monkeypatch.setattr(policy_type, "act", failing)
+    result = runner.invoke(app, ["deploy", EXAMPLE, "--target", "20", "--json"])
+    assert result.exit_code == 1 and json.loads(result.stdout)["outcome"] == "fault"
+    assert result.stderr == ("pivotctl: fault: policy: RuntimeError: CUDA error: an illegal memory access was "
+                             "encountered second line\n")
+
+
+def test_deploy_help_says_the_brake_is_bounded_and_ignores_ctrl_c():
+    text = " ".join(runner.invoke(app, ["deploy", "--help"], terminal_width=200).stdout.split())
+    assert f"the brake takes at most {BRAKE_TIME:g} s and ignores further Ctrl-C" in text

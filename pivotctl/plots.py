@@ -21,11 +21,11 @@ def episode_returns(run_dir: Path) -> tuple[np.ndarray, np.ndarray]:
     path = Path(run_dir) / runs.EPISODES
     if not path.is_file():
         raise runs.RunError(f"{run_dir} has no episode log ({runs.EPISODES})")
-    with path.open() as f:
-        rows = list(csv.DictReader(f))
     try:
+        with path.open() as f:
+            rows = list(csv.DictReader(f))
         return np.array([int(r["step"]) for r in rows]), np.array([float(r["return"]) for r in rows])
-    except (KeyError, TypeError, ValueError) as exc:
+    except (OSError, csv.Error, KeyError, TypeError, ValueError) as exc:  # ValueError: also undecodable text
         raise runs.RunError(f"{path} is not a readable episode log: {exc}") from None
 
 

@@ -63,14 +63,6 @@ class Recording:
         self.stream = rr.RecordingStream("pivotctl", recording_id=str(uuid.uuid4()))
         self.stream.save(str(self.path), default_blueprint=blueprint(prefix))
 
-    @staticmethod
-    def check_folder(folder: Path) -> None:
-        """Refuse a folder that recordings cannot be written to, before a sweep starts."""
-        try:
-            folder.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise RecordingError(f"cannot write recordings to {folder}: {exc.strerror or exc}") from None
-
     def trace(self, prefix: str, scene: Scene, part: str) -> RolloutTrace:
         """A new rollout under ``prefix``."""
         return RolloutTrace(self.stream, prefix, scene, part)

@@ -23,11 +23,14 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import reprlib
 import tomllib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from pivotctl import caps
 
 
 class SceneError(ValueError):
@@ -205,60 +208,97 @@ _NON_NEGATIVE = {"arm.damping", "gripper.clearance", "gripper.damping", "gripper
 """Fields that may be zero; every other size, mass, gain and time must be positive."""
 _SIGNED = {"sim.gravity", "task.target_min_deg", "task.target_max_deg"}
 """Fields checked by the consistency rules rather than by sign."""
+_FACTORS = {f"randomize.{name}" for name in ("part_mass", "part_length", "part_width", "sliding", "torsional", "arm_kp",
+                                              "gripper_kp")}
+_RANGES: dict[str, tuple[float, float]] = {
+    "arm.joint_limit_deg": (0.0, 180.0), "arm.kp": (0.0, caps.GAIN_MAX), "arm.damping": (0.0, caps.DAMPING_MAX),
+    "arm.torque_gear": (0.0, caps.GAIN_MAX), "arm.tool_length": caps.LENGTH_M, "arm.box_size": caps.LENGTH_M,
+    "arm.mass": caps.MASS_KG,
+    "gripper.travel": caps.LENGTH_M, "gripper.clearance": (0.0, caps.LENGTH_M[1]), "gripper.kp": (0.0, caps.GAIN_MAX),
+    "gripper.damping": (0.0, caps.DAMPING_MAX), "gripper.armature": (0.0, caps.MASS_KG[1]),
+    "gripper.finger_mass": caps.MASS_KG, "gripper.tip_radius": caps.LENGTH_M,
+    "contact.sliding": (0.0, caps.FRICTION_MAX), "contact.torsional": (0.0, caps.LENGTH_M[1]),
+    "contact.rolling": (0.0, caps.LENGTH_M[1]),
+    "sim.physics_dt": caps.PHYSICS_DT_S, "sim.control_dt": (caps.PHYSICS_DT_S[0], caps.CONTROL_DT_MAX_S),
+    "sim.noslip_iterations": (0, caps.SOLVER_ITERATIONS_MAX), "sim.settle_time": (0.0, caps.SETTLE_TIME_MAX_S),
+    "task.max_steps": (1, caps.EPISODE_STEPS_MAX), "task.hold_steps": (1, caps.EPISODE_STEPS_MAX),
+    "task.drop_distance": caps.LENGTH_M,
+    "randomize.latency_max": (0, caps.LATENCY_STEPS_MAX), "randomize.observation_noise": (0.0, caps.NOISE_DEG_MAX),
+    "parts.length": caps.LENGTH_M, "parts.width": caps.LENGTH_M, "parts.thickness": caps.LENGTH_M,
+    "parts.mass": caps.MASS_KG, "parts.grasp_from_top": caps.LENGTH_M,
+} | dict.fromkeys(_FACTORS, caps.FACTOR)
+"""The range of every field but the signed ones, in the field's unit (:mod:`pivotctl.caps` says why each bound)."""
 
 
-def _numbers(scene: Scene) -> Iterator[tuple[str, float]]:
-    """Every number in ``scene`` with its dotted TOML name."""
-    sections: list[tuple[str, Any]] = [(f.name, getattr(scene, f.name)) for f in dataclasses.fields(scene)
-                                       if f.name != "parts"]
-    sections += [(f"parts.{name}", part) for name, part in scene.parts.items()]
-    for where, section in sections:
+def _numbers(scene: Scene) -> Iterator[tuple[str, str, float]]:
+    """Every number in ``scene``: its dotted TOML name, the field's key in :data:`_RANGES`, its value."""
+    sections: list[tuple[str, str, Any]] = [(f.name, f.name, getattr(scene, f.name)) for f in dataclasses.fields(scene)
+                                            if f.name != "parts"]
+    sections += [(f"parts.{name}", "parts", part) for name, part in scene.parts.items()]
+    for where, kind, section in sections:
         for f in dataclasses.fields(section):
             value = getattr(section, f.name)
             for i, v in enumerate(value) if isinstance(value, tuple) else [(None, value)]:
-                yield (f"{where}.{f.name}" if i is None else f"{where}.{f.name}[{i}]"), v
+                yield (f"{where}.{f.name}" if i is None else f"{where}.{f.name}[{i}]"), f"{kind}.{f.name}", v
 
 
 def validate(scene: Scene) -> Scene:
     """Check that ``scene`` describes a cell that can work; raise :class:`SceneError` naming the value."""
     if not scene.parts:
         raise SceneError("the scene has no parts")
-    for key, value in _numbers(scene):
-        base = key.split("[")[0]
+    for key, base, value in _numbers(scene):
         if not math.isfinite(value):
             raise SceneError(f"{key} must be a finite number, got {value}")
+        if base in _SIGNED:
+            continue
+        low, high = _RANGES[base]
         if base in _NON_NEGATIVE and value < 0:
             raise SceneError(f"{key} must be zero or positive, got {value}")
-        if base not in _NON_NEGATIVE | _SIGNED and value <= 0:
+        if base not in _NON_NEGATIVE and value <= 0:
             raise SceneError(f"{key} must be positive, got {value}")
+        if not low <= value <= high:
+            raise SceneError(f"{key} must be between {low:g} and {high:g}, got {value:g}")
     _check_consistency(scene)
     return scene
 
 
 def _check_consistency(scene: Scene) -> None:
     """The rules that relate several values."""
-    if scene.arm.joint_limit_deg > 180:
-        raise SceneError(f"arm.joint_limit_deg must be at most 180, got {scene.arm.joint_limit_deg}")
+    arm, sim, task = scene.arm, scene.sim, scene.task
+    if arm.tool_length <= arm.box_size[2]:
+        raise SceneError("arm.tool_length must exceed arm.box_size[2]: the fingers hang below the arm's box")
     if scene.gripper.clearance >= scene.gripper.travel:
         raise SceneError("gripper.clearance must be smaller than gripper.travel, or the fingers never reach the part")
-    ratio = scene.sim.control_dt / scene.sim.physics_dt
-    if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
-        raise SceneError(f"sim.control_dt ({scene.sim.control_dt}) must be a whole multiple of sim.physics_dt "
-                         f"({scene.sim.physics_dt})")
-    if scene.sim.gravity >= 0:
-        raise SceneError(f"sim.gravity must be negative (downwards), got {scene.sim.gravity}")
-    lo, hi, limit = scene.task.target_min_deg, scene.task.target_max_deg, scene.arm.joint_limit_deg
+    _check_sim(sim, task)
+    lo, hi, limit = task.target_min_deg, task.target_max_deg, arm.joint_limit_deg
     if not -limit <= lo < hi <= limit:
         raise SceneError(f"task target range [{lo}, {hi}] must be increasing and within the joint limit +-{limit} deg")
     for f in dataclasses.fields(Randomize):
         value = getattr(scene.randomize, f.name)
         if isinstance(value, tuple) and not value[0] <= value[1]:
             raise SceneError(f"randomize.{f.name} must be a range [low, high] with low <= high, got {list(value)}")
-    if scene.task.hold_steps >= scene.task.max_steps:
+    if task.hold_steps >= task.max_steps:
         raise SceneError("task.hold_steps must be smaller than task.max_steps")
+    shortest = min(1.0, scene.randomize.part_length[0])
     for name, part in scene.parts.items():
-        if part.grasp_from_top >= part.length / 2:
-            raise SceneError(f"parts.{name}.grasp_from_top must be less than half the part's length")
+        if part.grasp_from_top >= part.length * shortest / 2:
+            raise SceneError(f"parts.{name}.grasp_from_top must be less than half the part's length"
+                             + (" at the smallest randomized length" if shortest < 1 else ""))
+
+
+def _check_sim(sim: Sim, task: Task) -> None:
+    """The time steps fit together, gravity points down, and an episode's work is bounded (see :mod:`pivotctl.caps`)."""
+    ratio = sim.control_dt / sim.physics_dt
+    if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
+        raise SceneError(f"sim.control_dt ({sim.control_dt}) must be a whole multiple of sim.physics_dt ({sim.physics_dt})")
+    if round(ratio) > caps.SUBSTEPS_MAX:
+        raise SceneError(f"sim.control_dt / sim.physics_dt must be at most {caps.SUBSTEPS_MAX} physics steps per "
+                         f"control step, got {round(ratio)}")
+    if not -caps.GRAVITY_MAX <= sim.gravity < 0:
+        raise SceneError(f"sim.gravity must be negative (downwards) and at least -{caps.GRAVITY_MAX:g}, got {sim.gravity}")
+    if task.max_steps * sim.control_dt > caps.DURATION_MAX_S:
+        raise SceneError(f"an episode (task.max_steps x sim.control_dt) must last at most {caps.DURATION_MAX_S:g} s, "
+                         f"got {task.max_steps * sim.control_dt:g} s")
 
 
 def _is_number(value: Any) -> bool:
@@ -270,15 +310,24 @@ def _convert(value: Any, kind: str, key: str) -> Any:
     if kind.startswith("tuple"):
         size = kind.count("float")
         if not isinstance(value, list) or len(value) != size or not all(_is_number(v) for v in value):
-            raise SceneError(f"{key} must be a list of {size} numbers, got {value!r}")
-        return tuple(float(v) for v in value)
+            raise SceneError(f"{key} must be a list of {size} numbers, got {reprlib.repr(value)}")
+        return tuple(_float(v, key) for v in value)
     if not _is_number(value):
-        raise SceneError(f"{key} must be a number, got {value!r}")
+        raise SceneError(f"{key} must be a number, got {reprlib.repr(value)}")
+    number = _float(value, key)
     if kind == "int":
-        if not math.isfinite(value) or value != int(value):
-            raise SceneError(f"{key} must be a whole number, got {value}")
-        return int(value)
-    return float(value)
+        if not math.isfinite(number) or number != int(number):
+            raise SceneError(f"{key} must be a whole number, got {reprlib.repr(value)}")
+        return int(number)
+    return number
+
+
+def _float(value: int | float, key: str) -> float:
+    """``value`` as a float; :class:`SceneError` for an integer too large for one (TOML and JSON allow them)."""
+    try:
+        return float(value)
+    except OverflowError:
+        raise SceneError(f"{key} must be a finite number, got an integer beyond the floats' range") from None
 
 
 def _build(cls: type, table: Any, where: str) -> Any:
@@ -308,6 +357,8 @@ def _merge(base: Any, table: Any, where: str) -> Any:
 
 def scene_from_dict(data: dict[str, Any], source: str = "scene") -> Scene:
     """The default scene with the overrides in ``data`` (tables as in a scene TOML file), validated."""
+    if not isinstance(data, dict):
+        raise SceneError(f"{source} must be a table of tables, got {type(data).__name__}")
     scene = Scene()
     sections = {f.name for f in dataclasses.fields(Scene)}
     unknown = sorted(set(data) - sections)
@@ -335,14 +386,25 @@ def scene_to_dict(scene: Scene) -> dict[str, Any]:
 
 
 def read_toml(path: Path, what: str, error: type[ValueError]) -> dict[str, Any]:
-    """The tables of the TOML file at ``path``; ``error`` naming ``what`` the file is if it cannot be read."""
+    """The tables of the TOML file at ``path``; ``error`` naming ``what`` the file is if it cannot be read.
+
+    Only a regular file of at most :data:`pivotctl.caps.TOML_BYTES_MAX` is read: a device such as
+    /dev/zero would fill memory, and a named pipe would wait forever for a writer.
+    """
+    if not path.is_file():
+        raise error(f"{what} {path} " + ("is not a regular file" if path.exists() else "does not exist"))
     try:
-        return tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise error(f"{what} {path} does not exist") from None
-    except (OSError, UnicodeDecodeError) as exc:
+        with path.open("rb") as f:
+            raw = f.read(caps.TOML_BYTES_MAX + 1)
+    except OSError as exc:
+        raise error(f"cannot read {what} {path}: {exc.strerror or exc}") from None
+    if len(raw) > caps.TOML_BYTES_MAX:
+        raise error(f"{what} {path} is larger than {caps.TOML_BYTES_MAX // 1024} KiB")
+    try:
+        return tomllib.loads(raw.decode())
+    except UnicodeDecodeError as exc:
         raise error(f"cannot read {what} {path}: {exc}") from None
-    except tomllib.TOMLDecodeError as exc:
+    except (ValueError, RecursionError) as exc:  # TOMLDecodeError, and the parser's integer and nesting limits
         raise error(f"malformed TOML in {path}: {exc}") from None
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import multiprocessing
+import reprlib
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
@@ -17,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pivotctl import caps
 from pivotctl.env import PivotEnv
 from pivotctl.evaluation import evaluate
 from pivotctl.policy import load_policy
@@ -36,20 +38,39 @@ class SweepError(ValueError):
 
 
 def parse_targets(text: str) -> list[float]:
-    """Targets from ``start:stop:step`` (stop included when on the grid) or a comma-separated list."""
+    """Targets from ``start:stop:step`` (stop included when on the grid) or a comma-separated list:
+    finite numbers, at most :data:`pivotctl.caps.TARGETS_MAX` of them (counted before any is made)."""
+    usage = f"bad --targets {reprlib.repr(text)}: give start:stop:step with step > 0, or a list like -20,0,20"
+    if ":" in text:
+        numbers = _finite(text.split(":"))
+        if numbers is None or len(numbers) != 3 or numbers[2] <= 0 or numbers[1] < numbers[0]:
+            raise SweepError(usage)
+        start, stop, step = numbers
+        span = (stop - start) / step  # may overflow to inf, which the count check refuses
+        _check_count(text, span + 1)
+        return [round(start + i * step, 9) for i in range(math.floor(span + 1e-9) + 1)]
+    items = [x for x in text.split(",") if x.strip()]
+    _check_count(text, len(items))
+    values = _finite(items)
+    if not values:
+        raise SweepError(usage)
+    return values
+
+
+def _finite(texts: Sequence[str]) -> list[float] | None:
+    """``texts`` as finite numbers, or None if one is not."""
     try:
-        if ":" in text:
-            start, stop, step = (float(x) for x in text.split(":"))
-            if step <= 0 or stop < start:
-                raise ValueError
-            count = math.floor((stop - start) / step + 1e-9) + 1
-            return [round(start + i * step, 9) for i in range(count)]
-        values = [float(x) for x in text.split(",") if x.strip()]
-        if not values:
-            raise ValueError
-        return values
+        values = [float(x) for x in texts]
     except ValueError:
-        raise SweepError(f"bad --targets {text!r}: give start:stop:step with step > 0, or a list like -20,0,20") from None
+        return None
+    return values if all(math.isfinite(v) for v in values) else None
+
+
+def _check_count(text: str, count: float) -> None:
+    """Refuse a sweep of more than :data:`pivotctl.caps.TARGETS_MAX` targets, before they are made."""
+    if count > caps.TARGETS_MAX:
+        raise SweepError(f"--targets {reprlib.repr(text)} gives more than {caps.TARGETS_MAX:,} targets, the most "
+                         "one sweep runs")
 
 
 @dataclass(frozen=True)
@@ -136,7 +157,12 @@ def run_cell(cell: Cell) -> CellResult:
 
 def cells(policy: str, spec: EnvSpec, backends: Sequence[str], parts: Sequence[str], targets: Sequence[float],
           runs: int, seed: int, record: str | None = None, record_every: int = 1) -> list[Cell]:
-    """The sweep's cells: ``spec`` on each backend and part, each cell with seeds of its own."""
+    """The sweep's cells: ``spec`` on each backend and part, each cell with seeds of its own; at most
+    :data:`pivotctl.caps.CELLS_MAX` of them (:class:`SweepError`, before any is made)."""
+    count = len(backends) * len(parts) * len(targets)
+    if count > caps.CELLS_MAX:
+        raise SweepError(f"the sweep has {count:,} cells (backends x parts x targets); at most {caps.CELLS_MAX:,} "
+                         "are run at once")
     grid = [(b, p, t) for b in backends for p in parts for t in targets]
     return [Cell(policy, dataclasses.replace(spec, backend=b, part=p), t, runs, seed + i * _SEEDS_PER_CELL,
                  record=record, record_every=record_every) for i, (b, p, t) in enumerate(grid)]

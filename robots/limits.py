@@ -20,12 +20,14 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import reprlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from pivotctl import caps
 from pivotctl.scene import Scene, read_toml
 
 JOINTS = ("R", "finger")
@@ -77,11 +79,13 @@ class RobotLimits:
 
 def cell_limits(scene: Scene, overrides: dict[str, Any] | None = None, source: str = "limits") -> RobotLimits:
     """The default limits for ``scene``'s cell with ``overrides`` (tables as in a limits file), validated."""
+    if not isinstance(overrides, dict | None):
+        raise LimitsError(f"{source} must be a table of limits, got {type(overrides).__name__}")
     overrides = dict(overrides or {})
     unknown = sorted(set(overrides) - {"period", *JOINTS})
     if unknown:
         raise LimitsError(f"unknown key {unknown[0]!r} in {source} (known: period, {', '.join(JOINTS)})")
-    period = _number(overrides.get("period", DEFAULT_PERIOD), "period", source)
+    period = _number(overrides.get("period", DEFAULT_PERIOD), "period", source, bounds=_BOUNDS["period"])
     ranges = {"R": (-math.radians(scene.arm.joint_limit_deg), math.radians(scene.arm.joint_limit_deg)),
               "finger": (0.0, scene.gripper.travel)}
     joints = {}
@@ -93,7 +97,7 @@ def cell_limits(scene: Scene, overrides: dict[str, Any] | None = None, source: s
         for key, value in table.items():
             if key not in values:
                 raise LimitsError(f"unknown key {name}.{key} in {source} (known: {', '.join(values)})")
-            values[key] = _number(value, f"{name}.{key}", source, positive=key.startswith("max_"))
+            values[key] = _number(value, f"{name}.{key}", source, bounds=_BOUNDS.get(key, _position_bounds(name)))
         if not values["lower"] < values["upper"]:
             raise LimitsError(f"{name}.lower must be below {name}.upper in {source}")
         joints[name] = JointLimits(**values)
@@ -108,12 +112,30 @@ def load_limits(path: str | Path | None, scene: Scene) -> RobotLimits:
     return cell_limits(scene, read_toml(Path(path), "robot limits file", LimitsError), str(path))
 
 
-def _number(value: Any, key: str, source: str, positive: bool = True) -> float:
-    if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
-        raise LimitsError(f"{key} in {source} must be a finite number, got {value!r}")
-    if positive and value <= 0:
-        raise LimitsError(f"{key} in {source} must be positive, got {value}")
-    return float(value)
+_BOUNDS = {"period": caps.DRIVER_PERIOD_S, "max_velocity": caps.VELOCITY, "max_acceleration": caps.ACCELERATION,
+           "max_jerk": caps.JERK}
+"""The range of the period (s) and of each rate limit (the joint's unit per s^k); :mod:`pivotctl.caps` says why."""
+
+
+def _position_bounds(joint: str) -> tuple[float, float]:
+    """The range a position limit of ``joint`` may lie in."""
+    return -caps.JOINT_POSITION_MAX[joint], caps.JOINT_POSITION_MAX[joint]
+
+
+def _number(value: Any, key: str, source: str, bounds: tuple[float, float]) -> float:
+    """``value`` as a float within ``bounds`` (positive where the lower bound is), or :class:`LimitsError`."""
+    try:
+        number = float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else math.nan
+    except OverflowError:  # an integer beyond the floats' range
+        number = math.inf
+    if not math.isfinite(number):
+        raise LimitsError(f"{key} in {source} must be a finite number, got {reprlib.repr(value)}")
+    low, high = bounds
+    if low > 0 and number <= 0:
+        raise LimitsError(f"{key} in {source} must be positive, got {number:g}")
+    if not low <= number <= high:
+        raise LimitsError(f"{key} in {source} must be between {low:g} and {high:g}, got {number:g}")
+    return number
 
 
 def _check_period(period: float, scene: Scene, source: str) -> None:

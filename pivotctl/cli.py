@@ -8,11 +8,14 @@ from __future__ import annotations
 import contextlib
 import csv
 import dataclasses
+import itertools
 import json
+import math
+import reprlib
 from collections.abc import Iterator
 from importlib import metadata
 from pathlib import Path
-from typing import Annotated, NoReturn
+from typing import Annotated
 
 import typer
 from rich.console import Console
@@ -20,13 +23,15 @@ from rich.table import Table
 
 import backends
 import pivotctl
-from pivotctl import runs
-from pivotctl.deploy import DeployLoop, DeployReport, MockSetup, mock_robot
+from pivotctl import caps, jsonout, runs
+from pivotctl.commands.common import JsonOption, fail
+from pivotctl.commands.export import export as export_command
+from pivotctl.deploy import DeployLoop, DeployReport, MockSetup, describe, mock_robot
 from pivotctl.env import TargetError
 from pivotctl.parity import compare as compare_backends
 from pivotctl.plots import ERROR_FIGURE, error_rows, error_vs_target, errors_by_part, errors_by_policy, reward_curves
-from pivotctl.policy import PolicyError, check_contract, load_policy
-from pivotctl.presets import PRESETS
+from pivotctl.policy import LearnedPolicy, PolicyError, check_contract, load_policy
+from pivotctl.presets import PRESETS, TrainConfig
 from pivotctl.presets import preset as make_preset
 from pivotctl.recording import Recording, RecordingError
 from pivotctl.rollout import rollout as run_rollout
@@ -35,8 +40,6 @@ from pivotctl.runs import EnvSpec, RunError
 from pivotctl.scene import Scene, SceneError, load_scene, scene_from_dict, scene_to_dict
 from pivotctl.scripted import ScriptedController
 from pivotctl.sweep import SCRIPTED, SweepError, cells, parse_targets, summary, sweep
-from pivotctl.train import TrainingError, resume_settings
-from pivotctl.train import train as run_training
 from robots import DRIVERS
 from robots.limits import UNITS, LimitsError, cell_limits, load_limits
 from robots.mock import HISTORY
@@ -49,12 +52,11 @@ app = typer.Typer(
     add_completion=False,
 )
 console = Console()
-CONTROLLERS = ("scripted",)
-DEPENDENCIES = ("mujoco", "pybullet", "gymnasium", "stable-baselines3", "torch", "ruckig", "rerun-sdk",
+CONTROLLERS = ("policy", "scripted")
+DEPENDENCIES = ("mujoco", "pybullet", "gymnasium", "stable-baselines3", "torch", "onnxruntime", "ruckig", "rerun-sdk",
                 "typer", "rich", "numpy", "matplotlib")
 
 SceneOption = Annotated[Path | None, typer.Option("--scene", help="TOML file overriding the default cell.")]
-JsonOption = Annotated[bool, typer.Option("--json", help="Print one JSON object instead of a table.")]
 RobotOption = Annotated[Path | None, typer.Option("--robot", help="TOML robot limits (default: the built-in wrist "
                                                                    "and gripper at 500 Hz).")]
 SmoothingOption = Annotated[str, typer.Option(help="Setpoint shaping: none (each action at once, as in the paper) "
@@ -62,12 +64,6 @@ SmoothingOption = Annotated[str, typer.Option(help="Setpoint shaping: none (each
 SMOOTHINGS = ("none", "ruckig")
 RecordOption = Annotated[Path | None, typer.Option("--record", help="Write the rollout to this Rerun .rrd file "
                                                                      "(open it with: rerun FILE.rrd).")]
-
-
-def fail(message: str) -> NoReturn:
-    """Report bad input in one line and exit with code 2."""
-    typer.echo(f"pivotctl: error: {message}", err=True)
-    raise typer.Exit(2)
 
 
 @contextlib.contextmanager
@@ -86,6 +82,58 @@ def _check_choice(kind: str, value: str, choices: tuple[str, ...] | list[str]) -
     return value
 
 
+def _check_range(name: str, value: float | None, low: float, high: float) -> None:
+    """Refuse option ``name`` unless ``low <= value <= high`` (NaN too; None is an option not given)."""
+    if value is not None and not low <= value <= high:
+        def show(bound: float) -> str:
+            return f"{bound:,}" if isinstance(bound, int) else f"{bound:g}"
+
+        fail(f"{name} must be between {show(low)} and {show(high)}, got {value}")
+
+
+def _check_seed(seed: int) -> None:
+    """One seed range for every command (see :data:`pivotctl.caps.SEED_MAX`)."""
+    _check_range("--seed", seed, 0, caps.SEED_MAX)
+
+
+def _check_named(option: str, name: str | None) -> None:
+    """Refuse an empty name for ``option`` (None: not given, the default applies)."""
+    if name is not None and not name.strip():
+        fail(f"{option} is empty; name one")
+
+
+def _check_creatable(option: str, path: Path, folder: bool, parents: bool = True) -> None:
+    """Refuse ``path`` unless a folder (``folder``) or a file can be written there, before any work starts.
+
+    The check makes what is missing (the parent folders too, if ``parents``) and a probe file, then
+    removes all of it, so that a refused command leaves nothing behind.
+    """
+    missing = list(itertools.takewhile(lambda p: not p.exists(), [path, *path.parents]))
+    if not parents and len(missing) > 1:
+        fail(f"cannot write {option} {path}: the folder {path.parent} does not exist")
+    made: list[Path] = []
+    try:
+        for d in reversed(missing if folder else missing[1:]):
+            d.mkdir()
+            made.append(d)
+        if path.exists() and path.is_dir() != folder:
+            fail(f"{option} {path} is {'not a folder' if folder else 'a folder'}")
+        if path.exists() and not folder and not path.is_file():
+            fail(f"{option} {path} is not a regular file")
+        probe = path / ".pivotctl-write-test" if folder else path
+        if probe.exists():
+            probe.open("ab").close()
+        else:
+            probe.touch(exist_ok=False)
+            probe.unlink()
+    except OSError as exc:
+        fail(f"cannot write {option} {path}: {exc.strerror or exc}")
+    finally:
+        for d in reversed(made):
+            with contextlib.suppress(OSError):
+                d.rmdir()
+
+
 def _smoothing(choice: str, robot: Path | None, scene: Scene) -> dict | None:
     """The robot limits of ``--smoothing ruckig`` as run-file tables, or None for ``none``."""
     _check_choice("smoothing", choice, SMOOTHINGS)
@@ -100,7 +148,7 @@ def _record_folder(folder: Path | None) -> str | None:
     """``eval --record``'s folder, checked to be writable before the sweep starts."""
     if folder is None:
         return None
-    Recording.check_folder(folder)
+    _check_creatable("--record", folder, folder=True)
     return str(folder)
 
 
@@ -110,8 +158,12 @@ def _split(text: str | None) -> tuple[str, ...] | None:
 
 
 def _check_rrd(path: Path | None) -> None:
-    if path is not None and path.suffix != ".rrd":
+    """``--record``'s file: a .rrd that can be written (checked before the rollout starts)."""
+    if path is None:
+        return
+    if path.suffix != ".rrd":
         fail(f"--record must name a .rrd file, got {path}")
+    _check_creatable("--record", path, folder=False)
 
 
 def _versions() -> dict[str, str]:
@@ -139,7 +191,7 @@ def info(scene: SceneOption = None, as_json: JsonOption = False) -> None:
     report = {"scene": scene_to_dict(cell), "backends": backends.names(), "env_id": pivotctl.ENV_ID,
               "versions": _versions()}
     if as_json:
-        typer.echo(json.dumps(report))
+        typer.echo(jsonout.dumps(report))
         return
     for section in ("arm", "gripper", "contact", "sim", "task", "randomize"):
         table = Table(title=section, show_header=False, title_justify="left")
@@ -157,12 +209,18 @@ def info(scene: SceneOption = None, as_json: JsonOption = False) -> None:
 
 @app.command()
 def rollout(
+    policy: Annotated[Path | None, typer.Argument(help="Run folder, policy .zip or exported folder (with "
+                                                       "--controller policy).")] = None,
     target: Annotated[float, typer.Option(help="Target angle of the part relative to the gripper, deg.")] = 30.0,
-    controller: Annotated[str, typer.Option(help=f"Who acts: {', '.join(CONTROLLERS)}.")] = "scripted",
+    controller: Annotated[str | None, typer.Option(help=f"Who acts: {', '.join(CONTROLLERS)} (default: policy if a "
+                                                        "POLICY is given, else scripted).")] = None,
     backend: Annotated[str, typer.Option(help="Simulator backend.")] = "mujoco",
-    part: Annotated[str, typer.Option(help="Catalog part held (1, 2, 3 or one from --scene).")] = "1",
+    part: Annotated[str | None, typer.Option(help="Catalog part held (1, 2, 3 or one from --scene; default: the "
+                                                  "policy's, else 1).")] = None,
     scene: SceneOption = None,
-    smoothing: SmoothingOption = "none",
+    smoothing: Annotated[str | None, typer.Option(help="Setpoint shaping: none (each action at once, as in the "
+                                                       "paper) or ruckig (as on the robot); default: the policy's, "
+                                                       "else none.")] = None,
     robot: RobotOption = None,
     seed: Annotated[int, typer.Option(help="Seed of the initial-state perturbation.")] = 0,
     record: RecordOption = None,
@@ -179,29 +237,57 @@ def rollout(
         pivotctl rollout --target -30 --part 2 --backend mujoco --json
 
         pivotctl rollout --target 20 --smoothing ruckig --record pivot.rrd
+
+        pivotctl rollout examples/policy-randomized/export --controller policy --target -25 --part 2
     """
-    _check_choice("controller", controller, CONTROLLERS)
+    _check_named("--controller", controller)
+    controller = _check_choice("controller", controller or ("policy" if policy else SCRIPTED), CONTROLLERS)
     _check_choice("backend", backend, backends.names())
+    _check_seed(seed)
+    _check_named("--part", part)
     with bad_input():
-        cell = load_scene(scene)
-        limits = _smoothing(smoothing, robot, cell)
-        env = EnvSpec(scene=scene_to_dict(cell), part=part, backend=backend, smoothing=limits).make()
+        spec, actor = _rollout_setup(policy, controller, scene, part, backend, smoothing, robot)
+        part, cell = spec.part, scene_from_dict(spec.scene)
+        env = spec.make()
         env.check_target(target)
         _check_rrd(record)
         recording = Recording(record, "rollout") if record else None
         trace = recording.trace("rollout", cell, part) if recording else None
-        result = run_rollout(env, ScriptedController.for_env(env), target, seed=seed, trace=trace)
+        result = run_rollout(env, actor or ScriptedController.for_env(env), target, seed=seed, trace=trace)
         if recording:
             recording.close()
+    smoothing = "none" if spec.smoothing is None else "ruckig"
     report = {"controller": controller, "backend": backend, "part": part, "smoothing": smoothing,
               "seed": seed} | result.as_dict()
     if as_json:
-        typer.echo(json.dumps(report))
+        typer.echo(jsonout.dumps(report))
         return
     table = Table(show_header=False)
     for key, value in report.items():
         table.add_row(key, f"{value:.3f}" if isinstance(value, float) else str(value))
     console.print(table)
+
+
+def _rollout_setup(policy: Path | None, controller: str, scene: Path | None, part: str | None, backend: str,
+                   smoothing: str | None, robot: Path | None) -> tuple[EnvSpec, LearnedPolicy | None]:
+    """The env of ``rollout`` and the learned policy that acts in it (None: the scripted controller)."""
+    if controller == SCRIPTED:
+        if policy is not None:
+            fail("a POLICY acts with --controller policy; drop it for --controller scripted")
+        cell = load_scene(scene)
+        return EnvSpec(scene=scene_to_dict(cell), part=part or "1", backend=backend,
+                       smoothing=_smoothing(smoothing or "none", robot, cell)), None
+    if policy is None:
+        fail("--controller policy needs a POLICY (run folder, policy .zip or exported folder)")
+    learned = load_policy(policy)
+    spec = dataclasses.replace(learned.spec, backend=backend, part=part or learned.spec.part)
+    if scene is not None:
+        spec = dataclasses.replace(spec, scene=scene_to_dict(load_scene(scene)))
+    if smoothing is not None or robot is not None:
+        spec = dataclasses.replace(spec, smoothing=_smoothing(smoothing or "ruckig", robot, scene_from_dict(spec.scene)))
+    scene_from_dict(spec.scene).part(spec.part)
+    check_contract(learned, spec)
+    return spec, learned
 
 
 @app.command()
@@ -247,12 +333,21 @@ def train(
 
         pivotctl train --resume runs/position-part1-seed0 --steps 3000000
     """
-    for name, value in (("--steps", steps), ("--envs", envs), ("--eval-every", eval_every),
-                        ("--checkpoint-every", checkpoint_every), ("--eval-runs", eval_runs)):
+    from pivotctl.train import TrainingError, resume_settings  # torch and stable-baselines3: only for training
+    from pivotctl.train import train as run_training
+
+    for name, value, most in (("--steps", steps, caps.TRAIN_STEPS_MAX), ("--envs", envs, caps.ENVS_MAX),
+                              ("--eval-every", eval_every, caps.TRAIN_STEPS_MAX),
+                              ("--checkpoint-every", checkpoint_every, caps.TRAIN_STEPS_MAX),
+                              ("--eval-runs", eval_runs, caps.RUNS_PER_CELL_MAX)):
         if value is not None and value < 1:
             fail(f"{name} must be a positive whole number, got {value}")
+        _check_range(name, value, 1, most)
+    _check_seed(seed)
     if stop_at_success is not None and not 0 < stop_at_success <= 1:
         fail(f"--stop-at-success must be in (0, 1], got {stop_at_success}")
+    if eval_parts is not None and not _split(eval_parts):
+        fail(f"--eval-parts {eval_parts!r} names no part")
     backends_ = _split(backend) or ()
     overrides = {"total_steps": steps, "n_envs": envs, "eval_every": eval_every, "checkpoint_every": checkpoint_every,
                  "eval_runs": eval_runs, "eval_parts": _split(eval_parts),
@@ -275,9 +370,8 @@ def train(
             config = make_preset(preset, **overrides)
             shaping = "-ruckig" if spec.smoothing is not None else ""
             run_dir = out or Path("runs") / f"{actuator}{shaping}-part{part}-seed{seed}"
-            if (run_dir / runs.RUN_FILE).exists():
-                fail(f"{run_dir} already holds a run; continue it with --resume {run_dir} or choose another --out")
-            _check_writable(run_dir)
+            _check_writable(run_dir)  # a folder that holds a run is refused under its lock, by training
+        _check_intervals(config)
         try:
             result = run_training(spec, preset, config, seed, run_dir, resume=resume is not None,
                                   command=_command_line(ctx, explicit_only=resume is not None),
@@ -286,7 +380,7 @@ def train(
             typer.echo(f"pivotctl: {exc}", err=True)
             raise typer.Exit(1) from None
     if as_json:
-        typer.echo(json.dumps(dataclasses.asdict(result)))
+        typer.echo(jsonout.dumps(dataclasses.asdict(result)))
     else:
         latest = result.latest_eval
         console.print(f"{result.status}: {result.steps_done:,} steps in {result.wall_time:.0f} s -> {result.run_dir}")
@@ -295,6 +389,13 @@ def train(
                           f"{latest['mean_abs_error']:.2f} deg, drops {latest['drop_rate']:.0%}")
     if result.status == "interrupted":
         raise typer.Exit(130)  # like a shell's Ctrl-C; the checkpoint is saved and --resume continues
+
+
+def _check_intervals(config: TrainConfig) -> None:
+    """At most :data:`caps.INTERVALS_MAX` periodic evaluations and checkpoints in a run."""
+    for name, every in (("--eval-every", config.eval_every), ("--checkpoint-every", config.checkpoint_every)):
+        if config.total_steps / every > caps.INTERVALS_MAX:
+            fail(f"{name} {every} makes more than {caps.INTERVALS_MAX} of them in {config.total_steps} steps")
 
 
 def _new_spec(scene: Path | None, part: str, backend: str, actuator: str, observation: str, smoothing: str,
@@ -339,13 +440,11 @@ def _command_line(ctx: typer.Context, explicit_only: bool = False) -> list[str]:
 
 
 def _check_writable(run_dir: Path) -> None:
+    """Refuse, in one line and before any work, a run folder that cannot be written to (nothing is created)."""
     try:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        probe = run_dir / ".write-test"
-        probe.write_text("")
-        probe.unlink()
-    except OSError as exc:
-        fail(f"cannot write to {run_dir}: {exc.strerror or exc}")
+        runs.check_writable(run_dir)
+    except RunError as exc:
+        fail(str(exc))
 
 
 @app.command()
@@ -380,6 +479,7 @@ def plot(
     out = out or Path("error_vs_target.png" if all(evaluations) else "reward_curves.png")
     if out.suffix.lower() != ".png":
         fail(f"--out must name a .png file, got {out}")
+    _check_creatable("--out", out, folder=False, parents=False)
     with bad_input():
         try:
             if all(evaluations):
@@ -405,14 +505,30 @@ def plot(
 
 
 def _read_results(folder: Path) -> dict:
-    """The report in an eval results folder."""
+    """The report in an eval results folder, its cells checked to be plottable (missing values as NaN)."""
     try:
         report = json.loads((folder / "results.json").read_text())
-        if not all({"backend", "part", "target", "error_mean", "error_std"} <= set(c) for c in report["cells"]):
-            raise ValueError("cells lack the error fields")
+        cells = report["cells"]
+        if not isinstance(cells, list) or not all(isinstance(c, dict) for c in cells):
+            raise ValueError("its cells are not a list of tables")
+        for cell in cells:
+            if not (isinstance(cell.get("backend"), str) and isinstance(cell.get("part"), str)):
+                raise ValueError("a cell lacks its backend or part name")
+            for key, (low, high) in _RESULT_RANGES.items():
+                value = cell.get(key, 0.0) if key == "drop_rate" else cell[key]
+                number = isinstance(value, int | float) and not isinstance(value, bool)
+                if key != "target" and (value is None or number and math.isnan(value)):
+                    cell[key] = math.nan
+                elif not (number and low <= value <= high):
+                    raise ValueError(f"a cell's {key} is {reprlib.repr(value)}, not a number in [{low:g}, {high:g}]")
         return report
-    except (OSError, ValueError, KeyError, TypeError) as exc:
+    except (OSError, ValueError, KeyError, TypeError, RecursionError) as exc:
         fail(f"{folder / 'results.json'} is not a readable eval result: {exc}")
+
+
+_RESULT_RANGES = {"target": (-180.0, 180.0), "error_mean": (-180.0, 180.0), "error_std": (0.0, 360.0),
+                  "drop_rate": (0.0, 1.0)}
+"""What the numbers of an eval result's cell can be (errors are wrapped to +-180 deg); null stands for NaN."""
 
 
 @app.command()
@@ -435,7 +551,7 @@ def parity(
     with bad_input():
         report = compare_backends(load_scene(scene), part)
     if as_json:
-        typer.echo(json.dumps(dataclasses.asdict(report)))
+        typer.echo(jsonout.dumps(dataclasses.asdict(report)))
         return
     first, second = report.backends
     table = Table("manoeuvre", "RMS diff deg", "steps", f"final {first}", f"final {second}", "final diff",
@@ -450,7 +566,8 @@ def parity(
 
 @app.command("eval")
 def eval_command(
-    policy: Annotated[Path | None, typer.Argument(help="Run folder or policy .zip (omit with --controller scripted).")] = None,
+    policy: Annotated[Path | None, typer.Argument(help="Run folder, policy .zip or exported folder (omit with "
+                                                               "--controller scripted).")] = None,
     controller: Annotated[str, typer.Option(help="policy (the POLICY given) or scripted.")] = "policy",
     backend: Annotated[str, typer.Option(help="mujoco, pybullet or all.")] = "mujoco",
     parts: Annotated[str, typer.Option(help="Comma-separated catalog parts.")] = "1",
@@ -492,11 +609,7 @@ def eval_command(
     """
     _check_choice("controller", controller, ("policy", SCRIPTED))
     chosen = backends.names() if backend == "all" else [_check_choice("backend", backend, backends.names())]
-    for name, value in (("--runs", runs), ("--workers", workers), ("--record-every", record_every)):
-        if value < 1:
-            fail(f"{name} must be a positive whole number, got {value}")
-    if min_success is not None and not 0 <= min_success <= 1:
-        fail(f"--min-success must be in [0, 1], got {min_success}")
+    _check_eval_options(runs, workers, record_every, seed, min_success, parts)
     with bad_input():
         name, spec = _eval_setup(policy, controller, scene, actuator, observation, ignore_contract)
         if smoothing is not None or robot is not None:
@@ -504,7 +617,7 @@ def eval_command(
         if spec.smoothing is not None and spec.actuator != "position":
             fail("ruckig smoothing shapes position setpoints; this setup uses the torque actuator")
         catalog = scene_from_dict(spec.scene).parts
-        wanted = [p.strip() for p in parts.split(",") if p.strip()]
+        wanted = list(_split(parts) or ())
         for p in wanted:
             if p not in catalog:
                 fail(f"unknown part {p!r}; the scene has parts {', '.join(sorted(catalog))}")
@@ -513,19 +626,37 @@ def eval_command(
         if any(abs(t) > limit for t in grid):
             fail(f"targets must lie within +-{limit} deg")
         todo = cells(name, spec, chosen, wanted, grid, runs, seed, record=_record_folder(record), record_every=record_every)
+        if out is not None:
+            _check_creatable("--out", out, folder=True)
         results = sweep(todo, workers=workers)
     report = {"policy": name, "runs": runs, "seed": seed, "summary": summary(results),
               "cells": [dataclasses.asdict(r) for r in results]}
     if out is not None:
         _write_results(out, report)
     if as_json:
-        typer.echo(json.dumps(report))
+        typer.echo(jsonout.dumps(report))
     else:
         _print_sweep(report)
     if min_success is not None and report["summary"]["success_rate"] < min_success:
         typer.echo(f"pivotctl: success {report['summary']['success_rate']:.1%} is below --min-success "
                    f"{min_success:.1%}", err=True)
         raise typer.Exit(1)
+
+
+def _check_eval_options(runs: int, workers: int, record_every: int, seed: int, min_success: float | None,
+                        parts: str) -> None:
+    """``eval``'s numbers and part list, before anything is loaded."""
+    for name, value in (("--runs", runs), ("--workers", workers), ("--record-every", record_every)):
+        if value < 1:
+            fail(f"{name} must be a positive whole number, got {value}")
+    _check_range("--runs", runs, 1, caps.RUNS_PER_CELL_MAX)
+    if workers > caps.workers_max():
+        fail(f"--workers must be at most {caps.workers_max()}, the cores of this machine, got {workers}")
+    _check_seed(seed)
+    if min_success is not None and not 0 <= min_success <= 1:
+        fail(f"--min-success must be in [0, 1], got {min_success}")
+    if not _split(parts):
+        fail(f"--parts {parts!r} names no part")
 
 
 def _eval_setup(policy: Path | None, controller: str, scene: Path | None, actuator: str | None,
@@ -571,6 +702,8 @@ def deploy(
     sensor_delay: Annotated[int, typer.Option(help="Mock: cycles by which the part sensor lags.")] = 0,
     watchdog: Annotated[int, typer.Option(help="Mock: cycles without a setpoint before a protective stop.")] = 50,
     seed: Annotated[int, typer.Option(help="Seed of the start perturbation and the noise.")] = 0,
+    ignore_contract: Annotated[bool, typer.Option(help="Go on when the run file's env does not match the policy's "
+                                                       "contract.")] = False,
     record: RecordOption = None,
     as_json: JsonOption = False,
 ) -> None:
@@ -578,7 +711,11 @@ def deploy(
 
     Each control step the policy sees the measured joints and the part sensor; ruckig turns its
     actions into one limited setpoint per driver cycle. Ends on success (exit 0), timeout, a dropped
-    part or a fault such as a protective stop (exit 1), or Ctrl-C (the robot brakes and stops, exit 130).
+    part or a fault (exit 1: a protective stop, a reading that is not finite, a policy or smoother
+    that fails; the reason in one line), or Ctrl-C or SIGTERM (exit 130). In every case the robot
+    brakes to rest within its limits and the driver stops; the brake takes at most 2 s and ignores
+    further Ctrl-C. A run file whose env no longer matches the policy's contract (observation,
+    actuator, control step) is refused unless --ignore-contract is given.
 
     Examples:
 
@@ -596,11 +733,14 @@ def deploy(
     setup = MockSetup(plant=plant, realtime=realtime, latency=latency, joint_noise=joint_noise,
                       sensor_noise=sensor_noise, sensor_delay=sensor_delay, watchdog=watchdog, seed=seed)
     _check_mock(setup)
-    if duration is not None and not duration > 0:
-        fail(f"--duration must be positive, got {duration}")
+    _check_named("--part", part)
+    if duration is not None and not 0 < duration <= caps.DURATION_MAX_S:
+        fail(f"--duration must be positive and at most {caps.DURATION_MAX_S:g} s, got {duration}")
     with bad_input():
         learned = load_policy(policy)
         spec = learned.spec
+        for difference in check_contract(learned, spec, go_on=ignore_contract):
+            typer.echo(f"pivotctl: warning: contract differs, going on as asked: {difference}", err=True)
         if spec.actuator != "position":
             fail(f"{learned.path} commands joint torques; a position-streaming robot takes position setpoints")
         cell = scene_from_dict(spec.scene)
@@ -618,15 +758,19 @@ def deploy(
                       trace=recording.trace("deploy", cell, part) if recording else None, part_pose=arm.plant.part_pose,
                       part=cell.part(part))
     try:
-        report = loop.run(target, duration or cell.task.max_steps * cell.sim.control_dt)
-    finally:
-        arm.close()
-        if recording:
-            recording.close()
+        try:
+            report = loop.run(target, duration or cell.task.max_steps * cell.sim.control_dt)
+        finally:
+            arm.close()
+            if recording:
+                recording.close()
+    except Exception as exc:  # the loop reports its own faults; anything else is one line too, never a traceback
+        typer.echo(f"pivotctl: fault: {describe(exc)}", err=True)
+        raise typer.Exit(1) from None
     if spec.smoothing is None and smoothing == "ruckig":
         report.notes.append("the policy was trained without setpoint smoothing")
     if as_json:
-        typer.echo(json.dumps({"policy": str(learned.path), "part": part, "plant": plant} | report.as_dict()))
+        typer.echo(jsonout.dumps({"policy": str(learned.path), "part": part, "plant": plant} | report.as_dict()))
     else:
         _print_deploy(report)
     for line in report.faults:
@@ -638,6 +782,7 @@ def deploy(
 
 
 def _check_mock(setup: MockSetup) -> None:
+    """The mock robot's options, within the caps of :mod:`pivotctl.caps`."""
     for name, value in (("--latency", setup.latency), ("--sensor-delay", setup.sensor_delay),
                         ("--joint-noise", setup.joint_noise), ("--sensor-noise", setup.sensor_noise)):
         if not value >= 0:
@@ -646,6 +791,11 @@ def _check_mock(setup: MockSetup) -> None:
         fail(f"--watchdog must be at least 1 cycle, got {setup.watchdog}")
     if setup.sensor_delay >= HISTORY:
         fail(f"--sensor-delay must be below {HISTORY} cycles")
+    _check_range("--latency", setup.latency, 0, caps.LATENCY_CYCLES_MAX)
+    _check_range("--watchdog", setup.watchdog, 1, caps.WATCHDOG_CYCLES_MAX)
+    _check_range("--joint-noise", setup.joint_noise, 0.0, caps.NOISE_DEG_MAX)
+    _check_range("--sensor-noise", setup.sensor_noise, 0.0, caps.NOISE_DEG_MAX)
+    _check_seed(setup.seed)
 
 
 def _print_deploy(report: DeployReport) -> None:
@@ -669,7 +819,7 @@ def _print_deploy(report: DeployReport) -> None:
 def _write_results(out: Path, report: dict) -> None:
     try:
         out.mkdir(parents=True, exist_ok=True)
-        (out / "results.json").write_text(json.dumps(report, indent=2))
+        (out / "results.json").write_text(jsonout.dumps(report, indent=2))
         with (out / "results.csv").open("w", newline="") as f:
             writer = csv.DictWriter(f, fieldnames=list(report["cells"][0]))
             writer.writeheader()
@@ -693,6 +843,9 @@ def _print_sweep(report: dict) -> None:
     if "gap_pp" in s:
         line += f"; cross-simulator gap {s['gap_pp']:.1f} pp overall, {s['cell_gap_pp']:.1f} pp per cell"
     console.print(line)
+
+
+app.command("export")(export_command)
 
 
 def main() -> None:

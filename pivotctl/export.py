@@ -1,0 +1,223 @@
+"""``pivotctl export``: a trained policy as a self-contained folder that runs without torch.
+
+    export/
+      policy.onnx   the deterministic action, clipped to [-1, 1] as the env clips it, for a batch
+                    of observations (input ``observation`` [N, size], output ``action`` [N, 2])
+      policy.json   the contract (observation mode, size and scales, action meaning, actuator,
+                    control and physics step, smoothing limits), the env it was trained in, the
+                    trained parts and a digest of the scene, versions, the evaluation summary, and
+                    the digests of the model and of the zip it came from
+      NOTE.md       what the folder is and how to use it
+
+The graph follows stable-baselines3's export guide: ``policy(obs, deterministic=True)`` wrapped in an
+``nn.Module`` and handed to ``torch.onnx.export``; the clip is in the wrapper, since the graph alone
+gives the unclipped mean. Before anything is written, onnxruntime's actions are compared with
+stable-baselines3's on :data:`CHECK_OBSERVATIONS` observations, and the export is refused if any differs
+by more than :data:`TOLERANCE`. The folder is written beside its place and then moved there.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+import logging
+import shutil
+import tempfile
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pivotctl import rules, runs
+from pivotctl.policy import EXPORT_FORMAT, EXPORTED_CONTRACT, EXPORTED_MODEL, LearnedPolicy, PolicyError, load_exported
+from pivotctl.scene import scene_from_dict
+
+CHECK_OBSERVATIONS = 10_000
+"""Observations on which an export is checked against stable-baselines3."""
+TOLERANCE = 1e-5
+"""Largest difference between the exported and the original action allowed."""
+NOTE = "NOTE.md"
+SUMMARY = "eval_summary.json"
+
+
+class ExportError(PolicyError):
+    """A policy that cannot be exported as asked."""
+
+
+def check_observations(size: int, count: int = CHECK_OBSERVATIONS, seed: int = 0) -> np.ndarray:
+    """Observations to compare two forms of a policy on: half of order one, as the task gives them,
+    half spread over the whole clipped range (where tanh units saturate)."""
+    rng = np.random.default_rng(seed)
+    bound = rules.OBSERVATION_BOUND
+    typical = np.clip(rng.normal(0.0, 1.0, (count // 2, size)), -bound, bound)
+    wide = rng.uniform(-bound, bound, (count - count // 2, size))
+    return np.concatenate([typical, wide]).astype(np.float32)
+
+
+def export_policy(policy: LearnedPolicy, out: Path, force: bool = False) -> dict[str, Any]:
+    """Write ``policy`` (a stable-baselines3 one) as an exported folder at ``out``; its ``policy.json`` record."""
+    if policy.form != "sb3":
+        raise ExportError(f"{policy.path} is already an exported policy")
+    if out.exists() and not force and any(out.iterdir() if out.is_dir() else [out]):
+        raise ExportError(f"{out} already exists; choose another --out or pass --force to replace it")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    except OSError as exc:
+        raise ExportError(f"cannot write to {out.parent}: {exc.strerror or exc}") from None
+    try:
+        model = staging / EXPORTED_MODEL
+        _write_onnx(policy, model)
+        record = _record(policy, model)
+        (staging / EXPORTED_CONTRACT).write_text(json.dumps(record, indent=2))
+        exported = load_exported(staging)
+        observations = check_observations(policy.observation_size)
+        worst = float(np.abs(exported.act_batch(observations) - policy.act_batch(observations)).max())
+        if not worst <= TOLERANCE:
+            raise ExportError(f"the exported actions differ from the original ones by up to {worst:.3g} "
+                              f"(tolerance {TOLERANCE:g}); nothing written")
+        record["check"] = {"observations": len(observations), "max_abs_difference": worst, "tolerance": TOLERANCE}
+        (staging / EXPORTED_CONTRACT).write_text(json.dumps(record, indent=2))
+        (staging / NOTE).write_text(_note(record))
+        staging.chmod(0o755)  # mkdtemp's folder is private; an exported policy is for sharing
+        if out.exists():
+            shutil.rmtree(out) if out.is_dir() else out.unlink()
+        staging.replace(out)
+    except OSError as exc:
+        raise ExportError(f"cannot write {out}: {exc.strerror or exc}") from None
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    return record
+
+
+def _deterministic(policy: Any) -> Any:
+    """SB3's export guide: an ``nn.Module`` giving the policy's deterministic action, then the clip the env applies.
+
+    The deterministic action of SB3's Gaussian policy is its mean, ``action_net`` of the actor's latent;
+    it is taken directly, since building the ``Normal`` distribution (whose argument checks branch on
+    data) cannot be traced by ``torch.export``.
+    """
+    import torch
+
+    class Deterministic(torch.nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.policy = policy
+
+        def forward(self, observation: torch.Tensor) -> torch.Tensor:
+            features = self.policy.extract_features(observation, self.policy.pi_features_extractor)
+            mean = self.policy.action_net(self.policy.mlp_extractor.forward_actor(features))
+            return torch.clamp(mean, -1.0, 1.0)
+
+    return Deterministic().eval()
+
+
+def _write_onnx(policy: LearnedPolicy, path: Path) -> None:
+    import torch
+
+    module = _deterministic(policy.module)
+    example = torch.zeros((1, policy.observation_size), dtype=torch.float32)
+    batch = torch.export.Dim("batch", min=1, max=1_000_000)
+    for name in ("torch.onnx", "torch._dynamo", "torch.export", "onnxscript"):
+        logging.getLogger(name).setLevel(logging.ERROR)
+    with warnings.catch_warnings(), torch.no_grad():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(module, (example,), str(path), input_names=["observation"], output_names=["action"],
+                          dynamic_shapes=({0: batch},), dynamo=True, external_data=False, verbose=False,
+                          report=False)
+
+
+def _digest(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def scene_digest(scene: dict[str, Any]) -> str:
+    """SHA-256 of a scene description in canonical JSON: equal digests, equal cells."""
+    return _digest(json.dumps(scene, sort_keys=True, separators=(",", ":")).encode())
+
+
+def _record(policy: LearnedPolicy, model: Path) -> dict[str, Any]:
+    run, spec = policy.run, policy.spec
+    config = run.get("config", {})
+    limit = spec.scene["arm"]["joint_limit_deg"]
+    arm = (f"setpoint of joint R = action x {limit:g} deg" if spec.actuator == "position"
+           else "motor command of joint R in [-1, 1] (torque actuator)")
+    return {
+        "format": EXPORT_FORMAT,
+        "contract": run["contract"],
+        "observation_layout": rules.observation_layout(spec.observation),
+        "action_layout": [{"name": "arm", "range": [-1.0, 1.0], "meaning": arm},
+                          {"name": "grip", "range": [-1.0, 1.0], "meaning": "finger closure (action + 1) / 2: "
+                                                                             "-1 fully open, +1 closed"}],
+        "smoothing": spec.smoothing,
+        "env": run["env"],
+        "trained": {"part": spec.part, "backends": config.get("train_backends") or [spec.backend],
+                    "randomized_cells": scene_from_dict(spec.scene).randomize.active,
+                    "evaluated_parts": config.get("eval_parts") or [spec.part], "preset": run.get("preset"),
+                    "seed": run.get("seed"), "steps": run.get("steps_done"), "command": run.get("command")},
+        "scene_sha256": scene_digest(spec.scene),
+        "versions": {"trained_with": run.get("versions"), "exported_with": runs.versions()},
+        "evaluation": _evaluation(policy.path.parent),
+        "onnx": {"file": EXPORTED_MODEL, "sha256": _digest(model.read_bytes()), "input": "observation",
+                 "output": "action", "runtime": "onnxruntime"},
+        "source": {"file": str(policy.path), "sha256": _digest(policy.path.read_bytes())},
+    }
+
+
+def _evaluation(run_dir: Path) -> dict[str, Any] | None:
+    """The run's evaluation: its latest periodic evaluation and, if present, its eval summary's overall figures."""
+    found: dict[str, Any] = {}
+    log = run_dir / runs.EVALUATIONS
+    if log.is_file():
+        with log.open(newline="") as f:
+            rows = list(csv.DictReader(f))
+        if rows:
+            found["latest_periodic"] = {k: _number(v) for k, v in rows[-1].items()}
+    summary = run_dir / SUMMARY
+    if summary.is_file():
+        try:
+            found["summary"] = {k: v for k, v in json.loads(summary.read_text()).items() if k != "per_target"}
+        except (OSError, ValueError):
+            pass
+    return found or None
+
+
+def _number(text: str) -> float | str | None:
+    try:
+        value = float(text)
+    except ValueError:
+        return text or None
+    return value if np.isfinite(value) else None
+
+
+def _note(record: dict[str, Any]) -> str:
+    contract, trained = record["contract"], record["trained"]
+    evaluation = (record["evaluation"] or {}).get("latest_periodic") or {}
+    success = evaluation.get("success_rate")
+    lines = [
+        "# Exported pivotctl policy",
+        "",
+        f"Exported from `{record['source']['file']}` (sha256 {record['source']['sha256'][:12]}...), trained by "
+        f"`{' '.join(trained['command'] or ['?'])}` for {trained['steps']} env steps.",
+        "",
+        f"- `{EXPORTED_MODEL}`: observation [N, {contract['observation_size']}] float32 -> action [N, 2] in [-1, 1], "
+        f"the deterministic action; {record['check']['observations']:,} observations checked against "
+        f"stable-baselines3, largest difference {record['check']['max_abs_difference']:.2g}.",
+        f"- `{EXPORTED_CONTRACT}`: the contract (observation `{contract['observation']}`, actuator "
+        f"`{contract['actuator']}`, control step {contract['control_dt']} s, physics step {contract['physics_dt']} s, "
+        f"smoothing {'ruckig' if record['smoothing'] else 'none'}), the observation's scales, the env it was "
+        "trained in, versions and digests.",
+        f"- Trained on part {trained['part']}{' in randomized cells' if trained['randomized_cells'] else ''} "
+        f"({', '.join(trained['backends'])}), evaluated on parts {', '.join(trained['evaluated_parts'])}"
+        + (f"; latest periodic evaluation: {success:.0%} success" if isinstance(success, float) else "") + ".",
+        "",
+        "Run it (onnxruntime; neither torch nor stable-baselines3 is loaded):",
+        "",
+        "    pivotctl eval THIS_FOLDER",
+        "    pivotctl rollout THIS_FOLDER --controller policy --target 20",
+        "    pivotctl deploy THIS_FOLDER --driver mock --target 20",
+        "",
+    ]
+    return "\n".join(lines)

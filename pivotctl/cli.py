@@ -62,6 +62,10 @@ RobotOption = Annotated[Path | None, typer.Option("--robot", help="TOML robot li
 SmoothingOption = Annotated[str, typer.Option(help="Setpoint shaping: none (each action at once, as in the paper) "
                                                   "or ruckig (as on the robot).")]
 SMOOTHINGS = ("none", "ruckig")
+BelievedOption = Annotated[Path | None, typer.Option("--controller-scene", help="TOML file: the cell the controller "
+                                                    "believes, where the evaluated one differs (the scripted controller "
+                                                    "tunes its grip for it; a learned policy is told its part). "
+                                                    "Default: the evaluated cell, an oracle.")]
 RecordOption = Annotated[Path | None, typer.Option("--record", help="Write the rollout to this Rerun .rrd file "
                                                                      "(open it with: rerun FILE.rrd).")]
 
@@ -222,6 +226,7 @@ def rollout(
                                                        "paper) or ruckig (as on the robot); default: the policy's, "
                                                        "else none.")] = None,
     robot: RobotOption = None,
+    controller_scene: BelievedOption = None,
     seed: Annotated[int, typer.Option(help="Seed of the initial-state perturbation.")] = 0,
     record: RecordOption = None,
     as_json: JsonOption = False,
@@ -239,6 +244,8 @@ def rollout(
         pivotctl rollout --target 20 --smoothing ruckig --record pivot.rrd
 
         pivotctl rollout examples/policy-randomized/export --controller policy --target -25 --part 2
+
+        pivotctl rollout --scene examples/held_out.toml --controller-scene my_cell.toml --target 30
     """
     _check_named("--controller", controller)
     controller = _check_choice("controller", controller or ("policy" if policy else SCRIPTED), CONTROLLERS)
@@ -248,17 +255,18 @@ def rollout(
     with bad_input():
         spec, actor = _rollout_setup(policy, controller, scene, part, backend, smoothing, robot)
         part, cell = spec.part, scene_from_dict(spec.scene)
-        env = spec.make()
+        believed = _believed(controller_scene, [part])
+        env = spec.make(believed=None if believed is None else scene_to_dict(believed))
         env.check_target(target)
         _check_rrd(record)
         recording = Recording(record, "rollout") if record else None
         trace = recording.trace("rollout", cell, part) if recording else None
-        result = run_rollout(env, actor or ScriptedController.for_env(env), target, seed=seed, trace=trace)
+        result = run_rollout(env, actor or ScriptedController.for_env(env, believed), target, seed=seed, trace=trace)
         if recording:
             recording.close()
     smoothing = "none" if spec.smoothing is None else "ruckig"
-    report = {"controller": controller, "backend": backend, "part": part, "smoothing": smoothing,
-              "seed": seed} | result.as_dict()
+    report = {"controller": controller, "controller_scene": _believed_name(controller_scene), "backend": backend,
+              "part": part, "smoothing": smoothing, "seed": seed} | result.as_dict()
     if as_json:
         typer.echo(jsonout.dumps(report))
         return
@@ -266,6 +274,22 @@ def rollout(
     for key, value in report.items():
         table.add_row(key, f"{value:.3f}" if isinstance(value, float) else str(value))
     console.print(table)
+
+
+def _believed(path: Path | None, parts: list[str]) -> Scene | None:
+    """``--controller-scene``: the cell the controller believes, holding each of ``parts``; None: the evaluated one."""
+    if path is None:
+        return None
+    believed = load_scene(path)
+    for name in parts:
+        if name not in believed.parts:
+            fail(f"--controller-scene {path} has no part {name!r} (it has {', '.join(sorted(believed.parts))})")
+    return believed
+
+
+def _believed_name(path: Path | None) -> str:
+    """How a report names the cell the controller believed."""
+    return "oracle (the evaluated cell)" if path is None else str(path)
 
 
 def _rollout_setup(policy: Path | None, controller: str, scene: Path | None, part: str | None, backend: str,
@@ -581,6 +605,7 @@ def eval_command(
     smoothing: Annotated[str | None, typer.Option(help="none or ruckig setpoint shaping (default: the policy's own).")] = None,
     robot: RobotOption = None,
     ignore_contract: Annotated[bool, typer.Option(help="Go on when the setup does not match the policy's contract.")] = False,
+    controller_scene: BelievedOption = None,
     out: Annotated[Path | None, typer.Option(help="Folder for results.json, results.csv and error_vs_target.png.")] = None,
     record: Annotated[Path | None, typer.Option(help="Folder for Rerun recordings, one .rrd file per cell.")] = None,
     record_every: Annotated[int, typer.Option(help="With --record: record runs 0, K, 2K, ... of each cell.")] = 1,
@@ -606,6 +631,8 @@ def eval_command(
         pivotctl eval examples/policy-position-part1 --smoothing ruckig
 
         pivotctl eval examples/policy-position-part1 --targets -30,30 --record recordings --record-every 5
+
+        pivotctl eval --controller scripted --scene examples/held_out.toml --controller-scene nominal.toml
     """
     _check_choice("controller", controller, ("policy", SCRIPTED))
     chosen = backends.names() if backend == "all" else [_check_choice("backend", backend, backends.names())]
@@ -625,12 +652,14 @@ def eval_command(
         limit = scene_from_dict(spec.scene).arm.joint_limit_deg
         if any(abs(t) > limit for t in grid):
             fail(f"targets must lie within +-{limit} deg")
-        todo = cells(name, spec, chosen, wanted, grid, runs, seed, record=_record_folder(record), record_every=record_every)
+        believed = _believed(controller_scene, wanted)
+        todo = cells(name, spec, chosen, wanted, grid, runs, seed, record=_record_folder(record), record_every=record_every,
+                     believed=None if believed is None else scene_to_dict(believed))
         if out is not None:
             _check_creatable("--out", out, folder=True)
         results = sweep(todo, workers=workers)
-    report = {"policy": name, "runs": runs, "seed": seed, "summary": summary(results),
-              "cells": [dataclasses.asdict(r) for r in results]}
+    report = {"policy": name, "controller_scene": _believed_name(controller_scene), "runs": runs, "seed": seed,
+              "summary": summary(results), "cells": [dataclasses.asdict(r) for r in results]}
     if out is not None:
         _write_results(out, report)
     if as_json:

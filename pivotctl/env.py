@@ -14,7 +14,7 @@ import backends
 from backends.base import Actuator, State
 from pivotctl import rules
 from pivotctl.randomization import draw
-from pivotctl.scene import Scene, load_scene
+from pivotctl.scene import Part, Scene, load_scene
 from robots.cell import CellJoints
 from robots.limits import RobotLimits
 from robots.smoother import Smoother
@@ -56,6 +56,9 @@ class PivotEnv(gym.Env):
     :param randomize: draw the cell anew at every reset from the scene's ``[randomize]`` ranges
         (part, friction, gains), delay actions by a drawn latency and add noise to the observed
         angles; for training. Off, the env is the nominal cell.
+    :param declared_part: the part the ``part`` observation describes, as an operator declares it to
+        deploy, where it may differ from the part held (a cell whose parts are not what the catalog
+        says); None describes the part held.
     """
 
     metadata = {"render_modes": []}
@@ -63,7 +66,8 @@ class PivotEnv(gym.Env):
     def __init__(self, scene: Scene | None = None, part: str = "1", backend: str = "mujoco",
                  actuator: Actuator = "position", target_range: tuple[float, float] | None = None,
                  observation: rules.ObservationMode = "full", init_noise: float = 0.5,
-                 smoothing: RobotLimits | None = None, randomize: bool = False) -> None:
+                 smoothing: RobotLimits | None = None, randomize: bool = False,
+                 declared_part: Part | None = None) -> None:
         self.scene = scene if scene is not None else load_scene()
         task = self.scene.task
         lo, hi = target_range if target_range is not None else (task.target_min_deg, task.target_max_deg)
@@ -77,9 +81,12 @@ class PivotEnv(gym.Env):
         self.init_noise = init_noise
         self.sim = backends.make(backend, self.scene, part=part, actuator=actuator)
         self._backend_args = (backend, part, actuator)
+        self.part_name = part
+        """The catalog name of the part held."""
         self.randomize = randomize and self.scene.randomize.active
         self.part = self.scene.part(part)
         """The part held this episode (drawn when randomizing)."""
+        self.declared_part = declared_part
         self._pending: deque[tuple[float, float]] = deque(maxlen=1)
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
         n = rules.observation_size(observation)
@@ -139,7 +146,7 @@ class PivotEnv(gym.Env):
         if noise:
             arm, part = self.np_random.normal(0.0, noise, size=2)
             state = dataclasses.replace(state, arm_angle=state.arm_angle + arm, part_angle=state.part_angle + part)
-        return rules.observation(state, self.target, self.observation_mode, self.part)
+        return rules.observation(state, self.target, self.observation_mode, self.declared_part or self.part)
 
     def step(self, action):
         arm, grip = float(action[0]), float(action[1])

@@ -85,12 +85,17 @@ class EnvSpec:
     smoothing: dict[str, Any] | None = None
     """The robot limits of the ruckig setpoint smoothing (a limits file's tables), or None for none."""
 
-    def make(self, randomize: bool = False) -> PivotEnv:
-        """A fresh env as trained on: the nominal cell, or with ``randomize`` as drawn for training."""
+    def make(self, randomize: bool = False, believed: dict[str, Any] | None = None) -> PivotEnv:
+        """A fresh env as trained on: the nominal cell, or with ``randomize`` as drawn for training.
+
+        ``believed`` is the scene the policy is told it acts in: its part of this name is the one the
+        ``part`` observation describes (None: the part held).
+        """
         scene = scene_from_dict(self.scene)
         smoothing = None if self.smoothing is None else cell_limits(scene, self.smoothing)
         kwargs = dataclasses.asdict(self) | {"scene": scene, "target_range": tuple(self.target_range), "smoothing": smoothing}
-        return PivotEnv(**kwargs, randomize=randomize)
+        declared = None if believed is None else scene_from_dict(believed).part(self.part)
+        return PivotEnv(**kwargs, randomize=randomize, declared_part=declared)
 
     def contract(self) -> dict[str, Any]:
         """What a policy trained on this env expects to see and is expected to do."""

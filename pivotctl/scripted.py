@@ -81,9 +81,14 @@ class ScriptedController:
         self.clamped_at: float | None = None
 
     @classmethod
-    def for_env(cls, env: PivotEnv) -> ScriptedController:
-        """The controller for the part ``env`` holds this episode, tuned for how its setpoints move."""
-        return cls(env.scene, env.part, SMOOTHED if env.smoother is not None else JUMPING)
+    def for_env(cls, env: PivotEnv, believed: Scene | None = None) -> ScriptedController:
+        """The controller for ``env``, tuned for how its setpoints move and for the cell it believes:
+        ``believed`` and its part of the name ``env`` holds, or by default ``env``'s own cell and the
+        part it holds this episode (an oracle: it knows the true mass and friction)."""
+        tuning = SMOOTHED if env.smoother is not None else JUMPING
+        if believed is None:
+            return cls(env.scene, env.part, tuning)
+        return cls(believed, env.part_name, tuning)
 
     def reset(self, target: float) -> None:
         """Start a new episode towards ``target`` (deg)."""

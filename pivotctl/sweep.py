@@ -86,6 +86,9 @@ class Cell:
     """Folder to record this cell's rollouts to (one ``.rrd`` file per cell), or None."""
     record_every: int = 1
     """Record runs 0, K, 2K, ... of the cell."""
+    believed: dict | None = None
+    """The scene the controller believes (the scripted controller's tuning, and the part a learned
+    policy is told it holds), where it differs from the evaluated one; None: the evaluated scene."""
 
     @property
     def prefix(self) -> str:
@@ -143,12 +146,13 @@ def run_cell(cell: Cell) -> CellResult:
     try:
         if cell.policy == SCRIPTED:
             env: PivotEnv = cell.spec.make()
-            controller = ScriptedController.for_env(env)
+            believed = None if cell.believed is None else scene_from_dict(cell.believed)
+            controller = ScriptedController.for_env(env, believed)
             results = [rollout(env, controller, cell.target, seed=cell.seed + i, trace=trace(i)) for i in range(cell.runs)]
             env.close()
         else:
-            results = evaluate(cell.spec.make, _policy(cell.policy).act_batch, [cell.target], cell.runs, seed=cell.seed,
-                               trace=trace)
+            results = evaluate(lambda: cell.spec.make(believed=cell.believed), _policy(cell.policy).act_batch,
+                               [cell.target], cell.runs, seed=cell.seed, trace=trace)
     finally:
         if recording is not None:
             recording.close()
@@ -156,7 +160,8 @@ def run_cell(cell: Cell) -> CellResult:
 
 
 def cells(policy: str, spec: EnvSpec, backends: Sequence[str], parts: Sequence[str], targets: Sequence[float],
-          runs: int, seed: int, record: str | None = None, record_every: int = 1) -> list[Cell]:
+          runs: int, seed: int, record: str | None = None, record_every: int = 1,
+          believed: dict | None = None) -> list[Cell]:
     """The sweep's cells: ``spec`` on each backend and part, each cell with seeds of its own; at most
     :data:`pivotctl.caps.CELLS_MAX` of them (:class:`SweepError`, before any is made)."""
     count = len(backends) * len(parts) * len(targets)
@@ -165,7 +170,7 @@ def cells(policy: str, spec: EnvSpec, backends: Sequence[str], parts: Sequence[s
                          "are run at once")
     grid = [(b, p, t) for b in backends for p in parts for t in targets]
     return [Cell(policy, dataclasses.replace(spec, backend=b, part=p), t, runs, seed + i * _SEEDS_PER_CELL,
-                 record=record, record_every=record_every) for i, (b, p, t) in enumerate(grid)]
+                 record=record, record_every=record_every, believed=believed) for i, (b, p, t) in enumerate(grid)]
 
 
 def sweep(todo: Sequence[Cell], workers: int = 1) -> list[CellResult]:

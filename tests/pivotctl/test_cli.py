@@ -101,3 +101,11 @@ def test_usage_errors_from_the_console_script_are_one_line_too(args, message):
     result = subprocess.run([sys.executable, "-m", "pivotctl", *args], capture_output=True, text=True, timeout=120)
     assert result.returncode == 2 and message in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1 and "Traceback" not in result.stderr
+
+
+def test_rollout_names_the_cell_its_controller_believes(tmp_path):
+    (tmp_path / "nominal.toml").write_text("")
+    for extra, named in (([], "oracle (the evaluated cell)"), (["--controller-scene", str(tmp_path / "nominal.toml")],
+                                                               str(tmp_path / "nominal.toml"))):
+        result = runner.invoke(app, ["rollout", "--target", "10", *extra, "--json"])
+        assert result.exit_code == 0 and json.loads(result.stdout)["controller_scene"] == named

@@ -100,3 +100,14 @@ def test_paper_observation_mode_is_eq_2():
     obs, info = env.reset(seed=3)
     assert obs.shape == (5,)
     assert rules.observation_fields(obs)["error"] == pytest.approx(info["error"], abs=1e-4)
+
+
+def test_the_part_observation_describes_the_declared_part_where_it_differs_from_the_one_held():
+    scene = scene_from_dict({})
+    declared = scene.part("2")
+    told = PivotEnv(observation="part", declared_part=declared)
+    honest = PivotEnv(observation="part")
+    obs_told, _ = told.reset(seed=3, options={"target": 10.0})
+    obs_honest, _ = honest.reset(seed=3, options={"target": 10.0})
+    assert obs_told[8] == pytest.approx(declared.mass) and obs_honest[8] == pytest.approx(scene.part("1").mass)
+    assert np.array_equal(obs_told[:8], obs_honest[:8])  # the same cell, the same part held

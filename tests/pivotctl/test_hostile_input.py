@@ -179,6 +179,10 @@ add("rollout", "--controller", "")
 add("rollout", "--controller", "magic")
 add("rollout", "--controller", "policy", id="rollout --controller policy without a POLICY")
 add("rollout", "--smoothing", "bogus")
+add("rollout", "--controller-scene", "missing.toml")
+add("rollout", "--controller-scene", "bad.toml", files={"bad.toml": "[contact\n"}, id="rollout --controller-scene malformed")
+add("eval", "--controller", "scripted", "--controller-scene", "big.toml", files={"big.toml": "[contact]\nsliding = 1e999\n"},
+    id="eval --controller-scene out of range")
 add("rollout", "--robot", "robot.toml", files={"robot.toml": "period = 0.002\n"}, id="rollout --robot without ruckig")
 
 for option, value in (("--envs", "0"), ("--envs", "-1"), ("--envs", "100000"), ("--steps", "0"),

@@ -67,3 +67,27 @@ def test_scripted_controller_needs_the_arm_angle():
     controller.reset(10.0)
     with pytest.raises(ValueError, match="full"):
         controller.act(obs)
+
+
+def heavy_on_low_friction():
+    """A cell whose parts are 1.3x heavier and whose friction is 0.75x the nominal (the catalog is wrong)."""
+    scene = load_scene()
+    parts = {name: dataclasses.replace(part, mass=1.3 * part.mass) for name, part in scene.parts.items()}
+    return dataclasses.replace(scene, parts=parts, contact=dataclasses.replace(scene.contact, sliding=0.75 * 0.85))
+
+
+def test_a_controller_that_believes_another_cell_grips_for_that_cell():
+    nominal, real = load_scene(), heavy_on_low_friction()
+    env = PivotEnv(scene=real, part="3")
+    believing, oracle = ScriptedController.for_env(env, believed=nominal), ScriptedController.for_env(env)
+    assert believing.grip_loose == loose_grip(nominal, nominal.part("3"), JUMPING.margin)
+    assert oracle.grip_loose == loose_grip(real, real.part("3"), JUMPING.margin) > believing.grip_loose
+
+
+def test_believing_the_nominal_cell_drops_parts_the_oracle_pivots():
+    """Its grip is tuned for a lighter part on more friction: too loose to hold the real one."""
+    env = PivotEnv(scene=heavy_on_low_friction(), part="3", smoothing=cell_limits(load_scene()))
+    results = [(rollout(env, ScriptedController.for_env(env, believed=load_scene()), t, seed=1),
+                rollout(env, ScriptedController.for_env(env), t, seed=1)) for t in (-29.0, 21.0, 35.0)]
+    assert all(oracle.success for _, oracle in results)
+    assert sum(believing.dropped for believing, _ in results) >= 2

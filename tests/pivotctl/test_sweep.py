@@ -11,7 +11,8 @@ from pivotctl.cli import app
 from pivotctl.sweep import SweepError, parse_targets
 
 runner = CliRunner()
-EXAMPLE = str(Path(__file__).parents[2] / "examples" / "policy-position-part1")
+EXAMPLES = Path(__file__).parents[2] / "examples"
+EXAMPLE = str(EXAMPLES / "policy-position-part1")
 
 
 def invoke(*args):
@@ -132,3 +133,26 @@ def test_plot_refuses_runs_mixed_with_eval_results(tmp_path):
     (tmp_path / "results.json").write_text('{"cells": []}')
     result = runner.invoke(app, ["plot", str(tmp_path), EXAMPLE])
     assert result.exit_code == 2 and "not both" in result.stderr
+
+
+HEAVY_ON_LOW_FRICTION = "[contact]\nsliding = 0.64\n" + "".join(
+    f"[parts.{name}]\nmass = {mass}\n" for name, mass in (("1", 1.07), ("2", 0.49), ("3", 1.65)))
+"""The catalog's parts 1.3x heavier, on 0.75x the friction."""
+
+
+def test_the_scripted_controller_can_believe_another_cell_and_the_report_says_which(tmp_path):
+    (tmp_path / "real.toml").write_text(HEAVY_ON_LOW_FRICTION)
+    (tmp_path / "nominal.toml").write_text("")
+    args = ["--controller", "scripted", "--scene", str(tmp_path / "real.toml"), "--parts", "3",
+            "--targets", "-29,21,35", "--runs", "2", "--smoothing", "ruckig", "--json"]
+    oracle = json.loads(invoke(*args).stdout)
+    believing = json.loads(invoke(*args, "--controller-scene", str(tmp_path / "nominal.toml")).stdout)
+    assert oracle["controller_scene"].startswith("oracle") and believing["controller_scene"].endswith("nominal.toml")
+    assert oracle["summary"]["success_rate"] == 1.0 > believing["summary"]["success_rate"] + 0.5
+
+
+def test_a_believed_cell_without_the_swept_part_is_refused(tmp_path):
+    (tmp_path / "believed.toml").write_text("")
+    result = invoke("--controller", "scripted", "--parts", "4", "--scene", str(EXAMPLES / "part4.toml"),
+                    "--controller-scene", str(tmp_path / "believed.toml"), "--targets", "10", "--runs", "1")
+    assert result.exit_code == 2 and "has no part '4'" in result.stderr

@@ -1,0 +1,117 @@
+"""Model mismatch: a learned policy against the scripted controller when the cell is not the one believed.
+
+Each mismatched cell scales the nominal cell's friction, part masses, part sizes or gains, in both
+directions, some beyond the ranges `examples/randomized.toml` trains on. In every cell, through
+ruckig smoothing (as a robot receives setpoints), on both simulators, parts 1-3, off-grid targets:
+
+- the learned policy, told the nominal part (``--controller-scene`` of the nominal cell: a
+  part-observing policy sees the declared mass and size, not the true ones);
+- the scripted controller believing the nominal cell (its grip is tuned for the nominal mass and
+  friction), the fair baseline;
+- the scripted controller given the true cell (the oracle).
+
+Prints success per controller, cell and backend, the learned policy's lead over the scripted
+controller that believes the nominal cell, and a markdown table.
+
+    python benchmarks/model_mismatch.py [--policy examples/policy-randomized] [--runs 3] [--cells all]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+TARGETS = "-37,-29,-21,-13,-5,3,11,19,27,35"
+"""Off the 10-degree grid that training evaluates on."""
+NOMINAL = {"1": 0.82, "2": 0.38, "3": 1.27}
+"""Part masses of the catalog, kg (the scene's defaults)."""
+SIZES = {"1": (0.215, 0.12), "2": (0.12, 0.10), "3": (0.18, 0.22)}
+"""Part length and width of the catalog, m."""
+CELLS: dict[str, dict[str, float]] = {
+    "friction x0.7": {"sliding": 0.7, "torsional": 0.7},
+    "friction x1.3": {"sliding": 1.3, "torsional": 1.5},
+    "parts x1.4 mass": {"mass": 1.4},
+    "parts x0.6 mass": {"mass": 0.6},
+    "parts x1.3 wide": {"width": 1.3},
+    "gains x0.75": {"arm_kp": 0.75, "gripper_kp": 0.75},
+    "heavy on low friction": {"mass": 1.3, "sliding": 0.75},
+}
+"""Factors on the nominal cell (training ranges: mass 0.4-1.6, width 0.8-1.9, sliding 0.8-1.2,
+torsional 0.5-2, gains 0.8-1.2)."""
+
+
+def scene_toml(factors: dict[str, float]) -> str:
+    """A scene file with the factors applied to the nominal cell."""
+    lines = ["[contact]", f"sliding = {0.85 * factors.get('sliding', 1.0):.6g}",
+             f"torsional = {0.004 * factors.get('torsional', 1.0):.6g}",
+             "[arm]", f"kp = {30.0 * factors.get('arm_kp', 1.0):.6g}",
+             "[gripper]", f"kp = {60000.0 * factors.get('gripper_kp', 1.0):.6g}"]
+    for name, mass in NOMINAL.items():
+        length, width = SIZES[name]
+        lines += [f"[parts.{name}]", f"length = {length:.6g}", f"width = {width * factors.get('width', 1.0):.6g}",
+                  "thickness = 0.004", f"mass = {mass * factors.get('mass', 1.0):.6g}"]
+    return "\n".join(lines) + "\n"
+
+
+def evaluate(source: list[str], scene: Path, runs: int, out: Path) -> dict:
+    """One ``pivotctl eval`` sweep of parts 1-3 on both backends through ruckig; its report."""
+    command = ["pivotctl", "eval", *source, "--scene", str(scene), "--backend", "all", "--parts", "1,2,3",
+               "--targets", TARGETS, "--runs", str(runs), "--smoothing", "ruckig", "--workers", "2",
+               "--ignore-contract", "--out", str(out), "--json"]
+    subprocess.run(command, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    return json.loads((out / "results.json").read_text())
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--policy", default="examples/policy-randomized")
+    parser.add_argument("--runs", type=int, default=3, help="runs per cell")
+    parser.add_argument("--cells", default="all", help="comma-separated names of CELLS, or all")
+    args = parser.parse_args()
+    chosen = list(CELLS) if args.cells == "all" else args.cells.split(",")
+    work = Path(tempfile.mkdtemp(prefix="mismatch-"))
+    nominal = work / "nominal.toml"
+    nominal.write_text("# the default cell\n")
+    print(f"machine: {platform.machine()} python {platform.python_version()}; policy {args.policy}; parts 1-3, "
+          f"targets {TARGETS}, {args.runs} runs per cell, ruckig smoothing, both simulators")
+    controllers = {
+        "learned (told nominal)": [args.policy, "--controller-scene", str(nominal)],
+        "scripted believing nominal": ["--controller", "scripted", "--controller-scene", str(nominal)],
+        "scripted oracle": ["--controller", "scripted"],
+    }
+    table = ["| cell | " + " | ".join(f"{c} MuJoCo | {c} PyBullet" for c in controllers) + " |",
+             "| --- |" + " --- | --- |" * len(controllers)]
+    totals: dict[str, dict[str, list[float]]] = {c: {"mujoco": [], "pybullet": []} for c in controllers}
+    for name in chosen:
+        scene = work / f"{name.replace(' ', '_')}.toml"
+        scene.write_text(scene_toml(CELLS[name]))
+        row = []
+        for label, source in controllers.items():
+            start = time.perf_counter()
+            report = evaluate(source, scene, args.runs, work / f"{scene.stem}-{label.split()[0]}{len(row)}")
+            per_backend = report["summary"]["per_backend"]
+            for backend, rate in per_backend.items():
+                totals[label][backend].append(rate)
+            print(f"{name}: {label}: " + ", ".join(f"{b} {v:.1%}" for b, v in per_backend.items())
+                  + "; per part " + ", ".join(f"{p} {v:.0%}" for p, v in report["summary"]["per_part"].items())
+                  + f" ({time.perf_counter() - start:.0f} s)")
+            row += [f"{per_backend['mujoco']:.1%}", f"{per_backend['pybullet']:.1%}"]
+        table.append(f"| {name} | " + " | ".join(row) + " |")
+    print("overall (mean over cells):")
+    for label, by_backend in totals.items():
+        print(f"  {label}: " + ", ".join(f"{b} {sum(v) / len(v):.1%}" for b, v in by_backend.items()))
+    learned, believing = totals["learned (told nominal)"], totals["scripted believing nominal"]
+    print("learned lead over scripted believing nominal: " + ", ".join(
+        f"{b} {100 * (sum(learned[b]) - sum(believing[b])) / len(learned[b]):+.1f} pp" for b in learned))
+    print("\n".join(table))
+    print(f"results in {work}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -323,8 +323,9 @@ def train(
     scene: SceneOption = None,
     backend: Annotated[str, typer.Option(help="Simulator backend, or several comma-separated: the training envs "
                                                "take them in turn, the first is evaluated on.")] = "mujoco",
-    observation: Annotated[str, typer.Option(help="Observation: full, paper (eq. 2 exactly) or part (full with the "
-                                                   "part's mass and size, and the error per zone half-width).")] = "full",
+    observation: Annotated[str, typer.Option(help="Observation: full, paper (eq. 2 exactly), part (full with the "
+                                                   "part's mass and size, and the error per zone half-width) or "
+                                                   "command (part with the action last sent).")] = "full",
     smoothing: SmoothingOption = "none",
     robot: RobotOption = None,
     envs: Annotated[int | None, typer.Option(help="Parallel in-process envs (the preset's by default).")] = None,
@@ -601,7 +602,7 @@ def eval_command(
     workers: Annotated[int, typer.Option(help="Worker processes; results do not depend on it.")] = 1,
     scene: Annotated[Path | None, typer.Option(help="TOML file: the cell to evaluate in (default: the policy's own).")] = None,
     actuator: Annotated[str | None, typer.Option(help="position or torque (default: the policy's own).")] = None,
-    observation: Annotated[str | None, typer.Option(help="paper, full or part (default: the policy's own).")] = None,
+    observation: Annotated[str | None, typer.Option(help="paper, full, part or command (default: the policy's own).")] = None,
     smoothing: Annotated[str | None, typer.Option(help="none or ruckig setpoint shaping (default: the policy's own).")] = None,
     robot: RobotOption = None,
     ignore_contract: Annotated[bool, typer.Option(help="Go on when the setup does not match the policy's contract.")] = False,

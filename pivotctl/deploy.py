@@ -178,6 +178,8 @@ class DeployLoop:
         self.cycles_per_step = round(scene.sim.control_dt / self.limits.period)
         self._setpoint = np.zeros(len(JOINTS))
         self._target = np.zeros(len(JOINTS))
+        self._command = (0.0, 1.0)
+        """The action last given to the smoother (the ``command`` observation's last two values)."""
         self.sent: list[np.ndarray] = []
         """The setpoints streamed, after the held one the stream started from."""
         self.compute_times: list[float] = []
@@ -232,6 +234,8 @@ class DeployLoop:
             self.smoother.reset(start.commanded)  # seeded from the held setpoint once; then it follows itself
         self._setpoint = start.commanded.copy()
         self._target = start.commanded.copy()
+        arm, grip = self.joints.to_command(start.commanded)
+        self._command = (arm / self.scene.arm.joint_limit_deg, 2.0 * grip - 1.0)  # the held setpoint, as an action
         hold = 0
         for step in range(math.ceil(duration / scene.sim.control_dt) + 1):
             state = self._observe()
@@ -245,7 +249,7 @@ class DeployLoop:
                 return "success"
             if step * scene.sim.control_dt >= duration:
                 break
-            self._act(rules.observation(state, target, self.observation, self.part))
+            self._act(rules.observation(state, target, self.observation, self.part, command=self._command))
             for _ in range(self.cycles_per_step):
                 self._cycle()
             self._steps = step + 1
@@ -284,6 +288,7 @@ class DeployLoop:
         if action.shape != (2,) or not np.isfinite(action).all():
             raise PolicyError(f"the policy returned {action.tolist()}, not two finite numbers; the robot holds")
         arm, grip = np.clip(action, -1.0, 1.0)
+        self._command = (float(arm), float(grip))
         target = self.joints.from_command(arm * self.scene.arm.joint_limit_deg, (grip + 1.0) / 2.0)
         self._target = target
         if self.smoother is None:

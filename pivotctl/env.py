@@ -146,7 +146,8 @@ class PivotEnv(gym.Env):
         if noise:
             arm, part = self.np_random.normal(0.0, noise, size=2)
             state = dataclasses.replace(state, arm_angle=state.arm_angle + arm, part_angle=state.part_angle + part)
-        return rules.observation(state, self.target, self.observation_mode, self.declared_part or self.part)
+        return rules.observation(state, self.target, self.observation_mode, self.declared_part or self.part,
+                                 command=self._pending[-1])
 
     def step(self, action):
         arm, grip = float(action[0]), float(action[1])

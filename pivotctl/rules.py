@@ -14,8 +14,8 @@ import numpy as np
 from backends.base import State
 from pivotctl.scene import Part
 
-ObservationMode = Literal["paper", "full", "part"]
-OBSERVATION_MODES: tuple[ObservationMode, ...] = ("paper", "full", "part")
+ObservationMode = Literal["paper", "full", "part", "command"]
+OBSERVATION_MODES: tuple[ObservationMode, ...] = ("paper", "full", "part", "command")
 
 SUCCESS_REWARD = 10.0
 """Paid once when the part has stayed in the zone for the hold time; the episode then ends."""
@@ -103,7 +103,7 @@ def angle_error(part_angle: float, target: float) -> float:
 
 def observation_size(mode: ObservationMode) -> int:
     """Length of the observation vector in ``mode``."""
-    return {"paper": 5, "full": 8, "part": 12}[mode]
+    return {"paper": 5, "full": 8, "part": 12, "command": 14}[mode]
 
 
 def observation_layout(mode: ObservationMode) -> list[dict[str, object]]:
@@ -116,13 +116,17 @@ def observation_layout(mode: ObservationMode) -> list[dict[str, object]]:
     if mode != "paper":
         layout += [("arm_angle", "deg", _SCALE_ANGLE), ("target", "deg", _SCALE_ANGLE),
                    ("fine_error", "deg, clipped to +-1 after scaling", 1 / _FINE_ERROR)]
-    if mode == "part":
+    if mode in ("part", "command"):
         layout += [("part_mass", "kg", 1.0), ("part_length", "m", _SCALE_SIZE), ("part_width", "m", _SCALE_SIZE),
                    ("zone_error", f"half-widths of the success zone, clipped to +-{_ZONE_CLIP:g}", 1.0)]
+    if mode == "command":
+        layout += [("arm_command", "the arm action last sent, in [-1, 1]", 1.0),
+                   ("grip_command", "the grip action last sent, in [-1, 1]", 1.0)]
     return [{"name": name, "unit": unit, "scale": scale, "clip": OBSERVATION_BOUND} for name, unit, scale in layout]
 
 
-def observation(state: State, target: float, mode: ObservationMode = "full", part: Part | None = None) -> np.ndarray:
+def observation(state: State, target: float, mode: ObservationMode = "full", part: Part | None = None,
+                command: tuple[float, float] | None = None) -> np.ndarray:
     """The observation vector, scaled to order one.
 
     ``paper`` is eq. 2: ``[theta_part - theta_tgt, d_dist, theta_dot_grp, theta_dot_part, drop]``.
@@ -139,6 +143,12 @@ def observation(state: State, target: float, mode: ObservationMode = "full", par
     one policy can adapt to the part it holds, and the error per half-width of the success zone
     (clipped to +-3): the zone is 0.3 deg wide at target 0 and 3 deg at +-40, and where to clamp is
     one threshold on this value for every target.
+
+    ``command`` appends to ``part`` the action last sent (arm and grip, in [-1, 1]): the setpoint the
+    robot was told to reach, which the measured joints only approach through the smoother. A
+    controller that holds a clamp, or sums a push, acts on what it commanded before; without it such
+    behaviour is not a function of the observation, and a memoryless policy cannot imitate it (the
+    scripted teacher's grip was cloned to an RMS error of 0.12 without it, 0.047 with it).
     """
     values = [
         angle_error(state.part_angle, target) * _SCALE_ANGLE,
@@ -150,11 +160,15 @@ def observation(state: State, target: float, mode: ObservationMode = "full", par
     if mode != "paper":
         error = values[0] / _SCALE_ANGLE
         values += [state.arm_angle * _SCALE_ANGLE, target * _SCALE_ANGLE, min(max(error / _FINE_ERROR, -1.0), 1.0)]
-    if mode == "part":
+    if mode in ("part", "command"):
         if part is None:
-            raise ValueError("the 'part' observation needs the part held")
+            raise ValueError(f"the {mode!r} observation needs the part held")
         zone = min(max(error / success_band(target), -_ZONE_CLIP), _ZONE_CLIP)
         values += [part.mass, part.length * _SCALE_SIZE, part.width * _SCALE_SIZE, zone]
+    if mode == "command":
+        if command is None:
+            raise ValueError("the 'command' observation needs the action last sent")
+        values += [*command]
     bound = OBSERVATION_BOUND
     return np.array([min(max(v, -bound), bound) for v in values], dtype=np.float32)
 

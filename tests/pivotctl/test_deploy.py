@@ -442,3 +442,26 @@ def test_a_fault_in_the_cli_is_one_line_and_exit_code_1(monkeypatch):
 def test_deploy_help_says_the_brake_is_bounded_and_ignores_ctrl_c():
     text = " ".join(runner.invoke(app, ["deploy", "--help"], terminal_width=200).stdout.split())
     assert f"the brake takes at most {BRAKE_TIME:g} s and ignores further Ctrl-C" in text
+
+
+def test_a_command_observing_policy_sees_the_action_it_last_sent_as_in_training():
+    """In lock-step, deploy and the smoothed env show a policy the same observations, command included."""
+    actions = [np.array([0.1 * (i % 5) - 0.2, 0.8 - 0.05 * (i % 3)]) for i in range(12)]
+
+    def replay(seen):
+        def policy(obs):
+            seen.append(obs)
+            return actions[len(seen) - 1]
+        return policy
+
+    deployed, simulated = [], []
+    robot, sensor, joints = mock_robot(SCENE, "1", LIMITS, MockSetup(seed=2))
+    DeployLoop(replay(deployed), "command", SCENE, robot, sensor, joints, Smoother(LIMITS),
+               part=SCENE.part("1")).run(10.0, duration=0.1)
+    env = EnvSpec(scene=scene_to_dict(SCENE), observation="command", smoothing=LIMITS.to_dict()).make()
+    obs, _ = env.reset(seed=2, options={"target": 10.0})
+    act = replay(simulated)
+    for _ in range(len(deployed)):
+        obs, *_ = env.step(act(obs))
+    assert len(deployed) == 10 and np.allclose(np.array(deployed), np.array(simulated), atol=1e-6)
+    assert np.allclose(deployed[1][-2:], actions[0]) and deployed[0][-1] == 1.0  # the held grip, then the sent action

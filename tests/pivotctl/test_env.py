@@ -15,7 +15,8 @@ RANDOMIZED = scene_from_dict({"randomize": {"part_mass": [0.5, 1.5], "latency_ma
 
 
 @pytest.mark.parametrize("kwargs", [{}, {"actuator": "torque"}, {"observation": "paper", "part": "3"},
-                                    {"observation": "part", "scene": RANDOMIZED, "randomize": True}])
+                                    {"observation": "part", "scene": RANDOMIZED, "randomize": True},
+                                    {"observation": "command", "scene": RANDOMIZED, "randomize": True}])
 def test_gymnasium_check_env_passes(kwargs):
     gym_check_env(PivotEnv(**kwargs), skip_render_check=True)
 
@@ -111,3 +112,11 @@ def test_the_part_observation_describes_the_declared_part_where_it_differs_from_
     obs_honest, _ = honest.reset(seed=3, options={"target": 10.0})
     assert obs_told[8] == pytest.approx(declared.mass) and obs_honest[8] == pytest.approx(scene.part("1").mass)
     assert np.array_equal(obs_told[:8], obs_honest[:8])  # the same cell, the same part held
+
+
+def test_the_command_observation_ends_with_the_action_last_sent():
+    env = PivotEnv(observation="command")
+    obs, _ = env.reset(seed=1, options={"target": 10.0})
+    assert obs[-1] == 1.0 and obs[-2] == pytest.approx(obs[5] * 45 / 40, abs=1e-6)  # the hold: arm where it is, closed
+    obs, *_ = env.step(np.array([0.3, 2.0]))
+    assert obs[-2:].tolist() == pytest.approx([0.3, 1.0])  # as sent, clipped as the env clips it

@@ -2,12 +2,14 @@
 
 import math
 
+import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
 from backends.base import State
 from pivotctl import rules
+from pivotctl.scene import load_scene
 
 
 @pytest.mark.parametrize(("target", "band"), [
@@ -105,3 +107,15 @@ def test_full_observation_adds_arm_angle_target_and_fine_error_and_flags_a_drop(
     assert obs[7] == -1.0  # the fine copy of the -15 deg error, clipped at the zone's scale
     assert rules.observation(_state(part_angle=21.5), target=20.0)[7] == pytest.approx(0.5)
     assert all(math.isfinite(v) and abs(v) < 5 for v in obs)
+
+
+def test_the_command_observation_is_the_part_observation_and_the_action_last_sent():
+    state = State(time=0.0, arm_angle=12.0, arm_velocity=3.0, finger_opening=0.1, part_angle=-4.0, part_velocity=-2.0,
+                  held=True)
+    part = load_scene().part("2")
+    command = rules.observation(state, 20.0, "command", part, command=(0.25, -0.5))
+    assert np.array_equal(command[:12], rules.observation(state, 20.0, "part", part))
+    assert command[12:].tolist() == [0.25, -0.5] and len(command) == rules.observation_size("command")
+    assert [e["name"] for e in rules.observation_layout("command")][-2:] == ["arm_command", "grip_command"]
+    with pytest.raises(ValueError, match="action last sent"):
+        rules.observation(state, 20.0, "command", part)

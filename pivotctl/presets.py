@@ -39,6 +39,8 @@ class TrainConfig:
     demos: int = 0
     """Scripted episodes (at random targets) the policy imitates before PPO starts (behaviour
     cloning, :mod:`pivotctl.demos`); 0 starts from a random policy."""
+    demo_epochs: int = 100
+    """Passes over the demonstrations when cloning them before PPO starts."""
     demo_noise: tuple[float, float] = (0.1, 0.03)
     """Standard deviation of the noise on the executed demonstration actions (arm, grip)."""
     demo_anchor: int = 0
@@ -80,7 +82,7 @@ PRESETS: dict[str, TrainConfig] = {
     "smoothed": TrainConfig(demos=180, log_std_init=(-1.5, -3.0)),
     "randomized": TrainConfig(demos=600, demo_anchor=20, log_std_init=(-3.0, -4.5), total_steps=300_000,
                               eval_every=50_000, eval_runs=4, eval_parts=("1", "2", "3")),
-    "deploy": TrainConfig(demos=4000, demo_anchor=20, log_std_init=(-3.0, -4.5), total_steps=300_000,
+    "deploy": TrainConfig(demos=4000, demo_epochs=300, demo_anchor=20, log_std_init=(-3.0, -4.5), total_steps=300_000,
                           eval_every=50_000, eval_runs=4, eval_parts=("1", "2", "3")),
     "smoke": TrainConfig(
         n_envs=2, rollout_steps=512, batch_size=256, n_epochs=2, total_steps=2048, eval_every=1024, eval_runs=1,
@@ -95,9 +97,10 @@ window between turning and dropping is narrow). ``randomized``: for a scene with
 and ``--observation part``: the policy imitates 600 noisy scripted episodes in randomized cells, then
 PPO explores little (arm 0.05, grip 0.011: with more, nearly every training episode dropped the
 part) and imitation steps between its updates hold it near the demonstrations; evaluated on parts
-1-3. ``deploy``: ``randomized`` with 4000 demonstrations, for ``--observation command --smoothing
-ruckig``, the policy trained as it is deployed (cloning 4000 episodes gave 92% of the periodic
-evaluation where 600 gave 78%). ``smoke``: a few thousand
+1-3. ``deploy``: ``randomized`` with 4000 demonstrations cloned in 300 epochs, for ``--observation
+command --smoothing ruckig``, the policy trained as it is deployed (cloning 4000 episodes gave 92% of
+the periodic evaluation where 600 gave 78%; 300 epochs instead of 100 lifted the clone alone from
+83% to 95% of off-grid targets in MuJoCo). ``smoke``: a few thousand
 steps with tiny rollouts, to check the whole pipeline in seconds."""
 
 EVAL_TARGETS: tuple[float, ...] = (-40.0, -30.0, -20.0, -10.0, 0.0, 10.0, 20.0, 30.0, 40.0)

@@ -203,7 +203,7 @@ def _train(spec: EnvSpec, preset: str, config: TrainConfig, seed: int, run_dir: 
         observations, actions = demos.collect(spec, config.demos, seed=50_000 + seed, noise=config.demo_noise)
         imitation = demos.Imitation(model, observations, actions, seed=seed)
         if not resume:
-            loss = imitation.fit()
+            loss = imitation.fit(epochs=config.demo_epochs)
             console.print(f"imitated {config.demos} scripted episodes ({len(actions):,} steps, loss {loss:.4f})")
 
     def record(status: str) -> None:

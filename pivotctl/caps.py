@@ -166,3 +166,17 @@ finger's stroke is a size (m)."""
 
 TOML_BYTES_MAX = 2**20
 """Largest scene or robot limits file read, bytes: the examples are under 1 kB."""
+
+INIT_NOISE_MAX_DEG = 10.0
+"""Largest start perturbation a run file may record, deg (the env's default is 0.5)."""
+
+POLICY_FILE_BYTES_MAX = 64 * 2**20
+"""Largest policy zip or ``policy.onnx`` read, and largest member unpacked from a zip (a cap against
+zip bombs), bytes: the example policies are 30-200 kB."""
+
+POLICY_CONTRACT_BYTES_MAX = 4 * 2**20
+"""Largest exported ``policy.json`` read, bytes (the examples' are under 10 kB)."""
+
+NETWORK_LAYERS_MAX, NETWORK_WIDTH_MAX = 8, 4096
+"""A recorded network: hidden layers, units per layer (the presets use 2-3 layers of 10-64)."""
+

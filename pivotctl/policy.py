@@ -22,16 +22,14 @@ from typing import Any
 
 import numpy as np
 
-from pivotctl import runs, sb3zip
+from pivotctl import caps, runs, sb3zip
 from pivotctl.rules import OBSERVATION_BOUND
 
 EXPORTED_MODEL = "policy.onnx"
 EXPORTED_CONTRACT = "policy.json"
 EXPORT_FORMAT = "pivotctl-policy/1"
-MAX_CONTRACT_BYTES = 4 * 2**20
-"""Largest ``policy.json`` read, bytes."""
-MAX_LAYERS, MAX_WIDTH = 8, 4096
-"""Caps on a recorded network: hidden layers, units per layer (the presets use 2-3 layers of 10-64)."""
+MAX_CONTRACT_BYTES = caps.POLICY_CONTRACT_BYTES_MAX
+MAX_LAYERS, MAX_WIDTH = caps.NETWORK_LAYERS_MAX, caps.NETWORK_WIDTH_MAX
 
 
 class PolicyError(ValueError):

@@ -38,7 +38,7 @@ from typing import Any
 import backends
 import pivotctl
 from backends import ACTUATORS
-from pivotctl import rules
+from pivotctl import caps, rules
 from pivotctl.env import PivotEnv
 from pivotctl.presets import TrainConfig
 from pivotctl.scene import Scene, SceneError, scene_from_dict
@@ -180,10 +180,6 @@ def read_run_file(run_dir: Path) -> dict[str, Any]:
     return data
 
 
-INIT_NOISE_MAX = 10.0
-"""Largest start perturbation a run file may record, deg (the env's default is 0.5)."""
-
-
 def env_spec(run: dict[str, Any]) -> EnvSpec:
     """The env spec recorded in a run file, every field checked (a run file is data from anyone)."""
     try:
@@ -214,8 +210,8 @@ def _check_env_fields(spec: EnvSpec, scene: Scene) -> None:
     lo, hi, limit = *target_range, scene.arm.joint_limit_deg
     if not -limit <= lo <= hi <= limit:
         raise ValueError(f"target_range [{lo}, {hi}] must be increasing and within +-{limit} deg")
-    if not _finite_number(spec.init_noise) or not 0 <= spec.init_noise <= INIT_NOISE_MAX:
-        raise ValueError(f"init_noise must be a number in [0, {INIT_NOISE_MAX:g}] deg, got {spec.init_noise!r}")
+    if not _finite_number(spec.init_noise) or not 0 <= spec.init_noise <= caps.INIT_NOISE_MAX_DEG:
+        raise ValueError(f"init_noise must be a number in [0, {caps.INIT_NOISE_MAX_DEG:g}] deg, got {spec.init_noise!r}")
 
 
 def _finite_number(value: Any) -> bool:
@@ -265,7 +261,7 @@ def read_normalization(path: Path) -> dict[str, float]:
     stats = {}
     for key in NORMALIZATION_FIELDS:
         value = data.get(key)
-        if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        if not _finite_number(value):
             raise RunError(f"{path}: {key} is {value!r}, not a finite number")
         stats[key] = float(value)
     if not (0 < stats["gamma"] <= 1 and stats["epsilon"] > 0 and stats["clip_reward"] > 0

@@ -15,10 +15,9 @@ import zipfile
 from pathlib import Path
 from typing import Any
 
-MAX_FILE_BYTES = 64 * 2**20
-"""Largest policy zip read, bytes (the example policies are 0.1-0.2 MB)."""
-MAX_MEMBER_BYTES = 64 * 2**20
-"""Largest uncompressed member read from it, bytes (a cap against zip bombs)."""
+from pivotctl import caps
+
+MAX_FILE_BYTES = MAX_MEMBER_BYTES = caps.POLICY_FILE_BYTES_MAX
 DATA = "data"
 POLICY_WEIGHTS = "policy.pth"
 OPTIMIZER_STATE = "policy.optimizer.pth"

@@ -324,8 +324,9 @@ def train(
     backend: Annotated[str, typer.Option(help="Simulator backend, or several comma-separated: the training envs "
                                                "take them in turn, the first is evaluated on.")] = "mujoco",
     observation: Annotated[str, typer.Option(help="Observation: full, paper (eq. 2 exactly), part (full with the "
-                                                   "part's mass and size, and the error per zone half-width) or "
-                                                   "command (part with the action last sent).")] = "full",
+                                                   "part's mass and size, and the error per zone half-width), "
+                                                   "command (part with the action last sent) or integral "
+                                                   "(command with the error's integral).")] = "full",
     smoothing: SmoothingOption = "none",
     robot: RobotOption = None,
     envs: Annotated[int | None, typer.Option(help="Parallel in-process envs (the preset's by default).")] = None,
@@ -749,11 +750,11 @@ def deploy(
 
     Examples:
 
-        pivotctl deploy examples/policy-smoothed-part1 --target 30
+        pivotctl deploy examples/policy-deploy/export --target 30
 
-        pivotctl deploy examples/policy-smoothed-part1 --target -20 --realtime --latency 2 --json
+        pivotctl deploy examples/policy-deploy --target -20 --part 3 --realtime --latency 2 --json
 
-        pivotctl deploy examples/policy-smoothed-part1 --target 25 --record deploy.rrd
+        pivotctl deploy examples/policy-deploy/export --target 25 --record deploy.rrd
 
         pivotctl deploy runs/a --target 10 --plant pybullet --sensor-noise 0.2 --sensor-delay 5
     """

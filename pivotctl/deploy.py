@@ -180,6 +180,8 @@ class DeployLoop:
         self._target = np.zeros(len(JOINTS))
         self._command = (0.0, 1.0)
         """The action last given to the smoother (the ``command`` observation's last two values)."""
+        self._error_integral = 0.0
+        """The observed error summed over the control steps (the ``integral`` observation's last value)."""
         self.sent: list[np.ndarray] = []
         """The setpoints streamed, after the held one the stream started from."""
         self.compute_times: list[float] = []
@@ -236,7 +238,7 @@ class DeployLoop:
         self._target = start.commanded.copy()
         arm, grip = self.joints.to_command(start.commanded)
         self._command = (arm / self.scene.arm.joint_limit_deg, 2.0 * grip - 1.0)  # the held setpoint, as an action
-        hold = 0
+        hold, self._error_integral = 0, 0.0
         for step in range(math.ceil(duration / scene.sim.control_dt) + 1):
             state = self._observe()
             self._record(step, state, target)
@@ -249,7 +251,9 @@ class DeployLoop:
                 return "success"
             if step * scene.sim.control_dt >= duration:
                 break
-            self._act(rules.observation(state, target, self.observation, self.part, command=self._command))
+            self._error_integral = rules.integrate_error(self._error_integral, error, scene.sim.control_dt)
+            self._act(rules.observation(state, target, self.observation, self.part, command=self._command,
+                                        error_integral=self._error_integral))
             for _ in range(self.cycles_per_step):
                 self._cycle()
             self._steps = step + 1

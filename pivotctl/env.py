@@ -98,6 +98,7 @@ class PivotEnv(gym.Env):
         self._steps = 0
         self._hold = 0
         self._worst_error = 0.0
+        self._error_integral = 0.0
         self.state: State | None = None
         """The cell's state after the latest reset or step."""
         self.smoother: Smoother | None = None
@@ -124,7 +125,7 @@ class PivotEnv(gym.Env):
         if self.smoother is not None:
             self.smoother.reset(self._joints.from_command(*self.sim.commanded))
         error = rules.angle_error(state.part_angle, self.target)
-        self._steps, self._hold, self._worst_error = 0, 0, abs(error)
+        self._steps, self._hold, self._worst_error, self._error_integral = 0, 0, abs(error), 0.0
         return self._observation(state), self._info(state, error)
 
     def _redraw(self) -> None:
@@ -142,12 +143,15 @@ class PivotEnv(gym.Env):
         return self._pending.maxlen - 1
 
     def _observation(self, state: State) -> np.ndarray:
+        """The observation of ``state``, once per reset or step: it also adds the observed error to the integral."""
         noise = self.scene.randomize.observation_noise if self.randomize else 0.0
         if noise:
             arm, part = self.np_random.normal(0.0, noise, size=2)
             state = dataclasses.replace(state, arm_angle=state.arm_angle + arm, part_angle=state.part_angle + part)
+        observed = rules.angle_error(state.part_angle, self.target)
+        self._error_integral = rules.integrate_error(self._error_integral, observed, self.scene.sim.control_dt)
         return rules.observation(state, self.target, self.observation_mode, self.declared_part or self.part,
-                                 command=self._pending[-1])
+                                 command=self._pending[-1], error_integral=self._error_integral)
 
     def step(self, action):
         arm, grip = float(action[0]), float(action[1])

@@ -14,8 +14,8 @@ import numpy as np
 from backends.base import State
 from pivotctl.scene import Part
 
-ObservationMode = Literal["paper", "full", "part", "command"]
-OBSERVATION_MODES: tuple[ObservationMode, ...] = ("paper", "full", "part", "command")
+ObservationMode = Literal["paper", "full", "part", "command", "integral"]
+OBSERVATION_MODES: tuple[ObservationMode, ...] = ("paper", "full", "part", "command", "integral")
 
 SUCCESS_REWARD = 10.0
 """Paid once when the part has stayed in the zone for the hold time; the episode then ends."""
@@ -31,6 +31,18 @@ _SCALE_SIZE = 1 / 0.2
 """Part dimensions per 0.2 m in the ``part`` observation."""
 OBSERVATION_BOUND = 10.0
 """Scaled observations are clipped to +- this (2000 deg/s, 450 deg), reached only by a falling part."""
+_SCALE_INTEGRAL = 1 / 22.5
+"""The error integral per 22.5 deg s: the scripted teacher's push, which sums 0.02 deg per degree of error
+and 10 ms control step (2 deg per deg s), then reads in the arm angle's units (per 45 deg)."""
+INTEGRAL_BOUND = OBSERVATION_BOUND / _SCALE_INTEGRAL
+"""The error integral is held within +- this (225 deg s), so that it never winds up beyond what the
+observation shows."""
+
+
+def integrate_error(integral: float, error: float, dt: float) -> float:
+    """The error integral after a control step of ``dt`` s observed ``error`` (deg): summed, held within
+    +-:data:`INTEGRAL_BOUND` deg s (anti-windup)."""
+    return min(max(integral + error * dt, -INTEGRAL_BOUND), INTEGRAL_BOUND)
 
 
 def success_band(target: float) -> float:
@@ -103,7 +115,7 @@ def angle_error(part_angle: float, target: float) -> float:
 
 def observation_size(mode: ObservationMode) -> int:
     """Length of the observation vector in ``mode``."""
-    return {"paper": 5, "full": 8, "part": 12, "command": 14}[mode]
+    return {"paper": 5, "full": 8, "part": 12, "command": 14, "integral": 15}[mode]
 
 
 def observation_layout(mode: ObservationMode) -> list[dict[str, object]]:
@@ -116,17 +128,20 @@ def observation_layout(mode: ObservationMode) -> list[dict[str, object]]:
     if mode != "paper":
         layout += [("arm_angle", "deg", _SCALE_ANGLE), ("target", "deg", _SCALE_ANGLE),
                    ("fine_error", "deg, clipped to +-1 after scaling", 1 / _FINE_ERROR)]
-    if mode in ("part", "command"):
+    if mode in ("part", "command", "integral"):
         layout += [("part_mass", "kg", 1.0), ("part_length", "m", _SCALE_SIZE), ("part_width", "m", _SCALE_SIZE),
                    ("zone_error", f"half-widths of the success zone, clipped to +-{_ZONE_CLIP:g}", 1.0)]
-    if mode == "command":
+    if mode in ("command", "integral"):
         layout += [("arm_command", "the arm action last sent, in [-1, 1]", 1.0),
                    ("grip_command", "the grip action last sent, in [-1, 1]", 1.0)]
+    if mode == "integral":
+        layout += [("error_integral", "deg s: the observed error summed over the episode's control steps so far, "
+                    f"times the control step, held within +-{INTEGRAL_BOUND:g}", _SCALE_INTEGRAL)]
     return [{"name": name, "unit": unit, "scale": scale, "clip": OBSERVATION_BOUND} for name, unit, scale in layout]
 
 
 def observation(state: State, target: float, mode: ObservationMode = "full", part: Part | None = None,
-                command: tuple[float, float] | None = None) -> np.ndarray:
+                command: tuple[float, float] | None = None, error_integral: float | None = None) -> np.ndarray:
     """The observation vector, scaled to order one.
 
     ``paper`` is eq. 2: ``[theta_part - theta_tgt, d_dist, theta_dot_grp, theta_dot_part, drop]``.
@@ -149,6 +164,13 @@ def observation(state: State, target: float, mode: ObservationMode = "full", par
     controller that holds a clamp, or sums a push, acts on what it commanded before; without it such
     behaviour is not a function of the observation, and a memoryless policy cannot imitate it (the
     scripted teacher's grip was cloned to an RMS error of 0.12 without it, 0.047 with it).
+
+    ``integral`` appends to ``command`` the integral of the observed error over the episode so far
+    (:func:`integrate_error`, per 22.5 deg s): the state of a PI controller. The scripted teacher
+    pushes the arm by a sum of 0.02 deg per degree of error and step until the part breaks free of
+    friction; a policy that must rebuild that sum from the command it last sent needs it to a hundredth
+    of a degree, and a clone settled instead where its output met its input, the part stuck 1-4 deg
+    short of small targets. Given the integral, the push is a plain function of the observation.
     """
     values = [
         angle_error(state.part_angle, target) * _SCALE_ANGLE,
@@ -160,15 +182,19 @@ def observation(state: State, target: float, mode: ObservationMode = "full", par
     if mode != "paper":
         error = values[0] / _SCALE_ANGLE
         values += [state.arm_angle * _SCALE_ANGLE, target * _SCALE_ANGLE, min(max(error / _FINE_ERROR, -1.0), 1.0)]
-    if mode in ("part", "command"):
+    if mode in ("part", "command", "integral"):
         if part is None:
             raise ValueError(f"the {mode!r} observation needs the part held")
         zone = min(max(error / success_band(target), -_ZONE_CLIP), _ZONE_CLIP)
         values += [part.mass, part.length * _SCALE_SIZE, part.width * _SCALE_SIZE, zone]
-    if mode == "command":
+    if mode in ("command", "integral"):
         if command is None:
-            raise ValueError("the 'command' observation needs the action last sent")
+            raise ValueError(f"the {mode!r} observation needs the action last sent")
         values += [*command]
+    if mode == "integral":
+        if error_integral is None:
+            raise ValueError("the 'integral' observation needs the error integral")
+        values.append(error_integral * _SCALE_INTEGRAL)
     bound = OBSERVATION_BOUND
     return np.array([min(max(v, -bound), bound) for v in values], dtype=np.float32)
 

@@ -16,7 +16,8 @@ RANDOMIZED = scene_from_dict({"randomize": {"part_mass": [0.5, 1.5], "latency_ma
 
 @pytest.mark.parametrize("kwargs", [{}, {"actuator": "torque"}, {"observation": "paper", "part": "3"},
                                     {"observation": "part", "scene": RANDOMIZED, "randomize": True},
-                                    {"observation": "command", "scene": RANDOMIZED, "randomize": True}])
+                                    {"observation": "command", "scene": RANDOMIZED, "randomize": True},
+                                    {"observation": "integral", "scene": RANDOMIZED, "randomize": True}])
 def test_gymnasium_check_env_passes(kwargs):
     gym_check_env(PivotEnv(**kwargs), skip_render_check=True)
 
@@ -120,3 +121,17 @@ def test_the_command_observation_ends_with_the_action_last_sent():
     assert obs[-1] == 1.0 and obs[-2] == pytest.approx(obs[5] * 45 / 40, abs=1e-6)  # the hold: arm where it is, closed
     obs, *_ = env.step(np.array([0.3, 2.0]))
     assert obs[-2:].tolist() == pytest.approx([0.3, 1.0])  # as sent, clipped as the env clips it
+
+
+def test_the_integral_observation_sums_the_observed_error_from_the_reset_on():
+    env = PivotEnv(observation="integral")
+    dt = env.scene.sim.control_dt
+    obs, _ = env.reset(seed=1, options={"target": 10.0})
+    total = obs[0] * 45 * dt
+    assert obs[-1] * 22.5 == pytest.approx(total, rel=1e-5)
+    for _ in range(5):
+        obs, *_ = env.step(np.array([0.0, 1.0]))
+        total += obs[0] * 45 * dt
+    assert obs[-1] * 22.5 == pytest.approx(total, rel=1e-4) and total < -0.5  # the part short of +10 deg all along
+    obs, _ = env.reset(seed=2, options={"target": -10.0})
+    assert obs[-1] * 22.5 == pytest.approx(obs[0] * 45 * dt, rel=1e-5)  # a new episode starts a new sum

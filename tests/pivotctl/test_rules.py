@@ -119,3 +119,25 @@ def test_the_command_observation_is_the_part_observation_and_the_action_last_sen
     assert [e["name"] for e in rules.observation_layout("command")][-2:] == ["arm_command", "grip_command"]
     with pytest.raises(ValueError, match="action last sent"):
         rules.observation(state, 20.0, "command", part)
+
+
+def test_the_integral_observation_is_the_command_observation_and_the_error_integral_per_22_5_deg_s():
+    state = State(time=0.0, arm_angle=12.0, arm_velocity=3.0, finger_opening=0.1, part_angle=-4.0, part_velocity=-2.0,
+                  held=True)
+    part = load_scene().part("1")
+    obs = rules.observation(state, 20.0, "integral", part, command=(0.25, -0.5), error_integral=-4.5)
+    assert np.array_equal(obs[:14], rules.observation(state, 20.0, "command", part, command=(0.25, -0.5)))
+    assert obs[14] == pytest.approx(-0.2) and len(obs) == rules.observation_size("integral")
+    layout = rules.observation_layout("integral")
+    assert layout[-1]["name"] == "error_integral" and layout[-1]["scale"] == pytest.approx(1 / 22.5)
+    with pytest.raises(ValueError, match="error integral"):
+        rules.observation(state, 20.0, "integral", part, command=(0.25, -0.5))
+
+
+def test_the_error_integral_sums_error_times_step_and_does_not_wind_up_past_its_bound():
+    assert rules.integrate_error(1.0, -20.0, 0.01) == pytest.approx(0.8)
+    wound = 0.0
+    for _ in range(100_000):
+        wound = rules.integrate_error(wound, 40.0, 0.01)
+    assert wound == rules.INTEGRAL_BOUND  # held at the bound that the observation can show
+    assert rules.integrate_error(wound, -40.0, 0.01) == pytest.approx(rules.INTEGRAL_BOUND - 0.4)  # and unwinds at once

@@ -10,6 +10,9 @@ for many parts (the ``randomized`` preset).
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Sequence
+
 import numpy as np
 import torch
 from stable_baselines3 import PPO
@@ -18,21 +21,25 @@ from pivotctl.runs import EnvSpec
 from pivotctl.scripted import ScriptedController
 
 
-def collect(spec: EnvSpec, episodes: int, seed: int, noise: tuple[float, float] = (0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
+def collect(spec: EnvSpec, episodes: int, seed: int, noise: tuple[float, float] = (0.0, 0.0),
+            backends: Sequence[str] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Observations and scripted actions from ``episodes`` episodes at targets drawn across the range.
 
     The episodes run in the cells training draws (a part, frictions and gains per episode if the scene
-    randomizes), and the controller loosens the grip for the part each one holds.
+    randomizes), and the controller loosens the grip for the part each one holds. With ``backends``,
+    episode ``i`` runs on ``backends[i % len(backends)]``, as the training envs take them in turn.
 
     With ``noise`` (standard deviations per action), the env is driven by the scripted action plus
     noise while the clean action is recorded (DART): the demonstrations then also show how to
     recover from the small mistakes an imitating policy makes.
     """
-    env = spec.make(randomize=True)
+    names = tuple(backends or (spec.backend,))
+    envs = [dataclasses.replace(spec, backend=name).make(randomize=True) for name in names]
     rng = np.random.default_rng(seed)
     observations, actions = [], []
     try:
         for i in range(episodes):
+            env = envs[i % len(envs)]
             obs, _ = env.reset(seed=seed + i)
             controller = ScriptedController.for_env(env)
             controller.reset(env.target)
@@ -45,7 +52,8 @@ def collect(spec: EnvSpec, episodes: int, seed: int, noise: tuple[float, float] 
                 obs, _, terminated, truncated, _ = env.step(executed)
                 done = terminated or truncated
     finally:
-        env.close()
+        for env in envs:
+            env.close()
     return np.array(observations), np.array(actions)
 
 

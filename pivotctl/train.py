@@ -200,7 +200,8 @@ def _train(spec: EnvSpec, preset: str, config: TrainConfig, seed: int, run_dir: 
         model, provenance = _new_model(venv, config, seed, run_dir), {"command": command, "resumes": []}
     imitation = None
     if config.demos and (not resume or config.demo_anchor):  # a resumed anchor collects the same episodes again
-        observations, actions = demos.collect(spec, config.demos, seed=50_000 + seed, noise=config.demo_noise)
+        observations, actions = demos.collect(spec, config.demos, seed=50_000 + seed, noise=config.demo_noise,
+                                              backends=config.train_backends)
         imitation = demos.Imitation(model, observations, actions, seed=seed)
         if not resume:
             loss = imitation.fit(epochs=config.demo_epochs)

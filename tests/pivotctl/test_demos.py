@@ -30,6 +30,14 @@ def test_noisy_demonstrations_visit_other_states_but_record_clean_actions():
     assert np.abs(actions).max() <= 1.0
 
 
+def test_demonstrations_take_the_backends_in_turn_as_the_training_envs_do():
+    turns, _ = collect(SMOOTHED, 2, seed=4, backends=("mujoco", "pybullet"))
+    mujoco, _ = collect(SMOOTHED, 1, seed=4)
+    pybullet, _ = collect(dataclasses.replace(SMOOTHED, backend="pybullet"), 1, seed=5)  # episode 1 has seed 4 + 1
+    assert np.array_equal(turns, np.concatenate([mujoco, pybullet]))
+    assert not np.array_equal(mujoco[:len(pybullet)], pybullet[:len(mujoco)])  # the simulators differ
+
+
 def test_cloning_fits_the_policy_mean_to_the_demonstrations(tmp_path):
     torch.manual_seed(0)
     observations, actions = collect(SMOOTHED, 3, seed=1)

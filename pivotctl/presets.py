@@ -60,8 +60,9 @@ class TrainConfig:
     """Catalog parts of the periodic evaluation; None: the run's own part."""
     train_backends: tuple[str, ...] | None = None
     """Backends the training envs take in turn (env i runs on ``train_backends[i % len]``), so that
-    the policy meets each simulator's contact model; None: the env spec's backend alone. The periodic
-    evaluation and the demonstrations use the env spec's backend."""
+    the policy meets each simulator's contact model, and so do the demonstrations (episode i on
+    ``train_backends[i % len]``); None: the env spec's backend alone. The periodic evaluation uses the
+    env spec's backend."""
     checkpoint_every: int = 200_000
     """Env steps between checkpoints."""
 
@@ -82,8 +83,8 @@ PRESETS: dict[str, TrainConfig] = {
     "smoothed": TrainConfig(demos=180, log_std_init=(-1.5, -3.0)),
     "randomized": TrainConfig(demos=600, demo_anchor=20, log_std_init=(-3.0, -4.5), total_steps=300_000,
                               eval_every=50_000, eval_runs=4, eval_parts=("1", "2", "3")),
-    "deploy": TrainConfig(demos=4000, demo_epochs=300, demo_anchor=20, log_std_init=(-3.0, -4.5), total_steps=300_000,
-                          eval_every=50_000, eval_runs=4, eval_parts=("1", "2", "3")),
+    "deploy": TrainConfig(demos=2000, demo_noise=(0.1, 0.01), demo_anchor=20, log_std_init=(-3.0, -4.5),
+                          total_steps=50_000, eval_every=25_000, eval_runs=4, eval_parts=("1", "2", "3")),
     "smoke": TrainConfig(
         n_envs=2, rollout_steps=512, batch_size=256, n_epochs=2, total_steps=2048, eval_every=1024, eval_runs=1,
         checkpoint_every=1024,
@@ -97,10 +98,16 @@ window between turning and dropping is narrow). ``randomized``: for a scene with
 and ``--observation part``: the policy imitates 600 noisy scripted episodes in randomized cells, then
 PPO explores little (arm 0.05, grip 0.011: with more, nearly every training episode dropped the
 part) and imitation steps between its updates hold it near the demonstrations; evaluated on parts
-1-3. ``deploy``: ``randomized`` with 4000 demonstrations cloned in 300 epochs, for ``--observation
-command --smoothing ruckig``, the policy trained as it is deployed (cloning 4000 episodes gave 92% of
-the periodic evaluation where 600 gave 78%; 300 epochs instead of 100 lifted the clone alone from
-83% to 95% of off-grid targets in MuJoCo). ``smoke``: a few thousand
+1-3. ``deploy``: for ``--observation integral --smoothing ruckig --backend mujoco,pybullet``, the policy
+trained as it is deployed: it distils the scripted teacher (which knows the part each randomized
+cell holds) from 2000 demonstrations on both simulators, then PPO fine-tunes it for 50 000 steps with
+imitation steps between updates. Given the error's integral, the clone alone pivots every part to every
+target of the periodic evaluation; longer PPO cost PyBullet's light part 2 its grip (seed 2: 98.0% of
+fine off-grid targets in PyBullet after 50 000 steps, 88.7% after 300 000, while MuJoCo's periodic
+evaluation stayed at 100%). The grip's demonstration noise is 0.01 rather than 0.03: part 2, the
+lightest, drops in PyBullet once its grip is 0.02 looser than the teacher's, and with noise of 0.03 on
+the grip the clone of seed 0 dropped it at +1 to +5 deg (95.8% of the fine off-grid targets; 99.7%
+with 0.01). ``smoke``: a few thousand
 steps with tiny rollouts, to check the whole pipeline in seconds."""
 
 EVAL_TARGETS: tuple[float, ...] = (-40.0, -30.0, -20.0, -10.0, 0.0, 10.0, 20.0, 30.0, 40.0)

@@ -41,7 +41,7 @@ def export(
 
         pivotctl export runs/position-part1-seed0/best.zip --out exported/best
 
-        pivotctl deploy examples/policy-smoothed-part1/export --target 20
+        pivotctl deploy examples/policy-deploy/export --target 20
     """
     from pivotctl.export import export_policy
     from pivotctl.policy import load_policy

@@ -31,10 +31,20 @@ from robots.sensor import PartReading, PartSensor
 from robots.smoother import Smoother
 
 runner = CliRunner()
-EXAMPLE = str(Path(__file__).parents[2] / "examples" / "policy-smoothed-part1")
-"""The example policy trained with ruckig smoothing, as it is deployed."""
+EXAMPLE = str(Path(__file__).parents[2] / "examples" / "policy-deploy")
+"""The example policy to deploy, trained through ruckig as it is deployed."""
 SCENE = load_scene()
 LIMITS = cell_limits(SCENE)
+
+
+@pytest.fixture(autouse=True)
+def sigint_as_in_a_terminal():
+    """SIGINT with Python's own handler, as in a terminal: a shell without job control starts background
+    jobs with SIGINT ignored, and deploy leaves an ignored signal ignored, so a suite run that way would
+    never see the Ctrl-C these tests press."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
 
 
 def loop(policy, setup: MockSetup | None = None):
@@ -396,7 +406,7 @@ def test_the_brake_is_bounded_in_time():
 
 @pytest.mark.parametrize(("change", "message"), [
     (lambda env: env["scene"]["sim"].update(control_dt=0.02), "control_dt: trained 0.01, requested 0.02"),
-    (lambda env: env.update(observation="paper"), "observation: trained 'full', requested 'paper'"),
+    (lambda env: env.update(observation="paper"), "observation: trained 'integral', requested 'paper'"),
 ], ids=["control_dt", "observation"])
 def test_deploy_refuses_a_run_file_whose_env_breaks_the_policy_contract(tmp_path, change, message):
     run_dir = tmp_path / "policy"
@@ -444,8 +454,10 @@ def test_deploy_help_says_the_brake_is_bounded_and_ignores_ctrl_c():
     assert f"the brake takes at most {BRAKE_TIME:g} s and ignores further Ctrl-C" in text
 
 
-def test_a_command_observing_policy_sees_the_action_it_last_sent_as_in_training():
-    """In lock-step, deploy and the smoothed env show a policy the same observations, command included."""
+@pytest.mark.parametrize("observation", ["command", "integral"])
+def test_a_command_observing_policy_sees_the_action_it_last_sent_as_in_training(observation):
+    """In lock-step, deploy and the smoothed env show a policy the same observations, command and error
+    integral included."""
     actions = [np.array([0.1 * (i % 5) - 0.2, 0.8 - 0.05 * (i % 3)]) for i in range(12)]
 
     def replay(seen):
@@ -456,12 +468,15 @@ def test_a_command_observing_policy_sees_the_action_it_last_sent_as_in_training(
 
     deployed, simulated = [], []
     robot, sensor, joints = mock_robot(SCENE, "1", LIMITS, MockSetup(seed=2))
-    DeployLoop(replay(deployed), "command", SCENE, robot, sensor, joints, Smoother(LIMITS),
+    DeployLoop(replay(deployed), observation, SCENE, robot, sensor, joints, Smoother(LIMITS),
                part=SCENE.part("1")).run(10.0, duration=0.1)
-    env = EnvSpec(scene=scene_to_dict(SCENE), observation="command", smoothing=LIMITS.to_dict()).make()
+    env = EnvSpec(scene=scene_to_dict(SCENE), observation=observation, smoothing=LIMITS.to_dict()).make()
     obs, _ = env.reset(seed=2, options={"target": 10.0})
     act = replay(simulated)
     for _ in range(len(deployed)):
         obs, *_ = env.step(act(obs))
     assert len(deployed) == 10 and np.allclose(np.array(deployed), np.array(simulated), atol=1e-6)
-    assert np.allclose(deployed[1][-2:], actions[0]) and deployed[0][-1] == 1.0  # the held grip, then the sent action
+    commands = slice(12, 14)
+    assert np.allclose(deployed[1][commands], actions[0]) and deployed[0][13] == 1.0  # the held grip, then the sent action
+    if observation == "integral":
+        assert deployed[-1][-1] < deployed[0][-1] < 0  # the part short of +10 deg: the integral falls

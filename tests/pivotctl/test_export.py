@@ -19,7 +19,7 @@ from pivotctl.rules import success_band
 
 runner = CliRunner()
 EXAMPLES = Path(__file__).parents[2] / "examples"
-POLICIES = ("policy-position-part1", "policy-randomized", "policy-smoothed-part1")
+POLICIES = ("policy-deploy", "policy-position-part1", "policy-randomized", "policy-smoothed-part1")
 
 
 @pytest.fixture(scope="module", params=POLICIES)

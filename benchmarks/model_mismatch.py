@@ -11,9 +11,14 @@ ruckig smoothing (as a robot receives setpoints), on both simulators, parts 1-3,
 - the scripted controller given the true cell (the oracle).
 
 Prints success per controller, cell and backend, the learned policy's lead over the scripted
-controller that believes the nominal cell, and a markdown table.
+controller that believes the nominal cell, and a markdown table; draws the paper's Fig. 4 for the
+mismatched cells (``--plot``, default ``model_mismatch.png`` in the results folder): a panel per cell
+and simulator, four to a row (each cell's MuJoCo and PyBullet panels side by side), each controller's
+final error against target (mean and standard deviation over the runs and parts, pooled from the
+sweeps' ``results.json``), the success zone shaded, targets with drops marked, each controller's
+success rate on that cell and simulator in the legend.
 
-    python benchmarks/model_mismatch.py [--policy examples/policy-randomized] [--runs 3] [--cells all]
+    python benchmarks/model_mismatch.py [--policy examples/policy-randomized] [--runs 3] [--cells all] [--plot FILE.png]
 """
 
 from __future__ import annotations
@@ -26,6 +31,11 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+import matplotlib
+from cycler import cycler
+
+from pivotctl.plots import error_grid, pooled_over_parts
 
 TARGETS = "-37,-29,-21,-13,-5,3,11,19,27,35"
 """Off the 10-degree grid that training evaluates on."""
@@ -44,6 +54,11 @@ CELLS: dict[str, dict[str, float]] = {
 }
 """Factors on the nominal cell (training ranges: mass 0.4-1.6, width 0.8-1.9, sliding 0.8-1.2,
 torsional 0.5-2, gains 0.8-1.2)."""
+BACKEND_NAMES = {"mujoco": "MuJoCo", "pybullet": "PyBullet"}
+COLOURS = ["tab:blue", "tab:orange", "tab:purple"]
+"""One per controller, apart from the drop marker's red and the success zone's green."""
+DODGE = 1.0
+"""Offset between the controllers' series along the target axis in the plot, deg."""
 
 
 def scene_toml(factors: dict[str, float]) -> str:
@@ -68,13 +83,39 @@ def evaluate(source: list[str], scene: Path, runs: int, out: Path) -> dict:
     return json.loads((out / "results.json").read_text())
 
 
+def plot(reports: dict[str, dict[str, dict]], out: Path, runs: int, columns: int = 4) -> Path:
+    """Fig. 4 for the mismatched cells from the sweeps' reports (``reports[cell][controller]``): a panel
+    per cell and simulator, a series per controller pooled over the parts; writes ``out``."""
+    panels: dict[str, dict[str, list[dict]]] = {}
+    for name, by_controller in reports.items():
+        for i, (label, report) in enumerate(by_controller.items()):
+            rates = report["summary"]["per_backend"]
+            offset = DODGE * (i - (len(by_controller) - 1) / 2)
+            for cell in pooled_over_parts(report["cells"]):
+                backend = cell["backend"]
+                series = panels.setdefault(f"{name}: {BACKEND_NAMES.get(backend, backend)}", {})
+                series.setdefault(f"{label}: {rates[backend]:.1%} success", []).append(
+                    dict(cell, target=cell["target"] + offset))
+    title = (f"Model mismatch through ruckig: final error against target, mean and std over {runs} run(s) x parts 1-3 "
+             f"per target\n(controllers offset by {DODGE:g} deg along the target axis, so their error bars stay apart)")
+    with matplotlib.rc_context({"axes.prop_cycle": cycler(color=COLOURS)}):
+        return error_grid(panels, out, title, columns)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--policy", default="examples/policy-randomized")
     parser.add_argument("--runs", type=int, default=3, help="runs per cell")
     parser.add_argument("--cells", default="all", help="comma-separated names of CELLS, or all")
+    parser.add_argument("--plot", type=Path, default=None,
+                        help="PNG file for the Fig. 4-style plot (default: model_mismatch.png in the results folder)")
     args = parser.parse_args()
     chosen = list(CELLS) if args.cells == "all" else args.cells.split(",")
+    unknown = [name for name in chosen if name not in CELLS]
+    if unknown:
+        parser.error(f"unknown cells {unknown}; choose from {list(CELLS)}")
+    if args.plot is not None and args.plot.suffix.lower() != ".png":
+        parser.error(f"--plot must name a .png file, got {args.plot}")
     work = Path(tempfile.mkdtemp(prefix="mismatch-"))
     nominal = work / "nominal.toml"
     nominal.write_text("# the default cell\n")
@@ -88,6 +129,7 @@ def main() -> None:
     table = ["| cell | " + " | ".join(f"{c} MuJoCo | {c} PyBullet" for c in controllers) + " |",
              "| --- |" + " --- | --- |" * len(controllers)]
     totals: dict[str, dict[str, list[float]]] = {c: {"mujoco": [], "pybullet": []} for c in controllers}
+    reports: dict[str, dict[str, dict]] = {}
     for name in chosen:
         scene = work / f"{name.replace(' ', '_')}.toml"
         scene.write_text(scene_toml(CELLS[name]))
@@ -95,6 +137,7 @@ def main() -> None:
         for label, source in controllers.items():
             start = time.perf_counter()
             report = evaluate(source, scene, args.runs, work / f"{scene.stem}-{label.split()[0]}{len(row)}")
+            reports.setdefault(name, {})[label] = report
             per_backend = report["summary"]["per_backend"]
             for backend, rate in per_backend.items():
                 totals[label][backend].append(rate)
@@ -111,6 +154,9 @@ def main() -> None:
         f"{b} {100 * (sum(learned[b]) - sum(believing[b])) / len(learned[b]):+.1f} pp" for b in learned))
     print("\n".join(table))
     print(f"results in {work}")
+    out = args.plot or work / "model_mismatch.png"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    print(f"plot in {plot(reports, out, args.runs)}")
 
 
 if __name__ == "__main__":

@@ -94,6 +94,29 @@ def error_rows(rows: Mapping[str, Mapping[str, Mapping[str, Sequence[Mapping]]]]
     return out
 
 
+def error_grid(panels: Mapping[str, Mapping[str, Sequence[Mapping]]], out: Path, title: str, columns: int = 2) -> Path:
+    """:func:`error_vs_target` with its panels in a grid ``columns`` wide, filled row by row (say a panel
+    per cell and simulator); all panels share the error axis, for comparison. Writes a PNG to ``out``."""
+    if not panels or columns < 1:
+        raise ValueError(f"a grid needs panels and at least one column, got {len(panels)} and {columns}")
+    columns = min(columns, len(panels))
+    rows = -(-len(panels) // columns)
+    fig, axes = plt.subplots(rows, columns, figsize=(6 * columns, 4.2 * rows), dpi=120, sharey=True, squeeze=False,
+                             layout="constrained")
+    for ax, (name, series) in zip(axes.flat, panels.items(), strict=False):
+        _error_panel(ax, series)
+        ax.set_title(name)
+    for ax in axes.flat[len(panels):]:
+        ax.set_visible(False)
+    for row_axes in axes:
+        row_axes[0].set_ylabel("final error theta_part - theta_tgt (deg)")
+    fig.suptitle(title)
+    out = Path(out)
+    fig.savefig(out)
+    plt.close(fig)
+    return out
+
+
 def _error_panel(ax: plt.Axes, series: Mapping[str, Sequence[Mapping]]) -> None:
     targets = [c["target"] for cells in series.values() for c in cells]
     grid = np.linspace(min(targets), max(targets), 400)
@@ -130,3 +153,29 @@ def errors_by_policy(reports: Sequence[Mapping], labels: Sequence[str], part: st
             if cell["part"] == part:
                 panels.setdefault(cell["backend"], {}).setdefault(label, []).append(cell)
     return panels
+
+
+def pooled_over_parts(cells: Sequence[Mapping]) -> list[dict]:
+    """Sweep cells (``pivotctl eval`` results) of several parts pooled into one per backend and target.
+
+    Each pooled cell holds all the runs of the cells it pools: ``runs``, the run-weighted
+    ``success_rate`` and ``drop_rate``, and the mean and (population) standard deviation of the final
+    error over those runs, exactly as if it had been one cell, from each cell's own mean and std.
+    Pooled cells keep the order of their first cell; ``parts`` names the parts pooled.
+    """
+    groups: dict[tuple[str, float], list[Mapping]] = {}
+    for cell in cells:
+        groups.setdefault((cell["backend"], cell["target"]), []).append(cell)
+    pooled = []
+    for (backend, target), group in groups.items():
+        n = np.array([c["runs"] for c in group], dtype=float)
+        mean = np.array([c["error_mean"] for c in group])
+        std = np.array([c["error_std"] for c in group])
+        total = n.sum()
+        pooled_mean = float(np.dot(n, mean) / total)
+        second_moment = float(np.dot(n, std**2 + mean**2) / total)
+        pooled.append({"backend": backend, "target": target, "parts": [c["part"] for c in group], "runs": int(total),
+                       "success_rate": float(np.dot(n, [c["success_rate"] for c in group]) / total),
+                       "drop_rate": float(np.dot(n, [c["drop_rate"] for c in group]) / total),
+                       "error_mean": pooled_mean, "error_std": float(np.sqrt(max(second_moment - pooled_mean**2, 0.0)))})
+    return pooled

@@ -75,17 +75,19 @@ class PeriodicEval(BaseCallback):
     so far (highest success, then lowest error) as ``best.zip`` beside the latest. With
     ``stop_at``, learning ends once an evaluation reaches that success rate. With ``at_start``, a
     fresh run is also evaluated before its first step (a policy pretrained on demonstrations).
-    ``parts`` evaluates on each of these catalog parts (by default the run's own).
+    ``parts`` evaluates on each of these catalog parts (by default the run's own), and ``backends`` on
+    each of these simulators (by default the run's own): a policy trained on both is judged on both.
     """
 
     FIELDS = ("step", "wall_time", "episodes", "success_rate", "drop_rate", "mean_abs_error", "mean_steps_to_success")
 
     def __init__(self, spec: EnvSpec, run_dir: Path, targets: Sequence[float], runs_per_target: int, every: int,
                  seed: int = 0, stop_at: float | None = None, at_start: bool = False,
-                 parts: Sequence[str] | None = None) -> None:
+                 parts: Sequence[str] | None = None, backends: Sequence[str] | None = None) -> None:
         super().__init__()
         self.at_start = at_start
         self.parts = tuple(parts or (spec.part,))
+        self.backends = tuple(backends or (spec.backend,))
         self.spec, self.run_dir, self.targets = spec, run_dir, tuple(targets)
         self.runs_per_target, self.every, self.seed, self.stop_at = runs_per_target, every, seed, stop_at
         self.latest: Summary | None = None
@@ -125,18 +127,22 @@ class PeriodicEval(BaseCallback):
 
         step, per_target = self.num_timesteps, self.runs_per_target
         scene = scene_from_dict(self.spec.scene)
-        recording = Recording(self.run_dir / runs.RECORDINGS / f"eval_{step}.rrd",
-                              f"train/step{step}/part{self.parts[0]}/target{self.targets[0]:g}")
+        cells = [(backend, part) for backend in self.backends for part in self.parts]
+
+        def entity(backend: str, part: str, target: float) -> str:
+            simulator = f"/{backend}" if len(self.backends) > 1 else ""
+            return f"train/step{step}{simulator}/part{part}/target{target:g}"
+
+        recording = Recording(self.run_dir / runs.RECORDINGS / f"eval_{step}.rrd", entity(*cells[0], self.targets[0]))
         results = []
         try:
-            for part in self.parts:
-                def trace(i: int, part: str = part) -> RolloutTrace | None:  # the first run of each target
-                    if i % per_target:
+            for backend, part in cells:
+                def trace(i: int, backend: str = backend, part: str = part) -> RolloutTrace | None:
+                    if i % per_target:  # the first run of each target
                         return None
-                    return recording.trace(f"train/step{step}/part{part}/target{self.targets[i // per_target]:g}",
-                                           scene, part)
+                    return recording.trace(entity(backend, part, self.targets[i // per_target]), scene, part)
 
-                spec = dataclasses.replace(self.spec, part=part)
+                spec = dataclasses.replace(self.spec, part=part, backend=backend)
                 results += evaluate(spec.make, act, self.targets, per_target, self.seed, trace=trace)
         finally:
             recording.close()

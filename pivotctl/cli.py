@@ -322,7 +322,7 @@ def train(
     part: Annotated[str, typer.Option(help="Catalog part to train on.")] = "1",
     scene: SceneOption = None,
     backend: Annotated[str, typer.Option(help="Simulator backend, or several comma-separated: the training envs "
-                                               "take them in turn, the first is evaluated on.")] = "mujoco",
+                                               "take them in turn, the periodic evaluation takes each.")] = "mujoco",
     observation: Annotated[str, typer.Option(help="Observation: full, paper (eq. 2 exactly), part (full with the "
                                                    "part's mass and size, and the error per zone half-width), "
                                                    "command (part with the action last sent) or integral "
@@ -356,6 +356,9 @@ def train(
         pivotctl train --preset randomized --scene examples/randomized.toml --observation part
 
         pivotctl train --backend mujoco,pybullet --scene examples/randomized.toml --observation part
+
+        pivotctl train --preset deploy --scene examples/randomized.toml --observation integral --smoothing ruckig \\
+            --backend mujoco,pybullet --out runs/deploy
 
         pivotctl train --resume runs/position-part1-seed0 --steps 3000000
     """

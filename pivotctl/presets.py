@@ -61,8 +61,8 @@ class TrainConfig:
     train_backends: tuple[str, ...] | None = None
     """Backends the training envs take in turn (env i runs on ``train_backends[i % len]``), so that
     the policy meets each simulator's contact model, and so do the demonstrations (episode i on
-    ``train_backends[i % len]``); None: the env spec's backend alone. The periodic evaluation uses the
-    env spec's backend."""
+    ``train_backends[i % len]``) and the periodic evaluation (on each); None: the env spec's backend
+    alone."""
     checkpoint_every: int = 200_000
     """Env steps between checkpoints."""
 

@@ -212,7 +212,8 @@ def _train(spec: EnvSpec, preset: str, config: TrainConfig, seed: int, run_dir: 
 
     record("running")
     evaluation = PeriodicEval(spec, run_dir, EVAL_TARGETS, config.eval_runs, config.eval_every, seed=10_000 + seed,
-                              stop_at=stop_at_success, at_start=config.demos > 0, parts=config.eval_parts)
+                              stop_at=stop_at_success, at_start=config.demos > 0, parts=config.eval_parts,
+                              backends=config.train_backends)
     stop = StopOnSignal()
     callbacks = CallbackList([
         EpisodeLog(run_dir),

@@ -233,6 +233,10 @@ def test_training_across_backends_spreads_the_envs_over_them(tmp_path):
     venv = _vec_env(spec, config, seed)
     assert [type(env.unwrapped.sim).__name__ for env in venv.envs] == ["MujocoBackend", "PybulletBackend"] * 2
     venv.close()
+    rows = list(csv.DictReader((out / runs.EVALUATIONS).open()))
+    assert {int(r["episodes"]) for r in rows} == {2 * 9}  # the periodic evaluation on each simulator
+    recorded = (out / runs.RECORDINGS / f"eval_{rows[0]['step']}.rrd").read_bytes()
+    assert b"/mujoco/part1/target" in recorded and b"/pybullet/part1/target" in recorded
     bad = train("--out", str(tmp_path / "bad"), "--backend", "mujoco,gazebo")
     assert bad.exit_code == 2 and "unknown backend 'gazebo'" in bad.stderr
 

@@ -18,16 +18,25 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 DEFAULT_POLICIES = ["learned, position=examples/policy-position-part1"]
 
 
-def evaluate(source: list[str], parts: str, runs: int, out: Path) -> dict:
-    """One ``pivotctl eval`` sweep on both backends; its report."""
+class EvalError(RuntimeError):
+    """``pivotctl eval`` refused or failed: its last line on stderr."""
+
+
+def evaluate(source: list[str], parts: str, runs: int, out: Path, options: Sequence[str] = ()) -> dict:
+    """One ``pivotctl eval`` sweep on both backends; its report. ``options`` follow the defaults (the
+    10-degree grid, 2 workers), so they replace them: of a repeated option, the last wins."""
     command = ["pivotctl", "eval", *source, "--backend", "all", "--parts", parts, "--targets", "-40:40:10",
-               "--runs", str(runs), "--workers", "2", "--out", str(out), "--json"]
-    subprocess.run(command, check=True, stdout=subprocess.DEVNULL)
+               "--runs", str(runs), "--workers", "2", *options, "--out", str(out), "--json"]
+    done = subprocess.run(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    if done.returncode:
+        lines = [line for line in done.stderr.splitlines() if line.strip()]
+        raise EvalError(lines[-1] if lines else f"pivotctl eval exited with {done.returncode}")
     return json.loads((out / "results.json").read_text())
 
 

@@ -20,12 +20,13 @@ import argparse
 import json
 import platform
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 from typing import Any
+
+from cross_simulator import EvalError, evaluate  # the same sweep on both backends (benchmarks/ is on the path)
 
 from pivotctl.policy import PolicyError, load_policy
 from pivotctl.scene import load_scene, scene_from_dict, scene_to_dict
@@ -40,20 +41,7 @@ Cells = list[dict[str, Any]]
 
 
 class BadInput(Exception):
-    """Input that ``pivotctl eval`` (or this script) refuses; one line."""
-
-
-def evaluate(source: list[str], args: argparse.Namespace, out: Path) -> dict:
-    """One ``pivotctl eval`` sweep on both backends (``cross_simulator.evaluate`` with this script's
-    targets, seed and workers); its report."""
-    command = ["pivotctl", "eval", *source, "--backend", "all", "--parts", args.parts, f"--targets={args.targets}",
-               "--runs", str(args.runs), "--seed", str(args.seed), "--workers", str(args.workers),
-               "--out", str(out), "--json"]
-    done = subprocess.run(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    if done.returncode:
-        lines = [line for line in done.stderr.splitlines() if line.strip()]
-        raise BadInput(lines[-1] if lines else f"pivotctl eval exited with {done.returncode}")
-    return json.loads((out / "results.json").read_text())
+    """Input that this script refuses; one line."""
 
 
 def rate(cells: Cells, key: str = "success_rate") -> float:
@@ -175,9 +163,10 @@ def main() -> int:
         work = args.out or Path(tempfile.mkdtemp(prefix="deploy-policy-"))
         for label, (source, control_dt) in controllers.items():
             began = time.perf_counter()
-            results[label] = figures(evaluate(source, args, work / label), control_dt)
+            options = [f"--targets={args.targets}", "--seed", str(args.seed), "--workers", str(args.workers)]
+            results[label] = figures(evaluate(source, args.parts, args.runs, work / label, options), control_dt)
             results[label]["wall_s"] = round(time.perf_counter() - began, 1)
-    except BadInput as exc:
+    except (BadInput, EvalError) as exc:
         print(f"{Path(__file__).name}: {exc}", file=sys.stderr)
         return 2
     comparison, machine = compare(results), f"{platform.machine()} python {platform.python_version()}"

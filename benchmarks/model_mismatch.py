@@ -24,15 +24,14 @@ success rate on that cell and simulator in the legend.
 from __future__ import annotations
 
 import argparse
-import json
 import platform
-import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
 import matplotlib
+from cross_simulator import evaluate  # the same sweep on both backends (benchmarks/ is on the path)
 from cycler import cycler
 
 from pivotctl.plots import error_grid, pooled_over_parts
@@ -72,15 +71,6 @@ def scene_toml(factors: dict[str, float]) -> str:
         lines += [f"[parts.{name}]", f"length = {length:.6g}", f"width = {width * factors.get('width', 1.0):.6g}",
                   "thickness = 0.004", f"mass = {mass * factors.get('mass', 1.0):.6g}"]
     return "\n".join(lines) + "\n"
-
-
-def evaluate(source: list[str], scene: Path, runs: int, out: Path) -> dict:
-    """One ``pivotctl eval`` sweep of parts 1-3 on both backends through ruckig; its report."""
-    command = ["pivotctl", "eval", *source, "--scene", str(scene), "--backend", "all", "--parts", "1,2,3",
-               "--targets", TARGETS, "--runs", str(runs), "--smoothing", "ruckig", "--workers", "2",
-               "--ignore-contract", "--out", str(out), "--json"]
-    subprocess.run(command, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    return json.loads((out / "results.json").read_text())
 
 
 def plot(reports: dict[str, dict[str, dict]], out: Path, runs: int, columns: int = 4) -> Path:
@@ -136,7 +126,9 @@ def main() -> None:
         row = []
         for label, source in controllers.items():
             start = time.perf_counter()
-            report = evaluate(source, scene, args.runs, work / f"{scene.stem}-{label.split()[0]}{len(row)}")
+            report = evaluate([*source, "--scene", str(scene)], "1,2,3", args.runs,
+                              work / f"{scene.stem}-{label.split()[0]}{len(row)}",
+                              options=["--targets", TARGETS, "--smoothing", "ruckig", "--ignore-contract"])
             reports.setdefault(name, {})[label] = report
             per_backend = report["summary"]["per_backend"]
             for backend, rate in per_backend.items():

@@ -27,11 +27,9 @@ from pathlib import Path
 from typing import Any
 
 import backends
-from pivotctl.deploy import DeployLoop, DeployReport, MockSetup, mock_robot
+from pivotctl.deploy import DeployReport, MockSetup, mock_deploy
 from pivotctl.policy import LearnedPolicy, PolicyError, check_contract, load_policy
 from pivotctl.scene import scene_from_dict
-from robots.limits import cell_limits, load_limits
-from robots.smoother import Smoother
 
 DEFAULT_POLICY = Path("examples/policy-deploy")
 TARGETS = "-37,-29,-21,-13,-5,3,11,19,27,35"
@@ -53,14 +51,9 @@ CONDITIONS: dict[str, dict[str, float]] = {
 
 def deploy_once(policy: LearnedPolicy, part: str, target: float, setup: MockSetup) -> DeployReport:
     """One ``pivotctl deploy POLICY --driver mock`` run, set up as the command sets it up."""
-    spec = policy.spec
-    cell = scene_from_dict(spec.scene)
-    limits = load_limits(None, cell) if spec.smoothing is None else cell_limits(cell, spec.smoothing)
-    arm, sensor, joints = mock_robot(cell, part, limits, setup, init_noise=spec.init_noise)
-    loop = DeployLoop(policy.act, spec.observation, cell, arm, sensor, joints, Smoother(limits),
-                      part_pose=arm.plant.part_pose, part=cell.part(part))
+    loop, arm = mock_deploy(policy, part, setup)
     try:
-        return loop.run(target, cell.task.max_steps * cell.sim.control_dt)  # brakes and stops the driver
+        return loop.run(target, loop.scene.task.max_steps * loop.scene.sim.control_dt)  # brakes and stops the driver
     finally:
         arm.close()
 

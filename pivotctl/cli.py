@@ -26,7 +26,7 @@ import pivotctl
 from pivotctl import caps, jsonout, runs
 from pivotctl.commands.common import JsonOption, fail
 from pivotctl.commands.export import export as export_command
-from pivotctl.deploy import DeployLoop, DeployReport, MockSetup, describe, mock_robot
+from pivotctl.deploy import DeployReport, MockSetup, describe, mock_deploy
 from pivotctl.env import TargetError
 from pivotctl.parity import compare as compare_backends
 from pivotctl.plots import ERROR_FIGURE, error_rows, error_vs_target, errors_by_part, errors_by_policy, reward_curves
@@ -41,9 +41,8 @@ from pivotctl.scene import Scene, SceneError, load_scene, scene_from_dict, scene
 from pivotctl.scripted import ScriptedController
 from pivotctl.sweep import SCRIPTED, SweepError, cells, parse_targets, summary, sweep
 from robots import DRIVERS
-from robots.limits import UNITS, LimitsError, cell_limits, load_limits
+from robots.limits import UNITS, LimitsError, load_limits
 from robots.mock import HISTORY
-from robots.smoother import Smoother
 
 app = typer.Typer(
     help="Teach industrial robots in-hand pivoting: simulate, train, evaluate and deploy.",
@@ -783,14 +782,10 @@ def deploy(
         lo, hi = spec.target_range
         if not lo <= target <= hi:
             fail(f"target {target} deg is outside the policy's target range [{lo}, {hi}] deg")
-        limits = load_limits(robot, cell) if robot or spec.smoothing is None else cell_limits(cell, spec.smoothing)
         _check_rrd(record)
         recording = Recording(record, "deploy") if record else None
-        arm, sensor, joints = mock_robot(cell, part, limits, setup, init_noise=spec.init_noise)
-    loop = DeployLoop(learned.act, spec.observation, cell, arm, sensor, joints,
-                      Smoother(limits) if smoothing == "ruckig" else None,
-                      trace=recording.trace("deploy", cell, part) if recording else None, part_pose=arm.plant.part_pose,
-                      part=cell.part(part))
+        loop, arm = mock_deploy(learned, part, setup, robot, smoothing == "ruckig",
+                                trace=recording.trace("deploy", cell, part) if recording else None)
     try:
         try:
             report = loop.run(target, duration or cell.task.max_steps * cell.sim.control_dt)

@@ -25,6 +25,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from types import FrameType, TracebackType
 
 import numpy as np
@@ -32,12 +33,12 @@ import numpy as np
 import backends
 from backends.base import State
 from pivotctl import rules
-from pivotctl.policy import PolicyError
+from pivotctl.policy import LearnedPolicy, PolicyError
 from pivotctl.recording import Pose, RolloutTrace
-from pivotctl.scene import Part, Scene
+from pivotctl.scene import Part, Scene, scene_from_dict
 from robots.cell import CellJoints
 from robots.driver import Driver
-from robots.limits import JOINTS, RobotLimits
+from robots.limits import JOINTS, RobotLimits, cell_limits, load_limits
 from robots.mock import MockDriver
 from robots.sensor import MockPartSensor, PartSensor
 from robots.smoother import REST_VELOCITY, Smoother
@@ -149,6 +150,21 @@ def mock_robot(scene: Scene, part: str, limits: RobotLimits, setup: MockSetup,
                        realtime=setup.realtime, watchdog=setup.watchdog, seed=setup.seed)
     sensor = MockPartSensor(robot, noise=setup.sensor_noise, delay=setup.sensor_delay, seed=setup.seed + 1)
     return robot, sensor, joints
+
+
+def mock_deploy(policy: LearnedPolicy, part: str, setup: MockSetup, robot: Path | None = None, smoothing: bool = True,
+                trace: RolloutTrace | None = None) -> tuple[DeployLoop, MockDriver]:
+    """``policy`` in closed loop on a mock robot holding ``part``, set up as ``pivotctl deploy --driver mock``
+    sets it up: the policy's cell and start perturbation, and the ruckig smoother (or, without
+    ``smoothing``, none) with the limits of ``robot``, else those the policy was trained with, else the
+    built-in ones. The caller closes the driver after the run."""
+    spec = policy.spec
+    cell = scene_from_dict(spec.scene)
+    limits = load_limits(robot, cell) if robot or spec.smoothing is None else cell_limits(cell, spec.smoothing)
+    arm, sensor, joints = mock_robot(cell, part, limits, setup, init_noise=spec.init_noise)
+    loop = DeployLoop(policy.act, spec.observation, cell, arm, sensor, joints, Smoother(limits) if smoothing else None,
+                      trace=trace, part_pose=arm.plant.part_pose, part=cell.part(part))
+    return loop, arm
 
 
 class DeployLoop:

@@ -16,6 +16,9 @@ from pivotctl.scene import Part
 
 ObservationMode = Literal["paper", "full", "part", "command", "integral"]
 OBSERVATION_MODES: tuple[ObservationMode, ...] = ("paper", "full", "part", "command", "integral")
+_WITH_PART = ("part", "command", "integral")
+"""The modes that describe the part held; each mode after ``full`` extends the one before."""
+_WITH_COMMAND = ("command", "integral")
 
 SUCCESS_REWARD = 10.0
 """Paid once when the part has stayed in the zone for the hold time; the episode then ends."""
@@ -114,8 +117,10 @@ def angle_error(part_angle: float, target: float) -> float:
 
 
 def observation_size(mode: ObservationMode) -> int:
-    """Length of the observation vector in ``mode``."""
-    return {"paper": 5, "full": 8, "part": 12, "command": 14, "integral": 15}[mode]
+    """Length of the observation vector in ``mode``; KeyError for an unknown mode."""
+    if mode not in OBSERVATION_MODES:
+        raise KeyError(mode)
+    return len(observation_layout(mode))
 
 
 def observation_layout(mode: ObservationMode) -> list[dict[str, object]]:
@@ -128,10 +133,10 @@ def observation_layout(mode: ObservationMode) -> list[dict[str, object]]:
     if mode != "paper":
         layout += [("arm_angle", "deg", _SCALE_ANGLE), ("target", "deg", _SCALE_ANGLE),
                    ("fine_error", "deg, clipped to +-1 after scaling", 1 / _FINE_ERROR)]
-    if mode in ("part", "command", "integral"):
+    if mode in _WITH_PART:
         layout += [("part_mass", "kg", 1.0), ("part_length", "m", _SCALE_SIZE), ("part_width", "m", _SCALE_SIZE),
                    ("zone_error", f"half-widths of the success zone, clipped to +-{_ZONE_CLIP:g}", 1.0)]
-    if mode in ("command", "integral"):
+    if mode in _WITH_COMMAND:
         layout += [("arm_command", "the arm action last sent, in [-1, 1]", 1.0),
                    ("grip_command", "the grip action last sent, in [-1, 1]", 1.0)]
     if mode == "integral":
@@ -182,12 +187,12 @@ def observation(state: State, target: float, mode: ObservationMode = "full", par
     if mode != "paper":
         error = values[0] / _SCALE_ANGLE
         values += [state.arm_angle * _SCALE_ANGLE, target * _SCALE_ANGLE, min(max(error / _FINE_ERROR, -1.0), 1.0)]
-    if mode in ("part", "command", "integral"):
+    if mode in _WITH_PART:
         if part is None:
             raise ValueError(f"the {mode!r} observation needs the part held")
         zone = min(max(error / success_band(target), -_ZONE_CLIP), _ZONE_CLIP)
         values += [part.mass, part.length * _SCALE_SIZE, part.width * _SCALE_SIZE, zone]
-    if mode in ("command", "integral"):
+    if mode in _WITH_COMMAND:
         if command is None:
             raise ValueError(f"the {mode!r} observation needs the action last sent")
         values += [*command]

@@ -31,7 +31,15 @@ from typing import Any
 import numpy as np
 
 from pivotctl import rules, runs
-from pivotctl.policy import EXPORT_FORMAT, EXPORTED_CONTRACT, EXPORTED_MODEL, LearnedPolicy, PolicyError, load_exported
+from pivotctl.policy import (
+    EXPORT_FORMAT,
+    EXPORTED_CONTRACT,
+    EXPORTED_MODEL,
+    LearnedPolicy,
+    PolicyError,
+    contract_differences,
+    load_exported,
+)
 from pivotctl.scene import scene_from_dict
 
 CHECK_OBSERVATIONS = 10_000
@@ -60,6 +68,10 @@ def export_policy(policy: LearnedPolicy, out: Path, force: bool = False) -> dict
     """Write ``policy`` (a stable-baselines3 one) as an exported folder at ``out``; its ``policy.json`` record."""
     if policy.form != "sb3":
         raise ExportError(f"{policy.path} is already an exported policy")
+    differences = contract_differences(policy.run["contract"], policy.spec.contract())
+    if differences:  # policy.json would describe a policy other than the network it holds
+        raise ExportError(f"{policy.path}: its run file's env breaks the contract the policy was trained under "
+                          f"({'; '.join(differences)}); nothing exported")
     if out.exists() and not force and any(out.iterdir() if out.is_dir() else [out]):
         raise ExportError(f"{out} already exists; choose another --out or pass --force to replace it")
     try:

@@ -366,6 +366,8 @@ RUN_EDITS = {
     "backend a number": setter("env", "backend", value=5), "backend unknown": setter("env", "backend", value="gazebo"),
     "actuator unknown": setter("env", "actuator", value="hydraulic"),
     "observation a number": setter("env", "observation", value=3),
+    "observation unknown": setter("env", "observation", value="pid"),
+    "observation integral for an 8-input network": setter("env", "observation", value="integral"),
     "target_range strings": setter("env", "target_range", value=["a", "b"]),
     "target_range short": setter("env", "target_range", value=[0.0]),
     "target_range 1e300": setter("env", "target_range", value=[-1e300, 1e300]),
@@ -387,7 +389,8 @@ RUN_EDITS = {
 }
 for name, edit in RUN_EDITS.items():
     add("eval", "pol", "--targets", "0", "--runs", "1", policy=POSITION, edit=edit, id=f"eval run.json {name}")
-for name in ("env a string", "max_steps 1e12", "target_range strings", "init_noise a string", "observation_size a string"):
+for name in ("env a string", "max_steps 1e12", "target_range strings", "init_noise a string", "observation_size a string",
+             "observation integral for an 8-input network"):
     add("deploy", "pol", policy=POSITION, edit=RUN_EDITS[name], id=f"deploy run.json {name}")
     add("rollout", "pol", "--controller", "policy", policy=POSITION, edit=RUN_EDITS[name], id=f"rollout run.json {name}")
     add("export", "pol", "--out", "exported", policy=POSITION, edit=RUN_EDITS[name], id=f"export run.json {name}")

@@ -1,6 +1,6 @@
 """Simulator backends behind one interface, chosen by name.
 
-    >>> import backends
+    >>> from pivotctl import backends
     >>> sim = backends.make("mujoco", scene, part="1")
 
 Only this package imports a simulator; each backend module is imported when first asked for, so
@@ -11,15 +11,16 @@ from __future__ import annotations
 
 import importlib
 
-from backends.base import ACTUATORS, Actuator, Backend, State
+from pivotctl.backends.base import ACTUATORS, Actuator, Backend, State
+from pivotctl.errors import InputError
 
 _REGISTRY: dict[str, str] = {
-    "mujoco": "backends.mujoco:MujocoBackend",
-    "pybullet": "backends.pybullet:PybulletBackend",
+    "mujoco": "pivotctl.backends.mujoco:MujocoBackend",
+    "pybullet": "pivotctl.backends.pybullet:PybulletBackend",
 }
 
 
-class UnknownBackendError(ValueError):
+class UnknownBackendError(InputError):
     """A backend name that is not registered."""
 
 

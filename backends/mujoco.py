@@ -13,8 +13,8 @@ import math
 import mujoco
 import numpy as np
 
-from backends.base import Actuator, Backend, State
-from backends.geometry import (
+from pivotctl.backends.base import Actuator, Backend, State
+from pivotctl.backends.geometry import (
     FLOOR_FRICTION,
     FLOOR_HEIGHT,
     LIMIT_MARGIN,

@@ -26,8 +26,8 @@ import weakref
 
 import pybullet
 
-from backends.base import Actuator, Backend, State
-from backends.geometry import (
+from pivotctl.backends.base import Actuator, Backend, State
+from pivotctl.backends.geometry import (
     FLOOR_FRICTION,
     FLOOR_HEIGHT,
     LIMIT_MARGIN,

@@ -29,8 +29,8 @@ from typing import Any
 from cross_simulator import EvalError, evaluate  # the same sweep on both backends (benchmarks/ is on the path)
 
 from pivotctl.policy import PolicyError, load_policy
+from pivotctl.robots.limits import load_limits
 from pivotctl.scene import load_scene, scene_from_dict, scene_to_dict
-from robots.limits import load_limits
 
 DEFAULT_POLICY = "examples/policy-deploy"
 TARGETS = "-39,-33,-27,-21,-15,-9,-5,-3,-1,1,3,5,9,15,21,27,33,39"

@@ -26,7 +26,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-import backends
+from pivotctl import backends
 from pivotctl.deploy import DeployReport, MockSetup, mock_deploy
 from pivotctl.policy import LearnedPolicy, PolicyError, check_contract, load_policy
 from pivotctl.scene import scene_from_dict

@@ -21,9 +21,9 @@ from ruckig import InputParameter, OutputParameter, Ruckig, Synchronization
 
 from pivotctl.deploy import DeployLoop, MockSetup, mock_robot
 from pivotctl.policy import load_policy
+from pivotctl.robots.limits import cell_limits
+from pivotctl.robots.smoother import Smoother
 from pivotctl.scene import scene_from_dict
-from robots.limits import cell_limits
-from robots.smoother import Smoother
 
 TARGETS = (-30.0, -15.0, 10.0, 25.0, 40.0)
 

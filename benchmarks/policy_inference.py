@@ -28,9 +28,9 @@ import numpy as np
 from pivotctl.deploy import DeployLoop, MockSetup, mock_robot
 from pivotctl.export import check_observations
 from pivotctl.policy import LearnedPolicy, load_policy
+from pivotctl.robots.limits import cell_limits
+from pivotctl.robots.smoother import Smoother
 from pivotctl.scene import scene_from_dict
-from robots.limits import cell_limits
-from robots.smoother import Smoother
 
 TARGETS = (-30.0, -10.0, 15.0, 35.0)
 

@@ -13,8 +13,7 @@ import argparse
 from rich.console import Console
 from rich.table import Table
 
-import backends
-from pivotctl import manoeuvres
+from pivotctl import backends, manoeuvres
 from pivotctl.scene import load_scene
 
 GRIPS = (0.19, 0.2, 0.21, 0.225, 0.25, 0.3, 0.4, 0.6, 1.0)

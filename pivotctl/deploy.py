@@ -30,18 +30,17 @@ from types import FrameType, TracebackType
 
 import numpy as np
 
-import backends
-from backends.base import State
-from pivotctl import rules
+from pivotctl import backends, rules
+from pivotctl.backends.base import State
 from pivotctl.policy import LearnedPolicy, PolicyError
 from pivotctl.recording import Pose, RolloutTrace
+from pivotctl.robots.cell import CellJoints
+from pivotctl.robots.driver import Driver
+from pivotctl.robots.limits import JOINTS, RobotLimits, cell_limits, load_limits
+from pivotctl.robots.mock import MockDriver
+from pivotctl.robots.sensor import MockPartSensor, PartSensor
+from pivotctl.robots.smoother import REST_VELOCITY, Smoother
 from pivotctl.scene import Part, Scene, scene_from_dict
-from robots.cell import CellJoints
-from robots.driver import Driver
-from robots.limits import JOINTS, RobotLimits, cell_limits, load_limits
-from robots.mock import MockDriver
-from robots.sensor import MockPartSensor, PartSensor
-from robots.smoother import REST_VELOCITY, Smoother
 
 Policy = Callable[[np.ndarray], np.ndarray]
 """Maps an observation to an action in [-1, 1]^2."""

@@ -10,17 +10,17 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-import backends
-from backends.base import Actuator, State
-from pivotctl import rules
+from pivotctl import ENV_ID, backends, rules
+from pivotctl.backends.base import Actuator, State
+from pivotctl.errors import InputError
 from pivotctl.randomization import draw
+from pivotctl.robots.cell import CellJoints
+from pivotctl.robots.limits import RobotLimits
+from pivotctl.robots.smoother import Smoother
 from pivotctl.scene import Part, Scene, load_scene
-from robots.cell import CellJoints
-from robots.limits import RobotLimits
-from robots.smoother import Smoother
 
 
-class TargetError(ValueError):
+class TargetError(InputError):
     """A target angle outside the configured range."""
 
 
@@ -196,3 +196,6 @@ class PivotEnv(gym.Env):
 
     def close(self) -> None:
         self.sim.close()
+
+
+gym.register(id=ENV_ID, entry_point=PivotEnv)

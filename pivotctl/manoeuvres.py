@@ -10,7 +10,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from backends.base import Backend, State
+from pivotctl.backends.base import Backend, State
 
 LOOSE_GRIP = 0.225
 """A partly opened grip (fraction of the stroke, about 7 N per fingertip in MuJoCo): enough to carry

@@ -11,8 +11,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import backends
-from pivotctl import manoeuvres
+from pivotctl import backends, manoeuvres
 from pivotctl.manoeuvres import Manoeuvre
 from pivotctl.scene import Scene
 

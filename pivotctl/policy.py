@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from pivotctl import caps, runs, sb3zip
+from pivotctl.errors import InputError
 from pivotctl.rules import OBSERVATION_BOUND
 
 EXPORTED_MODEL = "policy.onnx"
@@ -32,7 +33,7 @@ MAX_CONTRACT_BYTES = caps.POLICY_CONTRACT_BYTES_MAX
 MAX_LAYERS, MAX_WIDTH = caps.NETWORK_LAYERS_MAX, caps.NETWORK_WIDTH_MAX
 
 
-class PolicyError(ValueError):
+class PolicyError(InputError):
     """A policy that cannot be loaded or that produced an unusable action."""
 
 

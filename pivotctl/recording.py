@@ -31,16 +31,17 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from backends.base import State
-from backends.geometry import finger_bar
 from pivotctl import rules
+from pivotctl.backends.base import State
+from pivotctl.backends.geometry import finger_bar
+from pivotctl.errors import InputError
 from pivotctl.scene import Scene
 
 Pose = tuple[tuple[float, float, float], tuple[float, float, float, float]]
 """A position (m) and a quaternion (x, y, z, w)."""
 
 
-class RecordingError(RuntimeError):
+class RecordingError(InputError):
     """A recording that cannot be written."""
 
 

@@ -11,7 +11,7 @@ from typing import Literal
 
 import numpy as np
 
-from backends.base import State
+from pivotctl.backends.base import State
 from pivotctl.scene import Part
 
 ObservationMode = Literal["paper", "full", "part", "command", "integral"]

@@ -35,14 +35,14 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-import backends
 import pivotctl
-from backends import ACTUATORS
-from pivotctl import caps, rules
+from pivotctl import backends, caps, rules
+from pivotctl.backends import ACTUATORS
 from pivotctl.env import PivotEnv
+from pivotctl.errors import InputError
 from pivotctl.presets import TrainConfig
+from pivotctl.robots.limits import LimitsError, cell_limits
 from pivotctl.scene import Scene, SceneError, scene_from_dict
-from robots.limits import LimitsError, cell_limits
 
 RUN_FILE = "run.json"
 POLICY = "policy.zip"
@@ -67,7 +67,7 @@ ARTIFACTS = (RUN_FILE, POLICY, BEST, VECNORMALIZE, CHECKPOINTS, EPISODES, EVALUA
 _VERSIONED = ("mujoco", "gymnasium", "stable-baselines3", "torch", "numpy")
 
 
-class RunError(ValueError):
+class RunError(InputError):
     """A folder or file that is not a usable pivotctl run."""
 
 

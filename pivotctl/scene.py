@@ -31,9 +31,10 @@ from pathlib import Path
 from typing import Any
 
 from pivotctl import caps
+from pivotctl.errors import InputError
 
 
-class SceneError(ValueError):
+class SceneError(InputError):
     """A scene description (or a TOML override) that cannot describe a working cell."""
 
 

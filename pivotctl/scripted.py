@@ -18,6 +18,9 @@ from pivotctl.scene import Part, Scene
 if TYPE_CHECKING:
     from pivotctl.env import PivotEnv
 
+SCRIPTED = "scripted"
+"""The name that stands for this controller wherever a command or a sweep takes a controller or a policy."""
+
 
 @dataclass(frozen=True)
 class Tuning:

@@ -20,20 +20,19 @@ import numpy as np
 
 from pivotctl import caps
 from pivotctl.env import PivotEnv
+from pivotctl.errors import InputError
 from pivotctl.evaluation import evaluate
 from pivotctl.policy import load_policy
 from pivotctl.recording import Recording, RolloutTrace
 from pivotctl.rollout import RolloutResult, rollout
 from pivotctl.runs import EnvSpec
 from pivotctl.scene import scene_from_dict
-from pivotctl.scripted import ScriptedController
+from pivotctl.scripted import SCRIPTED, ScriptedController
 
-SCRIPTED = "scripted"
-"""The policy name that stands for the scripted baseline."""
 _SEEDS_PER_CELL = 100_000
 
 
-class SweepError(ValueError):
+class SweepError(InputError):
     """A sweep that cannot be run as asked."""
 
 

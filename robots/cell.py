@@ -10,8 +10,8 @@ import math
 
 import numpy as np
 
-from backends.base import State
-from backends.geometry import finger_rest_offset
+from pivotctl.backends.base import State
+from pivotctl.backends.geometry import finger_rest_offset
 from pivotctl.scene import Scene
 
 

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from robots.limits import RobotLimits
+from pivotctl.robots.limits import RobotLimits
 
 
 class DriverFault(RuntimeError):

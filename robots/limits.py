@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from pivotctl import caps
+from pivotctl.errors import InputError
 from pivotctl.scene import Scene, read_toml
 
 JOINTS = ("R", "finger")
@@ -36,7 +37,7 @@ UNITS = {"R": "rad", "finger": "m"}
 """Each joint's position unit (velocities per s, accelerations per s^2, jerks per s^3)."""
 
 
-class LimitsError(ValueError):
+class LimitsError(InputError):
     """A robot limits description that cannot be used."""
 
 

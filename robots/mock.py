@@ -19,10 +19,10 @@ from collections import deque
 
 import numpy as np
 
-from backends.base import Backend, State
-from robots.cell import CellJoints
-from robots.driver import Driver, DriverFault, JointState, ProtectiveStop
-from robots.limits import JOINTS, RobotLimits
+from pivotctl.backends.base import Backend, State
+from pivotctl.robots.cell import CellJoints
+from pivotctl.robots.driver import Driver, DriverFault, JointState, ProtectiveStop
+from pivotctl.robots.limits import JOINTS, RobotLimits
 
 HISTORY = 64
 """Cycles of plant states kept for delayed sensors."""

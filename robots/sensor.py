@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from robots.mock import HISTORY, MockDriver
+from pivotctl.robots.mock import HISTORY, MockDriver
 
 
 @dataclass(frozen=True)

@@ -24,7 +24,7 @@ import math
 import numpy as np
 from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig, RuckigError, Synchronization
 
-from robots.limits import JOINTS, RobotLimits
+from pivotctl.robots.limits import JOINTS, RobotLimits
 
 REST_VELOCITY = 1e-6
 """Joint speed below which the smoother counts as at rest, in joint units per second."""

@@ -1,1 +1,1 @@
-"""pivotctl's commands that live in modules of their own, and what they share with ``pivotctl.cli``."""
+"""pivotctl's commands, one module each (``pivotctl.cli`` gathers them into the app), and what they share (``common``)."""

@@ -8,9 +8,7 @@ from typing import Annotated
 import typer
 
 from pivotctl import jsonout
-from pivotctl.commands.common import JsonOption, fail
-from pivotctl.policy import EXPORTED_CONTRACT, EXPORTED_MODEL, PolicyError
-from pivotctl.runs import RunError
+from pivotctl.commands.common import JsonOption, bad_input
 
 EXPORT_FOLDER = "export"
 """Default output: this folder beside the policy (``export-<name>`` for a zip other than ``policy.zip``)."""
@@ -37,21 +35,18 @@ def export(
 
     Examples:
 
+    \b
         pivotctl export examples/policy-randomized
-
         pivotctl export runs/position-part1-seed0/best.zip --out exported/best
-
         pivotctl deploy examples/policy-deploy/export --target 20
     """
     from pivotctl.export import export_policy
-    from pivotctl.policy import load_policy
+    from pivotctl.policy import EXPORTED_CONTRACT, EXPORTED_MODEL, load_policy
 
     out = out or default_out(policy)
-    try:
+    with bad_input():
         learned = load_policy(policy)
         record = export_policy(learned, out, force=force)
-    except (PolicyError, RunError) as exc:
-        fail(str(exc))
     report = {"policy": str(learned.path), "out": str(out), "files": [EXPORTED_MODEL, EXPORTED_CONTRACT, "NOTE.md"],
               "observation_size": record["contract"]["observation_size"], "check": record["check"]}
     if as_json:

@@ -6,9 +6,8 @@ The physics every backend shares is specified in ``test_physics.py``.
 import numpy as np
 import pytest
 
-import backends
-from backends.mujoco import MujocoBackend, mjcf
-from pivotctl import manoeuvres
+from pivotctl import backends, manoeuvres
+from pivotctl.backends.mujoco import MujocoBackend, mjcf
 from pivotctl.manoeuvres import Manoeuvre, smooth
 from pivotctl.scene import load_scene
 

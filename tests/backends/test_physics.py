@@ -5,8 +5,7 @@ The manoeuvres are those of :mod:`pivotctl.manoeuvres`, played on each backend d
 
 import pytest
 
-import backends
-from pivotctl import manoeuvres
+from pivotctl import backends, manoeuvres
 from pivotctl.manoeuvres import Manoeuvre, by_name, still
 from pivotctl.scene import load_scene
 

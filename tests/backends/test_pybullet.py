@@ -12,10 +12,9 @@ import numpy as np
 import pybullet
 import pytest
 
-import backends
-from backends.mujoco import MujocoBackend
-from backends.pybullet import PybulletBackend
-from pivotctl import manoeuvres
+from pivotctl import backends, manoeuvres
+from pivotctl.backends.mujoco import MujocoBackend
+from pivotctl.backends.pybullet import PybulletBackend
 from pivotctl.manoeuvres import Manoeuvre, by_name, smooth
 from pivotctl.scene import load_scene
 

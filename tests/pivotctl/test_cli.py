@@ -1,6 +1,10 @@
 """The command line as a user meets it: help, JSON output, and one clear line for bad input."""
 
 import json
+import subprocess
+import sys
+from importlib import metadata
+from pathlib import Path
 
 import pytest
 from typer.testing import CliRunner
@@ -8,19 +12,70 @@ from typer.testing import CliRunner
 from pivotctl.cli import app
 
 runner = CliRunner()
+COMMANDS = [c.name or c.callback.__name__ for c in app.registered_commands]
+HEAVY = ("torch", "stable_baselines3", "mujoco", "pybullet", "rerun", "matplotlib", "gymnasium", "onnxruntime",
+         "ruckig", "pivotctl.env", "pivotctl.backends.mujoco")
+REPO = Path(__file__).resolve().parents[2]
 
 
 def invoke(*args):
     return runner.invoke(app, list(args))
 
 
-@pytest.mark.parametrize("command", [[], ["info"], ["rollout"]])
+def python(code: str, cwd: Path) -> str:
+    """What ``code`` prints, run by this interpreter in a fresh process in ``cwd``."""
+    return subprocess.run([sys.executable, "-c", code], cwd=cwd, capture_output=True, text=True, check=True,
+                          timeout=60).stdout
+
+
+@pytest.mark.parametrize("command", [[]] + [[name] for name in COMMANDS])
 def test_every_command_has_help_with_examples(command):
     result = invoke(*command, "--help")
     assert result.exit_code == 0
     assert "Usage" in result.output
     if command:
         assert "Examples" in result.output and "pivotctl " + command[0] in result.output
+
+
+@pytest.mark.parametrize("name", COMMANDS)
+def test_help_shows_flags_without_a_type_and_examples_unwrapped_at_80_columns(name):
+    output = runner.invoke(app, [name, "--help"], env={"COLUMNS": "80"}).output
+    assert "<bool>" not in output and "--json <" not in output
+    command = next(c for c in app.registered_commands if (c.name or c.callback.__name__) == name)
+    examples = [line.strip() for line in command.callback.__doc__.split("Examples:")[1].splitlines()
+                if line.strip().startswith("pivotctl ")]
+    assert examples and all(line in output for line in examples)
+
+
+def test_help_of_every_command_loads_no_simulator_torch_or_rerun(tmp_path):
+    code = f"""
+import sys
+from pivotctl.cli import app
+for command in {[[]] + [[name] for name in COMMANDS]!r}:
+    try:
+        app([*command, "--help"], standalone_mode=False)
+    except SystemExit:
+        pass
+print("loaded:", *(name for name in {HEAVY!r} if name in sys.modules))
+"""
+    printed = python(code, tmp_path)
+    assert printed.count("Usage") == len(COMMANDS) + 1
+    assert printed.splitlines()[-1] == "loaded:"
+
+
+def test_pivotctl_is_the_only_import_name_the_project_installs(tmp_path):
+    assert metadata.distribution("pivotctl").read_text("top_level.txt").split() == ["pivotctl"]
+    code = """
+import importlib.util
+import pivotctl.backends.pybullet, pivotctl.robots.smoother
+print(pivotctl.backends.__file__, pivotctl.robots.__file__)
+for name in ("backends", "robots"):
+    spec = importlib.util.find_spec(name)
+    print(spec.origin if spec else "-")
+"""
+    backends, robots, *others = python(code, tmp_path).split()
+    assert Path(backends) == REPO / "backends" / "__init__.py" and Path(robots) == REPO / "robots" / "__init__.py"
+    assert all(other == "-" or not other.startswith(str(REPO)) for other in others), others
 
 
 def test_info_json_lists_scene_parts_backends_and_versions():

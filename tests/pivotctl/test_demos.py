@@ -9,9 +9,9 @@ import torch
 from pivotctl import runs
 from pivotctl.demos import Imitation, collect
 from pivotctl.presets import preset
+from pivotctl.robots.limits import cell_limits
 from pivotctl.scene import load_scene, scene_to_dict
 from pivotctl.train import _new_model, _vec_env, train
-from robots.limits import cell_limits
 
 SCENE = load_scene()
 SMOOTHED = runs.EnvSpec(scene=scene_to_dict(SCENE), smoothing=cell_limits(SCENE).to_dict())

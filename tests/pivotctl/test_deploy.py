@@ -19,16 +19,16 @@ from pivotctl import rules
 from pivotctl.cli import app
 from pivotctl.deploy import BRAKE_TIME, DeployLoop, MockSetup, mock_robot
 from pivotctl.policy import LearnedPolicy, load_policy
+from pivotctl.robots.cell import CellJoints
+from pivotctl.robots.driver import Driver, JointState
+from pivotctl.robots.limits import RobotLimits, cell_limits
+from pivotctl.robots.sensor import PartReading, PartSensor
+from pivotctl.robots.smoother import Smoother
 from pivotctl.rollout import rollout
 from pivotctl.rules import success_band
 from pivotctl.runs import EnvSpec
 from pivotctl.scene import load_scene, scene_to_dict
 from pivotctl.scripted import SMOOTHED, ScriptedController
-from robots.cell import CellJoints
-from robots.driver import Driver, JointState
-from robots.limits import RobotLimits, cell_limits
-from robots.sensor import PartReading, PartSensor
-from robots.smoother import Smoother
 
 runner = CliRunner()
 EXAMPLE = str(Path(__file__).parents[2] / "examples" / "policy-deploy")

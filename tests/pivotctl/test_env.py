@@ -26,8 +26,9 @@ def test_stable_baselines3_check_env_passes():
     sb3_check_env(PivotEnv(), warn=True)
 
 
-def test_registered_id_makes_the_env_with_keyword_arguments():
-    env = gym.make(pivotctl.ENV_ID, part="2", observation="paper")
+@pytest.mark.parametrize("env_id", [pivotctl.ENV_ID, "pivotctl.env:" + pivotctl.ENV_ID])
+def test_registered_id_makes_the_env_with_keyword_arguments(env_id):
+    env = gym.make(env_id, part="2", observation="paper")
     assert env.unwrapped.sim.part_name == "2"
     assert env.observation_space.shape == (5,)
 

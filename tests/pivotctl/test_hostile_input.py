@@ -469,11 +469,11 @@ def test_json_output_turns_non_finite_numbers_into_null() -> None:
 
 def test_a_rollout_that_ends_in_nan_still_prints_valid_json(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     """The command's own ``--json`` path goes through the strict encoder (a blown-up simulation gives NaN)."""
-    import pivotctl.cli
+    import pivotctl.rollout
     from pivotctl.rollout import RolloutResult
 
     monkeypatch.chdir(tmp_path)
-    monkeypatch.setattr(pivotctl.cli, "run_rollout", lambda *args, **kwargs: RolloutResult(
+    monkeypatch.setattr(pivotctl.rollout, "rollout", lambda *args, **kwargs: RolloutResult(
         target=30.0, final_error=math.nan, steps=4000, success=False, dropped=True, episode_return=-math.inf,
         time_to_success=None))
     outcome = run(("rollout", "--json"))
@@ -483,13 +483,13 @@ def test_a_rollout_that_ends_in_nan_still_prints_valid_json(monkeypatch: pytest.
 
 
 def test_an_eval_with_nan_errors_writes_valid_json(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
-    import pivotctl.cli
+    import pivotctl.sweep
     from pivotctl.sweep import CellResult
 
     monkeypatch.chdir(tmp_path)
     nan_cell = CellResult(backend="mujoco", part="1", target=0.0, runs=1, success_rate=0.0, drop_rate=1.0,
                           error_mean=math.nan, error_std=math.nan, abs_error_mean=math.nan, steps_to_success=None)
-    monkeypatch.setattr(pivotctl.cli, "sweep", lambda todo, workers=1: [nan_cell for _ in todo])
+    monkeypatch.setattr(pivotctl.sweep, "sweep", lambda todo, workers=1: [nan_cell for _ in todo])
     outcome = run((*SCRIPTED, "--targets", "0", "--runs", "1", "--out", "ev", "--json"))
     assert outcome.code == 0, outcome.stderr
     strict = {"parse_constant": lambda name: pytest.fail(f"{name} in JSON output")}

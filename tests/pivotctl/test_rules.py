@@ -7,8 +7,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from backends.base import State
 from pivotctl import rules
+from pivotctl.backends.base import State
 from pivotctl.scene import load_scene
 
 

@@ -4,8 +4,8 @@ import math
 
 import pytest
 
+from pivotctl.robots.limits import JOINTS, LimitsError, cell_limits, load_limits
 from pivotctl.scene import load_scene
-from robots.limits import JOINTS, LimitsError, cell_limits, load_limits
 
 SCENE = load_scene()
 

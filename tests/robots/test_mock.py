@@ -6,13 +6,13 @@ import time
 import numpy as np
 import pytest
 
-import backends
+from pivotctl import backends
+from pivotctl.robots.cell import CellJoints
+from pivotctl.robots.driver import DriverFault, ProtectiveStop
+from pivotctl.robots.limits import cell_limits
+from pivotctl.robots.mock import MockDriver
+from pivotctl.robots.sensor import MockPartSensor
 from pivotctl.scene import load_scene
-from robots.cell import CellJoints
-from robots.driver import DriverFault, ProtectiveStop
-from robots.limits import cell_limits
-from robots.mock import MockDriver
-from robots.sensor import MockPartSensor
 
 SCENE = load_scene()
 LIMITS = cell_limits(SCENE)

@@ -7,9 +7,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from pivotctl.robots.limits import JOINTS, JointLimits, RobotLimits, cell_limits
+from pivotctl.robots.smoother import Smoother, SmootherError
 from pivotctl.scene import load_scene
-from robots.limits import JOINTS, JointLimits, RobotLimits, cell_limits
-from robots.smoother import Smoother, SmootherError
 
 LIMITS = cell_limits(load_scene())
 CYCLES_PER_TARGET = 5

@@ -1,0 +1,168 @@
+"""``pivotctl deploy``: a policy in closed loop through a position-streaming robot driver."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated
+
+import typer
+from rich.table import Table
+
+from pivotctl import caps, jsonout
+from pivotctl.commands.common import (
+    SMOOTHINGS,
+    JsonOption,
+    RecordOption,
+    bad_input,
+    check_backend,
+    check_choice,
+    check_named,
+    check_range,
+    check_rrd,
+    check_seed,
+    console,
+    fail,
+    warn_contract,
+)
+from pivotctl.robots import DRIVERS
+
+if TYPE_CHECKING:
+    from pivotctl.deploy import DeployReport, MockSetup
+
+
+def deploy(
+    policy: Annotated[Path, typer.Argument(help="Run folder, policy .zip or exported folder.")],
+    target: Annotated[float, typer.Option(help="Target angle of the part relative to the gripper, deg.")] = 30.0,
+    driver: Annotated[str, typer.Option(help=f"Robot driver: {', '.join(DRIVERS)}.")] = "mock",
+    duration: Annotated[float | None, typer.Option(help="Give up after this many seconds (default: the episode "
+                                                         "length the policy was trained with).")] = None,
+    part: Annotated[str | None, typer.Option(help="Catalog part held (default: the policy's).")] = None,
+    smoothing: Annotated[str, typer.Option(help="ruckig, or none to stream the policy's setpoints unshaped "
+                                                "(a real controller refuses them).")] = "ruckig",
+    robot: Annotated[Path | None, typer.Option("--robot", help="TOML robot limits (default: those the policy was "
+                                                                "trained with, else the built-in ones).")] = None,
+    plant: Annotated[str, typer.Option(help="Mock: the backend that simulates the robot and part.")] = "mujoco",
+    realtime: Annotated[bool, typer.Option(help="Mock: run on the wall clock instead of in lock-step.")] = False,
+    latency: Annotated[int, typer.Option(help="Mock: cycles from a setpoint to its effect.")] = 0,
+    joint_noise: Annotated[float, typer.Option(help="Mock: noise of the measured arm angle (std, deg).")] = 0.0,
+    sensor_noise: Annotated[float, typer.Option(help="Mock: noise of the part sensor (std, deg).")] = 0.0,
+    sensor_delay: Annotated[int, typer.Option(help="Mock: cycles by which the part sensor lags.")] = 0,
+    watchdog: Annotated[int, typer.Option(help="Mock: cycles without a setpoint before a protective stop.")] = 50,
+    seed: Annotated[int, typer.Option(help="Seed of the start perturbation and the noise.")] = 0,
+    ignore_contract: Annotated[bool, typer.Option(help="Go on when the run file's env does not match the policy's "
+                                                       "contract.")] = False,
+    record: RecordOption = None,
+    as_json: JsonOption = False,
+) -> None:
+    """Pivot a part on a robot: the policy in closed loop through a position-streaming driver.
+
+    Each control step the policy sees the measured joints and the part sensor; ruckig turns its
+    actions into one limited setpoint per driver cycle. Ends on success (exit 0), timeout, a dropped
+    part or a fault (exit 1: a protective stop, a reading that is not finite, a policy or smoother
+    that fails; the reason in one line), or Ctrl-C or SIGTERM (exit 130). In every case the robot
+    brakes to rest within its limits and the driver stops; the brake takes at most 2 s and ignores
+    further Ctrl-C. A run file whose env no longer matches the policy's contract (observation,
+    actuator, control step) is refused unless --ignore-contract is given.
+
+    Examples:
+
+    \b
+        pivotctl deploy examples/policy-deploy/export --target 30
+        pivotctl deploy examples/policy-deploy --target -20 --part 3 --realtime --latency 2 --json
+        pivotctl deploy examples/policy-deploy/export --target 25 --record deploy.rrd
+        pivotctl deploy runs/a --target 10 --plant pybullet --sensor-noise 0.2 --sensor-delay 5
+    """
+    from pivotctl.deploy import MockSetup, describe, mock_deploy
+    from pivotctl.policy import check_contract, load_policy
+    from pivotctl.recording import Recording
+    from pivotctl.scene import scene_from_dict
+
+    check_choice("driver", driver, DRIVERS)
+    check_choice("smoothing", smoothing, SMOOTHINGS)
+    check_backend(plant, "plant")
+    setup = MockSetup(plant=plant, realtime=realtime, latency=latency, joint_noise=joint_noise,
+                      sensor_noise=sensor_noise, sensor_delay=sensor_delay, watchdog=watchdog, seed=seed)
+    _check_mock(setup)
+    check_named("--part", part)
+    if duration is not None and not 0 < duration <= caps.DURATION_MAX_S:
+        fail(f"--duration must be positive and at most {caps.DURATION_MAX_S:g} s, got {duration}")
+    with bad_input():
+        learned = load_policy(policy)
+        spec = learned.spec
+        warn_contract(check_contract(learned, spec, go_on=ignore_contract))
+        if spec.actuator != "position":
+            fail(f"{learned.path} commands joint torques; a position-streaming robot takes position setpoints")
+        cell = scene_from_dict(spec.scene)
+        part = part or spec.part
+        cell.part(part)
+        lo, hi = spec.target_range
+        if not lo <= target <= hi:
+            fail(f"target {target} deg is outside the policy's target range [{lo}, {hi}] deg")
+        check_rrd(record)
+        recording = Recording(record, "deploy") if record else None
+        loop, arm = mock_deploy(learned, part, setup, robot, smoothing == "ruckig",
+                                trace=recording.trace("deploy", cell, part) if recording else None)
+    try:
+        try:
+            report = loop.run(target, duration or cell.task.max_steps * cell.sim.control_dt)
+        finally:
+            arm.close()
+            if recording:
+                recording.close()
+    except Exception as exc:  # the loop reports its own faults; anything else is one line too, never a traceback
+        typer.echo(f"pivotctl: fault: {describe(exc)}", err=True)
+        raise typer.Exit(1) from None
+    if spec.smoothing is None and smoothing == "ruckig":
+        report.notes.append("the policy was trained without setpoint smoothing")
+    if record:
+        report.notes.append(f"recorded to {record} (open it with: rerun {record})")
+    if as_json:
+        typer.echo(jsonout.dumps({"policy": str(learned.path), "part": part, "plant": plant} | report.as_dict()
+                                 | ({"recording": str(record)} if record else {})))
+    else:
+        _print_deploy(report)
+    for line in report.faults:
+        typer.echo(f"pivotctl: fault: {line}", err=True)
+    if report.outcome == "interrupted":
+        raise typer.Exit(130)
+    if report.outcome != "success":
+        raise typer.Exit(1)
+
+
+def _check_mock(setup: MockSetup) -> None:
+    """The mock robot's options, within the caps of :mod:`pivotctl.caps`."""
+    from pivotctl.robots.mock import HISTORY
+
+    for name, value in (("--latency", setup.latency), ("--sensor-delay", setup.sensor_delay),
+                        ("--joint-noise", setup.joint_noise), ("--sensor-noise", setup.sensor_noise)):
+        if not value >= 0:
+            fail(f"{name} must be zero or positive, got {value}")
+    if setup.watchdog < 1:
+        fail(f"--watchdog must be at least 1 cycle, got {setup.watchdog}")
+    if setup.sensor_delay >= HISTORY:
+        fail(f"--sensor-delay must be below {HISTORY} cycles")
+    check_range("--latency", setup.latency, 0, caps.LATENCY_CYCLES_MAX)
+    check_range("--watchdog", setup.watchdog, 1, caps.WATCHDOG_CYCLES_MAX)
+    check_range("--joint-noise", setup.joint_noise, 0.0, caps.NOISE_DEG_MAX)
+    check_range("--sensor-noise", setup.sensor_noise, 0.0, caps.NOISE_DEG_MAX)
+    check_seed(setup.seed)
+
+
+def _print_deploy(report: DeployReport) -> None:
+    from pivotctl.robots.limits import UNITS
+
+    error = "-" if report.final_error is None else f"{report.final_error:+.2f} deg"
+    when = "-" if report.time_to_success is None else f"{report.time_to_success:.2f} s"
+    console.print(f"{report.outcome}: target {report.target:+.1f} deg, final error {error}, time to success {when}, "
+                  f"{report.cycles} cycles")
+    table = Table("joint", "max velocity", "max acceleration", "max jerk", title="streamed setpoints against the limits")
+    for name, s in report.setpoints.items():
+        peaks = (f"{s['max_' + k]:.4g} / {s['limit_' + k]:.4g}" for k in ("velocity", "acceleration", "jerk"))
+        table.add_row(f"{name} ({UNITS[name]})", *peaks)
+    console.print(table)
+    t = report.timing
+    if "median_us" in t:
+        console.print(f"compute per cycle: median {t['median_us']:.1f} us, p99 {t['p99_us']:.1f} us, max {t['max_us']:.1f} us "
+                      f"(period {t['period_us']:.0f} us); overruns {t['overruns']}, late cycles {t['late_cycles']}")
+    for line in report.notes:
+        console.print(f"note: {line}")

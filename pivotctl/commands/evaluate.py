@@ -1,0 +1,196 @@
+"""``pivotctl eval``: a sweep of targets x parts x backends x seeded runs, with a table, JSON, files and a gate."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated
+
+import typer
+from rich.table import Table
+
+from pivotctl import caps, jsonout
+from pivotctl.commands.common import (
+    BelievedOption,
+    JsonOption,
+    RobotOption,
+    bad_input,
+    believed_name,
+    believed_scene,
+    check_backend,
+    check_choice,
+    check_creatable,
+    check_range,
+    check_seed,
+    console,
+    fail,
+    smoothing_limits,
+    split,
+    warn_contract,
+)
+from pivotctl.scripted import SCRIPTED
+
+if TYPE_CHECKING:
+    from pivotctl.runs import EnvSpec
+
+
+def eval_command(
+    policy: Annotated[Path | None, typer.Argument(help="Run folder, policy .zip or exported folder (omit with "
+                                                               "--controller scripted).")] = None,
+    controller: Annotated[str, typer.Option(help="policy (the POLICY given) or scripted.")] = "policy",
+    backend: Annotated[str, typer.Option(help="mujoco, pybullet or all.")] = "mujoco",
+    parts: Annotated[str, typer.Option(help="Comma-separated catalog parts.")] = "1",
+    targets: Annotated[str, typer.Option(help="start:stop:step or a comma-separated list, deg.")] = "-40:40:10",
+    runs: Annotated[int, typer.Option(help="Seeded runs per target x part x backend.")] = 10,
+    seed: Annotated[int, typer.Option(help="Seed of the sweep's initial-state perturbations.")] = 0,
+    workers: Annotated[int, typer.Option(help="Worker processes; results do not depend on it.")] = 1,
+    scene: Annotated[Path | None, typer.Option(help="TOML file: the cell to evaluate in (default: the policy's own).")] = None,
+    actuator: Annotated[str | None, typer.Option(help="position or torque (default: the policy's own).")] = None,
+    observation: Annotated[str | None, typer.Option(help="paper, full, part, command or integral (default: the "
+                                                         "policy's own).")] = None,
+    smoothing: Annotated[str | None, typer.Option(help="none or ruckig setpoint shaping (default: the policy's own).")] = None,
+    robot: RobotOption = None,
+    ignore_contract: Annotated[bool, typer.Option(help="Go on when the setup does not match the policy's contract.")] = False,
+    controller_scene: BelievedOption = None,
+    out: Annotated[Path | None, typer.Option(help="Folder for results.json, results.csv and error_vs_target.png.")] = None,
+    record: Annotated[Path | None, typer.Option(help="Folder for Rerun recordings, one .rrd file per cell.")] = None,
+    record_every: Annotated[int, typer.Option(help="With --record: record runs 0, K, 2K, ... of each cell.")] = 1,
+    min_success: Annotated[float | None, typer.Option(help="Exit 1 if overall success is below this (0-1).")] = None,
+    as_json: JsonOption = False,
+) -> None:
+    """Sweep targets x parts x backends and report success, drops and errors per cell.
+
+    A policy runs in the env its run file describes; --scene, --actuator and --observation change
+    that setup, and a setup that breaks the policy's observation/action contract (observation,
+    actuator, control step) is refused unless --ignore-contract is given.
+
+    Examples:
+
+    \b
+        pivotctl eval examples/policy-randomized
+        pivotctl eval examples/policy-randomized --backend all --parts 1,2,3 --runs 30 --workers 2 --out evals/ex
+        pivotctl eval --controller scripted --min-success 0.9 --json
+        pivotctl eval examples/policy-randomized --backend all --parts 1,2,3,4 --scene examples/held_out.toml
+        pivotctl eval examples/policy-position-part1 --smoothing ruckig
+        pivotctl eval examples/policy-position-part1 --targets -30,30 --record recordings --record-every 5
+        pivotctl eval --controller scripted --scene examples/held_out.toml --controller-scene nominal.toml
+    """
+    from pivotctl import backends, sweep
+    from pivotctl.scene import scene_from_dict, scene_to_dict
+
+    check_choice("controller", controller, ("policy", SCRIPTED))
+    chosen = backends.names() if backend == "all" else [check_backend(backend)]
+    _check_options(runs, workers, record_every, seed, min_success, parts)
+    with bad_input():
+        name, spec = _setup(policy, controller, scene, actuator, observation, ignore_contract)
+        if smoothing is not None or robot is not None:
+            spec = dataclasses.replace(spec, smoothing=smoothing_limits(smoothing or "ruckig", robot,
+                                                                        scene_from_dict(spec.scene)))
+        if spec.smoothing is not None and spec.actuator != "position":
+            fail("ruckig smoothing shapes position setpoints; this setup uses the torque actuator")
+        catalog = scene_from_dict(spec.scene).parts
+        wanted = list(split(parts) or ())
+        for p in wanted:
+            if p not in catalog:
+                fail(f"unknown part {p!r}; the scene has parts {', '.join(sorted(catalog))}")
+        grid = sweep.parse_targets(targets)
+        limit = scene_from_dict(spec.scene).arm.joint_limit_deg
+        if any(abs(t) > limit for t in grid):
+            fail(f"targets must lie within +-{limit} deg")
+        believed = believed_scene(controller_scene, wanted)
+        if record is not None:
+            check_creatable("--record", record, folder=True)
+        todo = sweep.cells(name, spec, chosen, wanted, grid, runs, seed, record=None if record is None else str(record),
+                           record_every=record_every, believed=None if believed is None else scene_to_dict(believed))
+        if out is not None:
+            check_creatable("--out", out, folder=True)
+        results = sweep.sweep(todo, workers=workers)
+    report = {"policy": name, "controller_scene": believed_name(controller_scene), "runs": runs, "seed": seed,
+              "summary": sweep.summary(results), "cells": [dataclasses.asdict(r) for r in results]}
+    if out is not None:
+        _write_results(out, report)
+    if as_json:
+        typer.echo(jsonout.dumps(report))
+    else:
+        _print_sweep(report)
+    if min_success is not None and report["summary"]["success_rate"] < min_success:
+        typer.echo(f"pivotctl: success {report['summary']['success_rate']:.1%} is below --min-success "
+                   f"{min_success:.1%}", err=True)
+        raise typer.Exit(1)
+
+
+def _check_options(runs: int, workers: int, record_every: int, seed: int, min_success: float | None,
+                   parts: str) -> None:
+    """``eval``'s numbers and part list, before anything is loaded."""
+    for name, value in (("--runs", runs), ("--workers", workers), ("--record-every", record_every)):
+        if value < 1:
+            fail(f"{name} must be a positive whole number, got {value}")
+    check_range("--runs", runs, 1, caps.RUNS_PER_CELL_MAX)
+    if workers > caps.workers_max():
+        fail(f"--workers must be at most {caps.workers_max()}, the cores of this machine, got {workers}")
+    check_seed(seed)
+    if min_success is not None and not 0 <= min_success <= 1:
+        fail(f"--min-success must be in [0, 1], got {min_success}")
+    if not split(parts):
+        fail(f"--parts {parts!r} names no part")
+
+
+def _setup(policy: Path | None, controller: str, scene: Path | None, actuator: str | None,
+           observation: str | None, ignore_contract: bool) -> tuple[str, EnvSpec]:
+    """Who acts (a policy's path or ``scripted``) and the env asked for, its contract checked."""
+    from pivotctl.backends import ACTUATORS
+    from pivotctl.policy import check_contract, load_policy
+    from pivotctl.rules import OBSERVATION_MODES
+    from pivotctl.runs import EnvSpec
+    from pivotctl.scene import load_scene, scene_to_dict
+
+    if controller == SCRIPTED:
+        if actuator or observation:
+            fail("--actuator and --observation are for a learned policy; the scripted controller uses "
+                 "position setpoints and full observations")
+        return SCRIPTED, EnvSpec(scene=scene_to_dict(load_scene(scene)))
+    if policy is None:
+        fail("give a POLICY (run folder or .zip), or --controller scripted")
+    learned = load_policy(policy)
+    spec = learned.spec
+    if scene is not None:
+        spec = dataclasses.replace(spec, scene=scene_to_dict(load_scene(scene)))
+    if actuator is not None:
+        spec = dataclasses.replace(spec, actuator=check_choice("actuator", actuator, ACTUATORS))
+    if observation is not None:
+        spec = dataclasses.replace(spec, observation=check_choice("observation", observation, OBSERVATION_MODES))
+    warn_contract(check_contract(learned, spec, go_on=ignore_contract))
+    return str(learned.path), spec
+
+
+def _write_results(out: Path, report: dict) -> None:
+    """results.json, results.csv and the error plot in ``out``."""
+    from pivotctl.plots import ERROR_FIGURE, error_vs_target, errors_by_part
+
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "results.json").write_text(jsonout.dumps(report, indent=2))
+        with (out / "results.csv").open("w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=list(report["cells"][0]))
+            writer.writeheader()
+            writer.writerows(report["cells"])
+        name = report["policy"] if report["policy"] == SCRIPTED else Path(report["policy"]).parent.name
+        error_vs_target(errors_by_part(report), out / ERROR_FIGURE, f"{name}: final error per part")
+    except OSError as exc:
+        fail(f"cannot write to {out}: {exc.strerror or exc}")
+
+
+def _print_sweep(report: dict) -> None:
+    table = Table("backend", "part", "target", "success", "drops", "error mean", "error std", "steps to success",
+                  title=f"{report['policy']}: {report['runs']} runs per cell")
+    for c in report["cells"]:
+        steps = "-" if c["steps_to_success"] is None else f"{c['steps_to_success']:.0f}"
+        table.add_row(c["backend"], c["part"], f"{c['target']:+.1f}", f"{c['success_rate']:.0%}",
+                      f"{c['drop_rate']:.0%}", f"{c['error_mean']:+.2f}", f"{c['error_std']:.2f}", steps)
+    console.print(table)
+    s = report["summary"]
+    line = f"success {s['success_rate']:.1%}; " + ", ".join(f"{b} {v:.1%}" for b, v in s["per_backend"].items())
+    if "gap_pp" in s:
+        line += f"; cross-simulator gap {s['gap_pp']:.1f} pp overall, {s['cell_gap_pp']:.1f} pp per cell"
+    console.print(line)

@@ -1,0 +1,47 @@
+"""``pivotctl parity``: the standard grip manoeuvres on MuJoCo and PyBullet, the part's angle compared."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Annotated
+
+import typer
+from rich.table import Table
+
+from pivotctl import jsonout
+from pivotctl.commands.common import JsonOption, SceneOption, bad_input, console
+
+
+def parity(
+    part: Annotated[str, typer.Option(help="Catalog part held (1, 2, 3 or one from --scene).")] = "1",
+    scene: SceneOption = None,
+    as_json: JsonOption = False,
+) -> None:
+    """Play the standard grip manoeuvres on MuJoCo and PyBullet and compare the part's angle.
+
+    Per manoeuvre (hold, swing, loose, open): the RMS difference of the part-angle trajectories while
+    both simulators hold the part, the difference of the final angles, and whether each held it.
+
+    Examples:
+
+    \b
+        pivotctl parity
+        pivotctl parity --part 3 --json
+    """
+    from pivotctl.parity import compare
+    from pivotctl.scene import load_scene
+
+    with bad_input():
+        report = compare(load_scene(scene), part)
+    if as_json:
+        typer.echo(jsonout.dumps(dataclasses.asdict(report)))
+        return
+    first, second = report.backends
+    table = Table("manoeuvre", "RMS diff deg", "steps", f"final {first}", f"final {second}", "final diff",
+                  f"held {first}", f"held {second}", title=f"part {report.part}: {second} against {first} (angles in deg)")
+    for m in report.manoeuvres:
+        rms = "-" if m.rms_difference is None else f"{m.rms_difference:.3f}"
+        table.add_row(m.manoeuvre, rms, str(m.compared_steps), f"{m.final_angle[first]:+.2f}", f"{m.final_angle[second]:+.2f}",
+                      f"{m.final_difference:+.2f}", str(m.held[first]), str(m.held[second]))
+    console.print(table)
+    console.print("RMS over the steps in which both held the part; after a drop the part falls or lies on the floor.")

@@ -30,9 +30,7 @@ import tempfile
 import time
 from pathlib import Path
 
-import matplotlib
 from cross_simulator import evaluate  # the same sweep on both backends (benchmarks/ is on the path)
-from cycler import cycler
 
 from pivotctl.plots import error_grid, pooled_over_parts
 
@@ -54,7 +52,6 @@ CELLS: dict[str, dict[str, float]] = {
 """Factors on the nominal cell (training ranges: mass 0.4-1.6, width 0.8-1.9, sliding 0.8-1.2,
 torsional 0.5-2, gains 0.8-1.2)."""
 BACKEND_NAMES = {"mujoco": "MuJoCo", "pybullet": "PyBullet"}
-COLOURS = ["tab:blue", "tab:orange", "tab:purple"]
 """One per controller, apart from the drop marker's red and the success zone's green."""
 DODGE = 1.0
 """Offset between the controllers' series along the target axis in the plot, deg."""
@@ -79,17 +76,15 @@ def plot(reports: dict[str, dict[str, dict]], out: Path, runs: int, columns: int
     panels: dict[str, dict[str, list[dict]]] = {}
     for name, by_controller in reports.items():
         for i, (label, report) in enumerate(by_controller.items()):
-            rates = report["summary"]["per_backend"]
             offset = DODGE * (i - (len(by_controller) - 1) / 2)
             for cell in pooled_over_parts(report["cells"]):
                 backend = cell["backend"]
                 series = panels.setdefault(f"{name}: {BACKEND_NAMES.get(backend, backend)}", {})
-                series.setdefault(f"{label}: {rates[backend]:.1%} success", []).append(
+                series.setdefault(label, []).append(
                     dict(cell, target=cell["target"] + offset))
     title = (f"Model mismatch through ruckig: final error against target, mean and std over {runs} run(s) x parts 1-3 "
              f"per target\n(controllers offset by {DODGE:g} deg along the target axis, so their error bars stay apart)")
-    with matplotlib.rc_context({"axes.prop_cycle": cycler(color=COLOURS)}):
-        return error_grid(panels, out, title, columns)
+    return error_grid(panels, out, title, columns)  # each series' legend gives its runs per cell and success
 
 
 def main() -> None:

@@ -1,6 +1,6 @@
 """Wall time and env steps until PPO's periodic evaluation first reaches 90% and 95% success.
 
-Runs ``pivotctl train`` from scratch (default preset unless told) on part 1, for position and torque
+Runs ``pivotctl train`` from scratch (the scratch preset unless told) on part 1, for position and torque
 actuation, stopping once an evaluation reaches 95%. Each evaluation runs every fixed target (nine
 across -40..40 deg) ``--eval-runs`` times; wall time includes the evaluations. The paper's budget,
 for comparison: 4M env steps.
@@ -32,7 +32,7 @@ def first_reaching(run_dir: Path, level: float) -> dict | None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--actuator", nargs="+", default=["position", "torque"])
-    parser.add_argument("--preset", default="default")
+    parser.add_argument("--preset", default="scratch")
     parser.add_argument("--budget-steps", type=int, default=6_000_000, help="give up after this many env steps")
     parser.add_argument("--eval-runs", type=int, default=10, help="episodes per target in each evaluation")
     parser.add_argument("--eval-every", type=int, default=100_000, help="env steps between evaluations")

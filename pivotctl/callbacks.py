@@ -6,7 +6,7 @@ import csv
 import dataclasses
 import signal
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -91,6 +91,8 @@ class PeriodicEval(BaseCallback):
         self.spec, self.run_dir, self.targets = spec, run_dir, tuple(targets)
         self.runs_per_target, self.every, self.seed, self.stop_at = runs_per_target, every, seed, stop_at
         self.latest: Summary | None = None
+        self.on_cell: Callable[[int, int], None] | None = None
+        """Called with (cells done, cells) as an evaluation goes, from none done to all (a progress display)."""
         self.best = self._best_so_far(run_dir / runs.EVALUATIONS)
         self.last_step: int | None = None
         self._start = time.perf_counter()
@@ -136,7 +138,9 @@ class PeriodicEval(BaseCallback):
         recording = Recording(self.run_dir / runs.RECORDINGS / f"eval_{step}.rrd", entity(*cells[0], self.targets[0]))
         results = []
         try:
-            for backend, part in cells:
+            for done, (backend, part) in enumerate(cells):
+                if self.on_cell is not None:
+                    self.on_cell(done, len(cells))
                 def trace(i: int, backend: str = backend, part: str = part) -> RolloutTrace | None:
                     if i % per_target:  # the first run of each target
                         return None
@@ -148,6 +152,8 @@ class PeriodicEval(BaseCallback):
             recording.close()
         summary = Summary.of(results)
         self.latest, self.last_step = summary, self.num_timesteps
+        if self.on_cell is not None:
+            self.on_cell(len(cells), len(cells))
         self.logger.record("eval/success_rate", summary.success_rate)
         self.logger.record("eval/mean_abs_error", summary.mean_abs_error)
         self.logger.record("eval/drop_rate", summary.drop_rate)
@@ -239,6 +245,14 @@ class ProgressBar(BaseCallback):
         self._task = self._progress.add_task("train", total=self.total, completed=self.num_timesteps,
                                              fps="-", reward="-", success="-")
         self._t0, self._n0 = time.perf_counter(), self.num_timesteps
+        self.evaluation.on_cell = self._evaluating
+
+    def _evaluating(self, done: int, cells: int) -> None:
+        """Show an evaluation under way in the success column, and its result once done."""
+        latest = self.evaluation.latest
+        text = f"evaluating {done}/{cells}" if done < cells else (f"{latest.success_rate:.0%}" if latest else "-")
+        self._progress.update(self._task, success=text)
+        self._progress.refresh()
 
     def _on_step(self) -> bool:
         if self.n_calls % 50 == 0:

@@ -11,7 +11,7 @@ for many parts (the ``randomized`` preset).
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import torch
@@ -22,7 +22,8 @@ from pivotctl.scripted import ScriptedController
 
 
 def collect(spec: EnvSpec, episodes: int, seed: int, noise: tuple[float, float] = (0.0, 0.0),
-            backends: Sequence[str] | None = None) -> tuple[np.ndarray, np.ndarray]:
+            backends: Sequence[str] | None = None,
+            on_episode: Callable[[], None] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Observations and scripted actions from ``episodes`` episodes at targets drawn across the range.
 
     The episodes run in the cells training draws (a part, frictions and gains per episode if the scene
@@ -31,7 +32,8 @@ def collect(spec: EnvSpec, episodes: int, seed: int, noise: tuple[float, float] 
 
     With ``noise`` (standard deviations per action), the env is driven by the scripted action plus
     noise while the clean action is recorded (DART): the demonstrations then also show how to
-    recover from the small mistakes an imitating policy makes.
+    recover from the small mistakes an imitating policy makes. ``on_episode`` is called after each
+    episode (a progress bar).
     """
     names = tuple(backends or (spec.backend,))
     envs = [dataclasses.replace(spec, backend=name).make(randomize=True) for name in names]
@@ -51,6 +53,8 @@ def collect(spec: EnvSpec, episodes: int, seed: int, noise: tuple[float, float] 
                 executed = np.clip(action + rng.normal(0.0, noise), -1.0, 1.0)
                 obs, _, terminated, truncated, _ = env.step(executed)
                 done = terminated or truncated
+            if on_episode is not None:
+                on_episode()
     finally:
         for env in envs:
             env.close()
@@ -84,12 +88,15 @@ class Imitation:
         self.optimizer.step()
         return float(loss.detach())
 
-    def fit(self, epochs: int = 100, batch_size: int = 512) -> float:
-        """``epochs`` passes over the demonstrations in shuffled minibatches; the last minibatch's loss."""
+    def fit(self, epochs: int = 100, batch_size: int = 512, on_epoch: Callable[[], None] | None = None) -> float:
+        """``epochs`` passes over the demonstrations in shuffled minibatches; the last minibatch's loss.
+        ``on_epoch`` is called after each pass (a progress bar)."""
         loss = 0.0
         for _ in range(epochs):
             for batch in torch.randperm(len(self.actions), generator=self.generator).split(batch_size):
                 loss = self._step(batch)
+            if on_epoch is not None:
+                on_epoch()
         return loss
 
     def steps(self, n: int, batch_size: int = 512) -> float:

@@ -1,5 +1,6 @@
-"""Figures: the paper's Fig. 2 (mean reward per episode during training) for one or more runs, and
-Figs. 3 and 4 (final error against target, the success zone shaded) for evaluation sweeps."""
+"""Figures: the paper's Fig. 2 (mean reward per episode during training, and the periodic
+evaluation's success) for one or more runs, and Figs. 3 and 4 (final error against target, the
+success zone shaded) for evaluation sweeps."""
 
 from __future__ import annotations
 
@@ -12,8 +13,28 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.ticker import PercentFormatter  # noqa: E402
 
 from pivotctl import rules, runs  # noqa: E402
+from pivotctl.scene import scene_from_dict  # noqa: E402
+
+ZONE_COLOUR = "tab:green"
+"""The success zone's shading."""
+DROP_COLOUR = "tab:red"
+"""The marker of cells that had drops."""
+SERIES_COLOURS = tuple(f"tab:{name}" for name in ("blue", "orange", "purple", "brown", "pink", "gray", "olive", "cyan"))
+"""Colours of the error series in turn: matplotlib's tab10 without the zone's and the drop marker's,
+so that no series reads as the zone or as drops."""
+
+
+def _log_columns(path: Path, columns: Sequence[str], what: str) -> list[np.ndarray]:
+    """The named columns of a run's CSV log as float arrays; :class:`runs.RunError` if it cannot be read."""
+    try:
+        with path.open() as f:
+            rows = list(csv.DictReader(f))
+        return [np.array([float(r[c]) for r in rows]) for c in columns]
+    except (OSError, csv.Error, KeyError, TypeError, ValueError) as exc:  # ValueError: also undecodable text
+        raise runs.RunError(f"{path} is not a readable {what}: {exc}") from None
 
 
 def episode_returns(run_dir: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -21,12 +42,17 @@ def episode_returns(run_dir: Path) -> tuple[np.ndarray, np.ndarray]:
     path = Path(run_dir) / runs.EPISODES
     if not path.is_file():
         raise runs.RunError(f"{run_dir} has no episode log ({runs.EPISODES})")
-    try:
-        with path.open() as f:
-            rows = list(csv.DictReader(f))
-        return np.array([int(r["step"]) for r in rows]), np.array([float(r["return"]) for r in rows])
-    except (OSError, csv.Error, KeyError, TypeError, ValueError) as exc:  # ValueError: also undecodable text
-        raise runs.RunError(f"{path} is not a readable episode log: {exc}") from None
+    steps, returns = _log_columns(path, ("step", "return"), "episode log")
+    return steps.astype(int), returns
+
+
+def evaluation_success(run_dir: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Env step of each periodic evaluation, and its success rate; empty for a run not evaluated yet."""
+    path = Path(run_dir) / runs.EVALUATIONS
+    if not path.is_file():
+        return np.array([], dtype=int), np.array([])
+    steps, success = _log_columns(path, ("step", "success_rate"), "evaluation log")
+    return steps.astype(int), success
 
 
 def rolling_mean(values: np.ndarray, window: int = 100) -> np.ndarray:
@@ -36,28 +62,54 @@ def rolling_mean(values: np.ndarray, window: int = 100) -> np.ndarray:
     return (sums[1:] - sums[np.arange(1, len(values) + 1) - counts]) / counts
 
 
+def run_label(run_dir: Path) -> str:
+    """A run's legend label from its run file: folder name, actuator and part, and what else shapes the run.
+
+    The parts of the periodic evaluation when they are not just the training part, the training
+    backends when there are several, "randomized" when the scene randomizes the cell, and the ruckig
+    setpoint smoothing when set: two runs on the same part can differ in any of these.
+    """
+    run = runs.read_run_file(run_dir)
+    env, config = run["env"], run.get("config", {})
+    details = [env["actuator"], f"part {env['part']}"]
+    eval_parts = list(config.get("eval_parts") or [env["part"]])
+    if eval_parts != [env["part"]]:
+        details.append(f"eval on part{'s' if len(eval_parts) > 1 else ''} {', '.join(eval_parts)}")
+    backends = config.get("train_backends") or []
+    if len(backends) > 1:
+        details.append("+".join(backends))
+    if scene_from_dict(env["scene"], f"{run_dir}: scene").randomize.active:
+        details.append("randomized")
+    if env.get("smoothing") is not None:
+        details.append("ruckig smoothing")
+    return f"{Path(run_dir).name} ({', '.join(details)})"
+
+
 def reward_curves(run_dirs: Sequence[Path], out: Path, labels: Sequence[str] | None = None) -> Path:
-    """Plot mean episode return against env steps for each run on one figure; write a PNG to ``out``."""
-    fig, ax = plt.subplots(figsize=(7, 4), dpi=120)
+    """Plot each run's mean episode return, and below it its periodic evaluation's success rate, against
+    env steps (one colour per run); write a PNG to ``out``. Labels default to :func:`run_label`."""
+    fig, (reward_ax, success_ax) = plt.subplots(2, 1, figsize=(8, 6.5), dpi=120, sharex=True, layout="constrained",
+                                                gridspec_kw={"height_ratios": (3, 2)})
     for i, run_dir in enumerate(run_dirs):
         steps, returns = episode_returns(run_dir)
-        x, y = steps, rolling_mean(returns)
-        if labels:
-            label = labels[i]
-        else:
-            run = runs.read_run_file(run_dir)
-            label = f"{Path(run_dir).name} ({run['env']['actuator']}, part {run['env']['part']})"
-        ax.plot(x, y, label=label)
-    ax.set_xlabel("env steps")
-    ax.set_ylabel("mean reward per episode (last 100 episodes)")
-    ax.set_title("Training: mean reward per episode (paper Fig. 2)")
-    ax.grid(alpha=0.3)
-    ax.legend()
-    fig.tight_layout()
+        (line,) = reward_ax.plot(steps, rolling_mean(returns), label=labels[i] if labels else run_label(run_dir))
+        eval_steps, success = evaluation_success(run_dir)
+        if len(eval_steps):
+            success_ax.plot(eval_steps, success, marker="o", ms=3, color=line.get_color())
+    reward_ax.set_ylabel("mean reward per episode\n(last 100 episodes)")
+    reward_ax.set_title("Training: mean reward per episode (paper Fig. 2) and evaluation success")
+    success_ax.set_ylabel("periodic evaluation\nsuccess rate")
+    success_ax.set_ylim(-0.03, 1.03)
+    success_ax.yaxis.set_major_formatter(PercentFormatter(1.0))
+    success_ax.set_xlabel("env steps")
+    for ax in (reward_ax, success_ax):
+        ax.grid(alpha=0.3)
+    fig.legend(loc="outside lower center", fontsize="small")  # below the panels: run labels can be long
     out = Path(out)
     fig.savefig(out)
     plt.close(fig)
     return out
+
 
 ERROR_FIGURE = "error_vs_target.png"
 """The figure ``pivotctl eval --out`` writes beside its results."""
@@ -67,8 +119,10 @@ def error_vs_target(panels: Mapping[str, Mapping[str, Sequence[Mapping]]], out: 
     """Final error (mean and standard deviation over the runs) against target, the success zone shaded.
 
     ``panels`` maps each panel's title (a backend) to its series: a legend label and the sweep cells
-    to draw (``pivotctl eval`` results, with ``target``, ``error_mean`` and ``error_std``). Several
-    policies in a panel make the paper's Fig. 3, several parts its Fig. 4. Writes a PNG to ``out``.
+    to draw (``pivotctl eval`` results, with ``target``, ``runs``, ``success_rate``, ``error_mean``
+    and ``error_std``; cells with a ``drop_rate`` are marked). The legend gives each series' runs per
+    cell and success rate (:func:`series_label`). Several policies in a panel make the paper's
+    Fig. 3, several parts its Fig. 4. Writes a PNG to ``out``.
     """
     return error_rows({"": panels}, out, title)
 
@@ -117,20 +171,39 @@ def error_grid(panels: Mapping[str, Mapping[str, Sequence[Mapping]]], out: Path,
     return out
 
 
+def series_label(label: str, cells: Sequence[Mapping]) -> str:
+    """``label`` with the series' runs per cell and its success rate over all its runs (cells weighted by runs)."""
+    counts = sorted({int(c["runs"]) for c in cells})
+    per_cell = f"{counts[0]}" if len(counts) == 1 else f"{counts[0]}-{counts[-1]}"
+    total = sum(c["runs"] for c in cells)
+    success = sum(c["runs"] * c["success_rate"] for c in cells) / total if total else float("nan")
+    return f"{label} ({per_cell} runs/cell, {_percent(success)} success)"
+
+
+def _percent(rate: float) -> str:
+    """``rate`` as a whole percentage that never rounds a partial success to 0% or 100%."""
+    if 0 < rate < 0.005:
+        return "<1%"
+    if 0.995 <= rate < 1:
+        return ">99%"
+    return f"{rate:.0%}"
+
+
 def _error_panel(ax: plt.Axes, series: Mapping[str, Sequence[Mapping]]) -> None:
     targets = [c["target"] for cells in series.values() for c in cells]
     grid = np.linspace(min(targets), max(targets), 400)
     band = np.array([rules.success_band(t) for t in grid])
-    ax.fill_between(grid, -band, band, color="tab:green", alpha=0.3, lw=0, label="success zone")
-    for label, cells in series.items():
+    ax.fill_between(grid, -band, band, color=ZONE_COLOUR, alpha=0.3, lw=0, label="success zone")
+    for i, (label, cells) in enumerate(series.items()):
         cells = sorted(cells, key=lambda c: c["target"])
         ax.errorbar([c["target"] for c in cells], [c["error_mean"] for c in cells],
-                    yerr=[c["error_std"] for c in cells], marker="o", ms=4, capsize=3, label=label)
+                    yerr=[c["error_std"] for c in cells], marker="o", ms=4, capsize=3,
+                    color=SERIES_COLOURS[i % len(SERIES_COLOURS)], label=series_label(label, cells))
     # The final error of a dropped part is its angle as it left the grasp: mark the cells that had drops.
     dropped = [c for cells in series.values() for c in cells if c.get("drop_rate", 0) > 0]
     if dropped:
         ax.scatter([c["target"] for c in dropped], [c["error_mean"] for c in dropped], s=80, marker="x",
-                   color="tab:red", zorder=3, label="runs with drops")
+                   color=DROP_COLOUR, zorder=3, label="runs with drops")
     ax.axhline(0.0, color="0.4", lw=0.6)
     ax.set_xlabel("target angle (deg)")
     ax.grid(alpha=0.3)

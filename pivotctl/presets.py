@@ -79,7 +79,8 @@ PRESETS: dict[str, TrainConfig] = {
         normalize_reward=False, total_steps=4_000_000,
         eval_every=200_000, checkpoint_every=400_000,
     ),
-    "default": TrainConfig(),
+    "default": TrainConfig(demos=180, log_std_init=(-3.0, -4.5)),
+    "scratch": TrainConfig(),
     "smoothed": TrainConfig(demos=180, log_std_init=(-1.5, -3.0)),
     "randomized": TrainConfig(demos=600, demo_anchor=20, log_std_init=(-3.0, -4.5), total_steps=300_000,
                               eval_every=50_000, eval_runs=4, eval_parts=("1", "2", "3")),
@@ -91,7 +92,14 @@ PRESETS: dict[str, TrainConfig] = {
     ),
 }
 """``paper``: the paper's MLP 32-24-10, gamma 0.99, 8000 steps per rollout, 500 rollouts = 4M steps
-(SpinningUp's lambda 0.97 and early stop on KL). ``default``: tuned for wall time on two cores.
+(SpinningUp's lambda 0.97 and early stop on KL). ``default``: tuned for wall time on two cores, and
+to keep what it learns: the policy first imitates 180 noisy scripted episodes, then PPO refines it with
+little exploration (arm 0.05, grip 0.011), so that the stochastic policy PPO improves pivots as the
+evaluated mean does. Three seeds at 600 000 steps end at their best evaluation (benchmarks/drift.py).
+It needs the scripted teacher, so the position actuator. ``scratch``: the same PPO from a random policy
+with the exploration that search needs (arm 0.61, grip 0.37); every training episode of its first
+200 000 steps drops the part, and its evaluation peaks early (100% at 100 000 steps) and then drifts
+(to 22-39% at 600 000); also the preset for ``--actuator torque``, which has no scripted teacher.
 ``smoothed``: for ``--smoothing ruckig``, where the arm cannot flick the part round: the policy
 first imitates 180 noisy scripted episodes, then PPO refines it with little exploration (the grip's
 window between turning and dropping is narrow). ``randomized``: for a scene with ``[randomize]``

@@ -12,14 +12,17 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import math
 import shutil
 import time
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import CallbackList
 from stable_baselines3.common.env_util import make_vec_env
@@ -55,6 +58,8 @@ class TrainResult:
     """Seconds spent in this invocation."""
     latest_eval: dict | None
     best_success_rate: float | None
+    stopped_early: bool = False
+    """Whether the run ended before its steps because an evaluation reached ``stop_at_success``."""
 
 
 def _vec_env(spec: EnvSpec, config: TrainConfig, seed: int) -> VecEnv:
@@ -136,7 +141,11 @@ def train(spec: EnvSpec, preset: str, config: TrainConfig, seed: int, run_dir: P
     :class:`RunError` naming the first. A new run refuses a folder that holds a run, except one killed
     before its first checkpoint, which starts over. A new run that fails before its first checkpoint
     leaves nothing behind: the folder is removed if this call made it, else cleared of what it wrote.
+    A config with demonstrations needs the position actuator, the scripted teacher's (RunError).
     """
+    if config.demos and spec.actuator != "position":
+        raise RunError(f"preset {preset!r} starts from scripted demonstrations, and the scripted controller sets "
+                       "positions; for the torque actuator choose a preset without them (scratch or paper)")
     command = command or ["pivotctl", "train"]
     console = console or Console(stderr=True)
     torch.set_num_threads(1)  # small MLPs: one thread beats contention on two cores
@@ -156,6 +165,15 @@ def train(spec: EnvSpec, preset: str, config: TrainConfig, seed: int, run_dir: P
             if not resume and runs.latest_checkpoint(run_dir) is None:
                 _discard(run_dir, created)
             raise
+
+
+@contextlib.contextmanager
+def phase(console: Console, what: str, total: int) -> Iterator[Callable[[], None]]:
+    """A progress bar for one of the phases before PPO's own (``what`` done of ``total``); yields its advance."""
+    columns = (TextColumn(f"[bold]{what}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
+    with Progress(*columns, console=console) as progress:
+        task = progress.add_task(what, total=total)
+        yield lambda: progress.advance(task)
 
 
 def _note(console: Console, text: str) -> None:
@@ -200,12 +218,20 @@ def _train(spec: EnvSpec, preset: str, config: TrainConfig, seed: int, run_dir: 
         model, provenance = _new_model(venv, config, seed, run_dir), {"command": command, "resumes": []}
     imitation = None
     if config.demos and (not resume or config.demo_anchor):  # a resumed anchor collects the same episodes again
-        observations, actions = demos.collect(spec, config.demos, seed=50_000 + seed, noise=config.demo_noise,
-                                              backends=config.train_backends)
+        with phase(console, "demonstrations", config.demos) as advance:
+            observations, actions = demos.collect(spec, config.demos, seed=50_000 + seed, noise=config.demo_noise,
+                                                  backends=config.train_backends, on_episode=advance)
         imitation = demos.Imitation(model, observations, actions, seed=seed)
         if not resume:
-            loss = imitation.fit(epochs=config.demo_epochs)
+            with phase(console, "imitation epochs", config.demo_epochs) as advance:
+                loss = imitation.fit(epochs=config.demo_epochs, on_epoch=advance)
             console.print(f"imitated {config.demos} scripted episodes ({len(actions):,} steps, loss {loss:.4f})")
+    rollout = config.n_steps * config.n_envs
+    remaining = max(config.total_steps - model.num_timesteps, 0)
+    planned = model.num_timesteps + math.ceil(remaining / rollout) * rollout
+    if planned != max(config.total_steps, model.num_timesteps):
+        _note(console, f"training runs to {planned:,} steps rather than {config.total_steps:,}: PPO collects whole "
+                       f"rollouts of {rollout:,} env steps")
 
     def record(status: str) -> None:
         runs.write_run_file(run_dir, spec, preset, config, seed, model.num_timesteps, status, **provenance)
@@ -217,13 +243,12 @@ def _train(spec: EnvSpec, preset: str, config: TrainConfig, seed: int, run_dir: 
     stop = StopOnSignal()
     callbacks = CallbackList([
         EpisodeLog(run_dir),
+        ProgressBar(planned, console, evaluation),  # before the evaluation, so that it shows the one at step 0
         evaluation,
         Checkpoint(run_dir, config.checkpoint_every),
-        ProgressBar(config.total_steps, console, evaluation),
         stop,
         *([DemoAnchor(imitation, config.demo_anchor)] if imitation is not None and config.demo_anchor else []),
     ])
-    remaining = max(config.total_steps - model.num_timesteps, 0)
     with catch_signals(stop):  # also over the saving below, so a second Ctrl-C cannot cut a file in half
         try:
             if remaining:
@@ -242,12 +267,15 @@ def _train(spec: EnvSpec, preset: str, config: TrainConfig, seed: int, run_dir: 
         if (run_dir / runs.EPISODES).is_file():
             reward_curves([run_dir], run_dir / runs.REWARD_CURVE)
         record(status)
+    if evaluation.reached_goal:
+        _note(console, f"stopped early at step {model.num_timesteps:,}: the evaluation's success "
+                       f"{evaluation.latest.success_rate:.0%} reached --stop-at-success {stop_at_success:g}")
     console.print(f"{status} at step {model.num_timesteps:,}: {run_dir}")
     latest: Summary | None = evaluation.latest
     return TrainResult(
         run_dir=str(run_dir), status=status, steps_done=model.num_timesteps,
         wall_time=time.perf_counter() - start, latest_eval=dataclasses.asdict(latest) if latest else None,
-        best_success_rate=evaluation.best[0] if evaluation.best else None,
+        best_success_rate=evaluation.best[0] if evaluation.best else None, stopped_early=evaluation.reached_goal,
     )
 
 

@@ -23,6 +23,8 @@ if TYPE_CHECKING:
 
 console = Console()
 SMOOTHINGS = ("none", "ruckig")
+RESULTS = "results.json"
+"""The report in a folder that ``pivotctl eval --out`` wrote (``pivotctl plot`` reads it)."""
 
 JsonOption = Annotated[bool, typer.Option("--json", help="Print one JSON object instead of a table.")]
 SceneOption = Annotated[Path | None, typer.Option("--scene", help="TOML file overriding the default cell.")]

@@ -1,10 +1,29 @@
-"""pivotctl.plots: pooling sweep cells over parts, and a grid of error-against-target panels."""
+"""pivotctl.plots: pooling sweep cells over parts, error-against-target panels (their legends and colours),
+and training runs' reward and evaluation-success curves."""
+
+import json
+import shutil
+from pathlib import Path
 
 import matplotlib.pyplot as plt
 import numpy as np
 import pytest
+from matplotlib.colors import to_rgb
 
-from pivotctl.plots import error_grid, pooled_over_parts
+from pivotctl import runs
+from pivotctl.plots import (
+    error_grid,
+    error_rows,
+    error_vs_target,
+    errors_by_part,
+    errors_by_policy,
+    pooled_over_parts,
+    reward_curves,
+    run_label,
+    series_label,
+)
+
+EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 
 
 def cell(backend, part, target, errors, successes, drops):
@@ -54,3 +73,105 @@ def test_error_grid_fills_rows_of_panels(tmp_path):
     assert (height, width) == (3 * plt.imread(one).shape[0], 2 * plt.imread(one).shape[1])  # 3 rows of 2; 1 of 1
     with pytest.raises(ValueError):
         error_grid({}, tmp_path / "none.png", "no panels")
+
+
+@pytest.fixture
+def figures(monkeypatch):
+    """The figures the plot functions close after saving, kept open to be read back."""
+    close = plt.close
+    kept = []
+    monkeypatch.setattr(plt, "close", kept.append)
+    yield kept
+    for fig in kept:
+        close(fig)
+
+
+def legend_texts(ax):
+    return [t.get_text() for t in ax.get_legend().get_texts()]
+
+
+def test_legends_give_each_series_its_runs_per_cell_and_success_rate(tmp_path, figures):
+    report = {"cells": [cell("mujoco", "1", t, [0.0] * 10, [1] * 10, [0] * 10) for t in (-20.0, 20.0)]
+              + [cell("mujoco", "2", -20.0, [1.0] * 4, [1, 1, 1, 0], [0] * 4),
+                 cell("mujoco", "2", 20.0, [1.0] * 4, [0, 0, 0, 0], [1] * 4)]}
+    error_vs_target(errors_by_part(report), tmp_path / "parts.png", "parts")
+    error_rows({"a": errors_by_part(report)}, tmp_path / "rows.png", "rows")
+    error_vs_target(errors_by_policy([report], ["policy"], "2"), tmp_path / "policy.png", "policy")
+    (parts,), (rows,), (policy,) = (fig.axes for fig in figures)
+    expected = ["part 1 (10 runs/cell, 100% success)", "part 2 (4 runs/cell, 38% success)"]  # 3 of 8 runs
+    assert set(expected) <= set(legend_texts(parts)) and set(expected) <= set(legend_texts(rows))
+    assert "policy (4 runs/cell, 38% success)" in legend_texts(policy)
+
+
+def test_series_success_weighs_cells_by_their_runs_and_never_rounds_to_all_or_none():
+    cells = [cell("mujoco", "1", -20.0, [0.0] * 10, [1] * 10, [0] * 10),
+             cell("mujoco", "1", 20.0, [0.0] * 30, [0] * 30, [0] * 30)]
+    assert series_label("x", cells) == "x (10-30 runs/cell, 25% success)"
+    many = [cell("mujoco", "1", 0.0, [0.0] * 1000, [1] * 999 + [0], [0] * 1000)]
+    assert series_label("x", many) == "x (1000 runs/cell, >99% success)"
+    few = [cell("mujoco", "1", 0.0, [0.0] * 1000, [1] + [0] * 999, [0] * 1000)]
+    assert series_label("x", few) == "x (1000 runs/cell, <1% success)"
+
+
+def test_no_series_shares_the_colour_of_the_drop_markers_or_the_success_zone(tmp_path, figures):
+    report = {"cells": [cell("pybullet", str(p), t, [0.5, -0.5], [1, 0], [0, 1]) for p in range(1, 11)
+                        for t in (-20.0, 20.0)]}  # more series than colours: the cycle wraps
+    error_vs_target(errors_by_part(report), tmp_path / "parts.png", "ten parts with drops")
+    (ax,) = figures[0].axes
+    series = {to_rgb(container.lines[0].get_color()) for container in ax.containers}
+    (drops,) = [c for c in ax.collections if c.get_label() == "runs with drops"]
+    (zone,) = [c for c in ax.collections if c.get_label() == "success zone"]
+    assert len(ax.containers) == 10 and len(series) > 4
+    assert {tuple(rgba[:3]) for rgba in drops.get_edgecolor()}.isdisjoint(series)
+    assert {tuple(rgba[:3]) for rgba in zone.get_facecolor()}.isdisjoint(series)
+
+
+def fake_run(folder, eval_rows=None, env=None, config=None):
+    """A run folder with a run file, an episode log and, given ``eval_rows`` (step, success), an evaluation log."""
+    folder.mkdir()
+    data = {"format": runs.FORMAT, "env": {"actuator": "position", "part": "1", "scene": {}} | (env or {}),
+            "config": config or {}}
+    (folder / runs.RUN_FILE).write_text(json.dumps(data))
+    steps = np.arange(1, 201) * 50
+    (folder / runs.EPISODES).write_text("step,return\n" + "".join(f"{s},{-s / 100}\n" for s in steps))
+    if eval_rows is not None:
+        (folder / runs.EVALUATIONS).write_text("step,success_rate,drop_rate\n"
+                                               + "".join(f"{s},{r},0.0\n" for s, r in eval_rows))
+    return folder
+
+
+def test_reward_curves_show_each_runs_evaluation_success_below_its_reward(tmp_path, figures):
+    evaluated = fake_run(tmp_path / "evaluated", eval_rows=[(0, 0.25), (5000, 0.5), (10000, 1.0)])
+    fresh = fake_run(tmp_path / "fresh")  # not evaluated yet
+    reward_curves([fresh, evaluated], tmp_path / "fig2.png")
+    reward_ax, success_ax = figures[0].axes
+    assert reward_ax.get_shared_x_axes().joined(reward_ax, success_ax)
+    assert success_ax.get_xlabel() == "env steps" and "success" in success_ax.get_ylabel()
+    fresh_line, evaluated_line = reward_ax.get_lines()
+    (success,) = success_ax.get_lines()
+    assert list(success.get_xdata()) == [0, 5000, 10000] and list(success.get_ydata()) == [0.25, 0.5, 1.0]
+    assert success.get_color() == evaluated_line.get_color() != fresh_line.get_color()
+    assert [t.get_text() for t in figures[0].legends[0].get_texts()] == [run_label(fresh), run_label(evaluated)]
+
+
+@pytest.mark.parametrize(("example", "label"), [
+    ("policy-position-part1", "policy-position-part1 (position, part 1)"),
+    ("policy-randomized", "policy-randomized (position, part 1, eval on parts 1, 2, 3, randomized)"),
+    ("policy-deploy", "policy-deploy (position, part 1, eval on parts 1, 2, 3, mujoco+pybullet, randomized, "
+                      "ruckig smoothing)"),
+    ("policy-smoothed-part1", "policy-smoothed-part1 (position, part 1, ruckig smoothing)"),
+])
+def test_run_labels_name_what_shapes_the_run(tmp_path, example, label):
+    folder = tmp_path / example
+    folder.mkdir()
+    shutil.copy(EXAMPLES / example / runs.RUN_FILE, folder)
+    assert run_label(folder) == label
+
+
+def test_a_randomize_table_at_its_nominal_values_is_not_randomized(tmp_path):
+    nominal = fake_run(tmp_path / "nominal", env={"actuator": "torque", "part": "2",
+                                                  "scene": {"randomize": {"part_mass": [1.0, 1.0], "latency_max": 0}}},
+                       config={"eval_parts": ["3"]})
+    assert run_label(nominal) == "nominal (torque, part 2, eval on part 3)"
+    drawn = fake_run(tmp_path / "drawn", env={"scene": {"randomize": {"latency_max": 1}}}, config={"eval_parts": ["1"]})
+    assert run_label(drawn) == "drawn (position, part 1, randomized)"

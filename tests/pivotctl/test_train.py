@@ -146,6 +146,40 @@ def test_sigint_leaves_a_checkpoint_that_loads_and_resumes(tmp_path):
     assert json.loads(result.stdout)["steps_done"] >= steps + 512
 
 
+def test_sigint_while_collecting_demonstrations_says_nothing_was_kept(tmp_path):
+    out = tmp_path / "early"
+    proc = subprocess.Popen([sys.executable, "-m", "pivotctl", "train", "--steps", "4096", "--out", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # Python's own handler
+    deadline = time.time() + 60
+    while not out.is_dir() and time.time() < deadline:  # the folder appears, locked, as the 180 demonstrations start
+        time.sleep(0.1)
+    time.sleep(1.0)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    said = f"pivotctl: interrupted before training began; nothing was kept ({out} holds no run)"
+    assert err.strip().splitlines()[-1] == said
+    assert "Traceback" not in err and not out.exists()
+
+
+def test_steps_that_are_not_whole_rollouts_are_announced(tmp_path):
+    result = train("--steps", "1000", "--out", str(tmp_path / "r"), "--json")
+    assert result.exit_code == 0, result.output
+    assert json.loads(result.stdout)["steps_done"] == 1024
+    assert "training runs to 1,024 steps rather than 1,000: PPO collects whole rollouts of 512 env steps" in result.stderr
+
+
+def test_an_early_stop_at_the_success_asked_for_is_announced(tmp_path):
+    """The default preset starts from cloned demonstrations, evaluated before the first step."""
+    result = runner.invoke(app, ["train", "--steps", "8192", "--eval-runs", "1", "--stop-at-success", "0.5",
+                                 "--out", str(tmp_path / "r"), "--json"])
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.stdout)
+    assert report["stopped_early"] and report["steps_done"] < 8192 and report["latest_eval"]["success_rate"] >= 0.5
+    assert f"stopped early at step {report['steps_done']:,}: the evaluation's success" in result.stderr
+
+
 def test_plot_refuses_an_output_it_cannot_write(run_dir, tmp_path):
     for out in (tmp_path / "missing" / "fig.png", tmp_path / "fig.txt"):
         result = runner.invoke(app, ["plot", str(run_dir), "--out", str(out)])

@@ -1,6 +1,8 @@
 """Robot limits: defaults from the cell, TOML overrides, and clear errors."""
 
+import dataclasses
 import math
+from pathlib import Path
 
 import pytest
 
@@ -46,3 +48,12 @@ def test_bad_limits_are_refused_naming_the_problem(tmp_path, text, message):
 def test_a_missing_file_is_refused():
     with pytest.raises(LimitsError, match="does not exist"):
         load_limits("nope.toml", SCENE)
+
+
+def test_the_documented_example_file_spells_out_the_built_in_limits():
+    example = Path(__file__).resolve().parents[2] / "examples" / "robot.toml"
+    built_in, written = cell_limits(SCENE), load_limits(example, SCENE)
+    assert written.period == built_in.period
+    for joint in JOINTS:
+        ours, theirs = written.joints[joint], built_in.joints[joint]
+        assert dataclasses.astuple(ours) == pytest.approx(dataclasses.astuple(theirs), rel=1e-5), joint

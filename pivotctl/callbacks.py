@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import signal
+import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
@@ -77,15 +78,19 @@ class PeriodicEval(BaseCallback):
     fresh run is also evaluated before its first step (a policy pretrained on demonstrations).
     ``parts`` evaluates on each of these catalog parts (by default the run's own), and ``backends`` on
     each of these simulators (by default the run's own): a policy trained on both is judged on both.
+    ``on_evaluation(step, summary)`` is called after each evaluation, once it is logged.
     """
 
     FIELDS = ("step", "wall_time", "episodes", "success_rate", "drop_rate", "mean_abs_error", "mean_steps_to_success")
 
     def __init__(self, spec: EnvSpec, run_dir: Path, targets: Sequence[float], runs_per_target: int, every: int,
                  seed: int = 0, stop_at: float | None = None, at_start: bool = False,
-                 parts: Sequence[str] | None = None, backends: Sequence[str] | None = None) -> None:
+                 parts: Sequence[str] | None = None, backends: Sequence[str] | None = None,
+                 on_evaluation: Callable[[int, Summary], None] | None = None) -> None:
         super().__init__()
         self.at_start = at_start
+        self.on_evaluation = on_evaluation
+        """Called with (step, summary) after each evaluation is logged (a tuner's report)."""
         self.parts = tuple(parts or (spec.part,))
         self.backends = tuple(backends or (spec.backend,))
         self.spec, self.run_dir, self.targets = spec, run_dir, tuple(targets)
@@ -165,6 +170,8 @@ class PeriodicEval(BaseCallback):
         if self.best is None or score > self.best:
             self.best = score
             runs.atomic_write(self.run_dir / runs.BEST, self.model.save)
+        if self.on_evaluation is not None:
+            self.on_evaluation(step, summary)
         return summary
 
 
@@ -229,7 +236,8 @@ class DemoAnchor(BaseCallback):
 
 
 class ProgressBar(BaseCallback):
-    """A rich progress bar: steps, fps, mean episode return (last 100) and the latest eval success."""
+    """A rich progress bar: steps, steps per second, mean episode return (last 100) and the latest
+    evaluation's success, or how far a running evaluation has got (cells of backends x parts)."""
 
     def __init__(self, total: int, console: Console, evaluation: PeriodicEval) -> None:
         super().__init__()
@@ -237,9 +245,9 @@ class ProgressBar(BaseCallback):
 
     def _on_training_start(self) -> None:
         self._progress = Progress(
-            TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[fps]} steps/s"),
-            TextColumn("return {task.fields[reward]}"), TextColumn("success {task.fields[success]}"),
-            TimeElapsedColumn(), console=self.console, transient=False,
+            TextColumn("[bold]train"), BarColumn(bar_width=12), MofNCompleteColumn(), TextColumn("{task.fields[fps]}/s"),
+            TextColumn("return {task.fields[reward]}"), TextColumn("eval {task.fields[success]}"),
+            TimeElapsedColumn(), console=self.console, transient=False,  # within 80 columns
         )
         self._progress.start()
         self._task = self._progress.add_task("train", total=self.total, completed=self.num_timesteps,
@@ -250,7 +258,7 @@ class ProgressBar(BaseCallback):
     def _evaluating(self, done: int, cells: int) -> None:
         """Show an evaluation under way in the success column, and its result once done."""
         latest = self.evaluation.latest
-        text = f"evaluating {done}/{cells}" if done < cells else (f"{latest.success_rate:.0%}" if latest else "-")
+        text = f"running {done}/{cells}" if done < cells else (f"{latest.success_rate:.0%}" if latest else "-")
         self._progress.update(self._task, success=text)
         self._progress.refresh()
 
@@ -284,7 +292,15 @@ class StopOnSignal(BaseCallback):
 
 @contextmanager
 def catch_signals(stop: StopOnSignal) -> Iterator[None]:
-    """Route SIGINT and SIGTERM to ``stop`` instead of killing the process, for the duration."""
+    """Route SIGINT and SIGTERM to ``stop`` instead of killing the process, for the duration.
+
+    Only the main thread can take signals; elsewhere (a Ray Tune trial's thread) this does nothing,
+    and whoever runs that thread stops it.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
     def handler(signum, frame):
         stop.signal = signum
 

@@ -9,6 +9,7 @@ hanging or filling memory.
 value                                    cap                             checked in
 =======================================  ==============================  ==================
 --seed (every command)                   0 to 2**32 - 1                  cli
+train --seeds                            100 seeds                       commands.train
 eval --runs, train --eval-runs           10 000 runs per cell            cli
 targets in one sweep (eval --targets)    1 000                           sweep.parse_targets
 cells in one sweep                       10 000 (backends x parts x      sweep.cells
@@ -73,6 +74,10 @@ def workers_max() -> int:
     simulator and torch) and time slicing; the results do not depend on the count."""
     return os.cpu_count() or 1
 
+
+SEEDS_MAX = 100
+"""Seeds of one ``train --seeds``: a run folder each, minutes to hours apiece; a recipe's spread over
+seeds is clear from 3-10 of them."""
 
 ENVS_MAX = 256
 """Training envs stepped in one process (the presets use 2 to 32): each holds a simulator of its

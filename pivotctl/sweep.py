@@ -10,11 +10,13 @@ import dataclasses
 import math
 import multiprocessing
 import reprlib
-from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor
+from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import Future, ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from functools import lru_cache
+from multiprocessing.sharedctypes import Synchronized
 from pathlib import Path
+from queue import SimpleQueue
 
 import numpy as np
 
@@ -172,16 +174,89 @@ def cells(policy: str, spec: EnvSpec, backends: Sequence[str], parts: Sequence[s
                  record=record, record_every=record_every, believed=believed) for i, (b, p, t) in enumerate(grid)]
 
 
-def sweep(todo: Sequence[Cell], workers: int = 1) -> list[CellResult]:
-    """Run ``todo`` on ``workers`` processes (in this one for 1); results in the order of ``todo``.
+def sweep(todo: Sequence[Cell], workers: int = 1,
+          on_result: Callable[[int, CellResult], None] | None = None) -> list[CellResult]:
+    """Run ``todo`` on ``workers`` processes, this one among them; results in the order of ``todo``.
+
+    This process runs cells too, so only ``workers - 1`` are spawned, and it starts at once while they
+    import torch and load the policy. Every process takes the next cell not yet taken when it is free
+    (a shared counter, not cells handed out ahead), so none sits idle while another has cells queued.
+    ``on_result(i, result)`` is called here once per cell, ``i`` its index in ``todo``, as cells finish:
+    this process's at once, a worker's when this process is between cells. On an error (a cell's, the
+    callback's, Ctrl-C) the workers take no more cells and the error is raised once theirs are done.
 
     Workers are spawned, not forked: a child forked from a process whose torch thread pool has run
     can wait forever on that pool's locks.
     """
-    if workers <= 1:
-        return [run_cell(c) for c in todo]
-    with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-        return list(pool.map(run_cell, todo))
+    results: dict[int, CellResult] = {}
+
+    def finished(i: int, result: CellResult) -> None:
+        results[i] = result
+        if on_result is not None:
+            on_result(i, result)
+
+    spawned = min(workers, len(todo)) - 1
+    if spawned < 1:
+        for i, cell in enumerate(todo):
+            finished(i, run_cell(cell))
+        return [results[i] for i in range(len(todo))]
+    context = multiprocessing.get_context("spawn")
+    taken = context.Value("q", 0)
+    pool = ProcessPoolExecutor(spawned, mp_context=context, initializer=_share, initargs=(todo, taken))
+    try:
+        pending = {pool.submit(_run_next) for _ in todo}  # enough calls for the workers to take every cell
+        done: SimpleQueue[Future] = SimpleQueue()
+        for call in pending:
+            call.add_done_callback(done.put)
+        while (i := _take(taken, len(todo))) is not None:
+            finished(i, run_cell(todo[i]))
+            while not done.empty():
+                call = done.get()
+                pending.discard(call)
+                _collect([call], finished)
+        _collect(as_completed({c for c in pending if not c.cancel()}), finished)  # calls not begun would take nothing
+    except BaseException:
+        with taken.get_lock():
+            taken.value = len(todo)  # the workers take no more cells
+        pool.shutdown(cancel_futures=True)
+        raise
+    pool.shutdown(wait=False)  # all results are in: go on while the workers exit (this process waits for them at its exit)
+    return [results[i] for i in range(len(todo))]
+
+
+def _take(taken: Synchronized, count: int) -> int | None:
+    """The index of the next cell no process has taken yet, or None when all are taken."""
+    with taken.get_lock():
+        i = taken.value
+        if i >= count:
+            return None
+        taken.value = i + 1
+    return i
+
+
+_shared: tuple[Sequence[Cell], Synchronized] | None = None
+"""In a worker: the sweep's cells and its counter of cells taken (given once, when the worker starts)."""
+
+
+def _share(todo: Sequence[Cell], taken: Synchronized) -> None:
+    """Pool initializer: keep the sweep's cells and counter in the worker; a counter can only be passed at start."""
+    global _shared
+    _shared = (todo, taken)
+
+
+def _run_next() -> tuple[int, CellResult] | None:
+    """In a worker: run the next cell not yet taken, with its index; None when all are taken."""
+    assert _shared is not None, "called outside a sweep's worker"
+    todo, taken = _shared
+    i = _take(taken, len(todo))
+    return None if i is None else (i, run_cell(todo[i]))
+
+
+def _collect(done: Iterable[Future], finished: Callable[[int, CellResult], None]) -> None:
+    """Hand on the results of workers' finished calls (raising a worker's error here)."""
+    for future in done:
+        if (outcome := future.result()) is not None:
+            finished(*outcome)
 
 
 def summary(results: Sequence[CellResult]) -> dict:

@@ -130,12 +130,14 @@ class TrainingError(RuntimeError):
 
 def train(spec: EnvSpec, preset: str, config: TrainConfig, seed: int, run_dir: Path, resume: bool = False,
           console: Console | None = None, command: list[str] | None = None,
-          stop_at_success: float | None = None) -> TrainResult:
+          stop_at_success: float | None = None,
+          on_evaluation: Callable[[int, Summary], None] | None = None) -> TrainResult:
     """Train (or, with ``resume``, continue) the run in ``run_dir`` until ``config.total_steps``.
 
     ``command`` is recorded in the run file as the command line that made the run (or, with
     ``resume``, appended to its resumes). With ``stop_at_success``, training ends early once a
-    periodic evaluation reaches that success rate.
+    periodic evaluation reaches that success rate. ``on_evaluation(step, summary)`` is called after each
+    periodic evaluation (a tuner's report).
 
     The run folder is locked for the duration (:class:`runs.RunLock`): a second writer gets a
     :class:`RunError` naming the first. A new run refuses a folder that holds a run, except one killed
@@ -160,7 +162,7 @@ def train(spec: EnvSpec, preset: str, config: TrainConfig, seed: int, run_dir: P
         if not resume:
             _claim(run_dir, console)
         try:
-            return _train(spec, preset, config, seed, run_dir, resume, console, command, stop_at_success)
+            return _train(spec, preset, config, seed, run_dir, resume, console, command, stop_at_success, on_evaluation)
         except BaseException:
             if not resume and runs.latest_checkpoint(run_dir) is None:
                 _discard(run_dir, created)
@@ -170,7 +172,7 @@ def train(spec: EnvSpec, preset: str, config: TrainConfig, seed: int, run_dir: P
 @contextlib.contextmanager
 def phase(console: Console, what: str, total: int) -> Iterator[Callable[[], None]]:
     """A progress bar for one of the phases before PPO's own (``what`` done of ``total``); yields its advance."""
-    columns = (TextColumn(f"[bold]{what}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
+    columns = (TextColumn(f"[bold]{what}"), BarColumn(bar_width=24), MofNCompleteColumn(), TimeElapsedColumn())
     with Progress(*columns, console=console) as progress:
         task = progress.add_task(what, total=total)
         yield lambda: progress.advance(task)
@@ -205,7 +207,8 @@ def _discard(run_dir: Path, created: list[Path]) -> None:
 
 
 def _train(spec: EnvSpec, preset: str, config: TrainConfig, seed: int, run_dir: Path, resume: bool,
-           console: Console, command: list[str], stop_at_success: float | None) -> TrainResult:
+           console: Console, command: list[str], stop_at_success: float | None,
+           on_evaluation: Callable[[int, Summary], None] | None) -> TrainResult:
     """The body of :func:`train`, in the locked and claimed ``run_dir``."""
     start = time.perf_counter()
     if resume:
@@ -239,7 +242,7 @@ def _train(spec: EnvSpec, preset: str, config: TrainConfig, seed: int, run_dir: 
     record("running")
     evaluation = PeriodicEval(spec, run_dir, EVAL_TARGETS, config.eval_runs, config.eval_every, seed=10_000 + seed,
                               stop_at=stop_at_success, at_start=config.demos > 0, parts=config.eval_parts,
-                              backends=config.train_backends)
+                              backends=config.train_backends, on_evaluation=on_evaluation)
     stop = StopOnSignal()
     callbacks = CallbackList([
         EpisodeLog(run_dir),

@@ -40,6 +40,11 @@ RecordOption = Annotated[Path | None, typer.Option("--record", help="Write the r
                                                                      "(open it with: rerun FILE.rrd).")]
 
 
+def say(text: str) -> None:
+    """One line on stdout as written: never wrapped (paths stay whole for copying), no markup."""
+    console.print(text, soft_wrap=True, markup=False, highlight=False)
+
+
 def fail(message: str) -> NoReturn:
     """Report bad input in one line (a message's line breaks folded) and exit with code 2."""
     typer.echo(f"pivotctl: error: {' '.join(message.split())}", err=True)

@@ -22,6 +22,7 @@ from pivotctl.commands.common import (
     check_seed,
     console,
     fail,
+    say,
     warn_contract,
 )
 from pivotctl.robots import DRIVERS
@@ -153,8 +154,8 @@ def _print_deploy(report: DeployReport) -> None:
 
     error = "-" if report.final_error is None else f"{report.final_error:+.2f} deg"
     when = "-" if report.time_to_success is None else f"{report.time_to_success:.2f} s"
-    console.print(f"{report.outcome}: target {report.target:+.1f} deg, final error {error}, time to success {when}, "
-                  f"{report.cycles} cycles")
+    say(f"{report.outcome}: target {report.target:+.1f} deg, final error {error}, time to success {when}, "
+        f"{report.cycles} cycles")
     table = Table("joint", "max velocity", "max acceleration", "max jerk", title="streamed setpoints against the limits")
     for name, s in report.setpoints.items():
         peaks = (f"{s['max_' + k]:.4g} / {s['limit_' + k]:.4g}" for k in ("velocity", "acceleration", "jerk"))
@@ -162,7 +163,7 @@ def _print_deploy(report: DeployReport) -> None:
     console.print(table)
     t = report.timing
     if "median_us" in t:
-        console.print(f"compute per cycle: median {t['median_us']:.1f} us, p99 {t['p99_us']:.1f} us, max {t['max_us']:.1f} us "
-                      f"(period {t['period_us']:.0f} us); overruns {t['overruns']}, late cycles {t['late_cycles']}")
+        say(f"compute per cycle: median {t['median_us']:.1f} us, p99 {t['p99_us']:.1f} us, max {t['max_us']:.1f} us "
+            f"(period {t['period_us']:.0f} us); overruns {t['overruns']}, late cycles {t['late_cycles']}")
     for line in report.notes:
-        console.print(f"note: {line}")
+        say(f"note: {line}")

@@ -2,16 +2,20 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
+from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
 import typer
+from rich.console import Console
 from rich.table import Table
 
 from pivotctl import caps, jsonout
 from pivotctl.commands.common import (
+    RESULTS,
     BelievedOption,
     JsonOption,
     RobotOption,
@@ -25,6 +29,7 @@ from pivotctl.commands.common import (
     check_seed,
     console,
     fail,
+    say,
     smoothing_limits,
     split,
     warn_contract,
@@ -33,6 +38,9 @@ from pivotctl.scripted import SCRIPTED
 
 if TYPE_CHECKING:
     from pivotctl.runs import EnvSpec
+    from pivotctl.sweep import Cell, CellResult
+
+EXECUTORS = ("local", "ray")
 
 
 def eval_command(
@@ -44,7 +52,11 @@ def eval_command(
     targets: Annotated[str, typer.Option(help="start:stop:step or a comma-separated list, deg.")] = "-40:40:10",
     runs: Annotated[int, typer.Option(help="Seeded runs per target x part x backend.")] = 10,
     seed: Annotated[int, typer.Option(help="Seed of the sweep's initial-state perturbations.")] = 0,
-    workers: Annotated[int, typer.Option(help="Worker processes; results do not depend on it.")] = 1,
+    workers: Annotated[int, typer.Option(help="Worker processes (--executor local); results do not depend on it.")] = 1,
+    executor: Annotated[str, typer.Option(help="local (worker processes here) or ray (each cell a Ray task of one "
+                                               "CPU); results do not depend on it.")] = "local",
+    address: Annotated[str | None, typer.Option(help="With --executor ray: the cluster's HOST:PORT (default: a "
+                                                     "local Ray on 127.0.0.1, started for the sweep).")] = None,
     scene: Annotated[Path | None, typer.Option(help="TOML file: the cell to evaluate in (default: the policy's own).")] = None,
     actuator: Annotated[str | None, typer.Option(help="position or torque (default: the policy's own).")] = None,
     observation: Annotated[str | None, typer.Option(help="paper, full, part, command or integral (default: the "
@@ -53,7 +65,9 @@ def eval_command(
     robot: RobotOption = None,
     ignore_contract: Annotated[bool, typer.Option(help="Go on when the setup does not match the policy's contract.")] = False,
     controller_scene: BelievedOption = None,
-    out: Annotated[Path | None, typer.Option(help="Folder for results.json, results.csv and error_vs_target.png.")] = None,
+    out: Annotated[Path | None, typer.Option(help="Folder for results.json, results.csv and error_vs_target.png "
+                                                  "(one that holds results is refused unless --force).")] = None,
+    force: Annotated[bool, typer.Option(help="Replace the results in --out.")] = False,
     record: Annotated[Path | None, typer.Option(help="Folder for Rerun recordings, one .rrd file per cell.")] = None,
     record_every: Annotated[int, typer.Option(help="With --record: record runs 0, K, 2K, ... of each cell.")] = 1,
     min_success: Annotated[float | None, typer.Option(help="Exit 1 if overall success is below this (0-1).")] = None,
@@ -75,49 +89,127 @@ def eval_command(
         pivotctl eval examples/policy-position-part1 --smoothing ruckig
         pivotctl eval examples/policy-position-part1 --targets -30,30 --record recordings --record-every 5
         pivotctl eval --controller scripted --scene examples/held_out.toml --controller-scene nominal.toml
+        pivotctl eval examples/policy-deploy/export --backend all --parts 1,2,3 --executor ray --address 10.0.0.5:6379
     """
     from pivotctl import backends, sweep
-    from pivotctl.scene import scene_from_dict, scene_to_dict
+    from pivotctl.scene import scene_to_dict
 
     check_choice("controller", controller, ("policy", SCRIPTED))
     chosen = backends.names() if backend == "all" else [check_backend(backend)]
     _check_options(runs, workers, record_every, seed, min_success, parts)
+    _check_executor(executor, workers, address)
     with bad_input():
-        name, spec = _setup(policy, controller, scene, actuator, observation, ignore_contract)
-        if smoothing is not None or robot is not None:
-            spec = dataclasses.replace(spec, smoothing=smoothing_limits(smoothing or "ruckig", robot,
-                                                                        scene_from_dict(spec.scene)))
-        if spec.smoothing is not None and spec.actuator != "position":
-            fail("ruckig smoothing shapes position setpoints; this setup uses the torque actuator")
-        catalog = scene_from_dict(spec.scene).parts
-        wanted = list(split(parts) or ())
-        for p in wanted:
-            if p not in catalog:
-                fail(f"unknown part {p!r}; the scene has parts {', '.join(sorted(catalog))}")
-        grid = sweep.parse_targets(targets)
-        limit = scene_from_dict(spec.scene).arm.joint_limit_deg
-        if any(abs(t) > limit for t in grid):
-            fail(f"targets must lie within +-{limit} deg")
+        name, spec = _setup(policy, controller, scene, actuator, observation, ignore_contract, smoothing, robot)
+        wanted, grid = _parts_and_targets(spec, parts, targets)
         believed = believed_scene(controller_scene, wanted)
         if record is not None:
             check_creatable("--record", record, folder=True)
         todo = sweep.cells(name, spec, chosen, wanted, grid, runs, seed, record=None if record is None else str(record),
                            record_every=record_every, believed=None if believed is None else scene_to_dict(believed))
         if out is not None:
+            if (out / RESULTS).exists() and not force:
+                fail(f"{out} already holds results; give --force to replace them, or choose another --out")
             check_creatable("--out", out, folder=True)
-        results = sweep.sweep(todo, workers=workers)
+        results = _run(todo, workers, executor, address, quiet=as_json, record=record)
     report = {"policy": name, "controller_scene": believed_name(controller_scene), "runs": runs, "seed": seed,
               "summary": sweep.summary(results), "cells": [dataclasses.asdict(r) for r in results]}
+    if record is not None:
+        report["recordings"] = str(record)
     if out is not None:
         _write_results(out, report)
     if as_json:
         typer.echo(jsonout.dumps(report))
     else:
         _print_sweep(report)
+        _print_files(out, record, len(todo))
     if min_success is not None and report["summary"]["success_rate"] < min_success:
         typer.echo(f"pivotctl: success {report['summary']['success_rate']:.1%} is below --min-success "
                    f"{min_success:.1%}", err=True)
         raise typer.Exit(1)
+
+
+def _parts_and_targets(spec: EnvSpec, parts: str, targets: str) -> tuple[list[str], list[float]]:
+    """``--parts`` and ``--targets``, each checked against the scene of ``spec``."""
+    from pivotctl import sweep
+    from pivotctl.scene import scene_from_dict
+
+    scene = scene_from_dict(spec.scene)
+    wanted = list(split(parts) or ())
+    for p in wanted:
+        if p not in scene.parts:
+            fail(f"unknown part {p!r}; the scene has parts {', '.join(sorted(scene.parts))}")
+    grid = sweep.parse_targets(targets)
+    if any(abs(t) > scene.arm.joint_limit_deg for t in grid):
+        fail(f"targets must lie within +-{scene.arm.joint_limit_deg} deg")
+    return wanted, grid
+
+
+def _print_files(out: Path | None, record: Path | None, cells: int) -> None:
+    """Say where the results and the recordings went."""
+    from pivotctl.plots import ERROR_FIGURE
+
+    if out is not None:
+        say(f"wrote {out / RESULTS}, {out / 'results.csv'} and {out / ERROR_FIGURE}")
+    if record is not None:
+        say(f"recorded {cells} cells to {record}/ (open one with: rerun {record}/FILE.rrd)")
+
+
+def _run(todo: list[Cell], workers: int, executor: str, address: str | None, quiet: bool,
+         record: Path | None) -> list[CellResult]:
+    """The sweep on local workers or Ray, with a progress bar on stderr as its cells finish (none with
+    ``quiet``); on Ctrl-C, one line saying what was kept (results are written once the sweep is complete)."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    from pivotctl import sweep
+
+    finished: list[int] = []
+    columns = (TextColumn("[bold]cells"), BarColumn(bar_width=24), MofNCompleteColumn(), TimeElapsedColumn(),
+               TimeRemainingColumn())
+    try:
+        with _executor(executor, address), Progress(*columns, console=Console(stderr=True), disable=quiet) as progress:
+            task = progress.add_task("cells", total=len(todo))
+
+            def done(index: int, result: CellResult) -> None:
+                finished.append(index)
+                progress.advance(task)
+
+            if executor == "local":
+                return sweep.sweep(todo, workers=workers, on_result=done)
+            from pivotctl import cluster
+
+            return cluster.run_all(sweep.run_cell, todo, on_result=done)
+    except KeyboardInterrupt:
+        kept = f"; the recordings of those cells are in {record}/" if record is not None and finished else ""
+        typer.echo(f"pivotctl: interrupted after {len(finished)} of {len(todo)} cells; no results were written{kept}",
+                   err=True)
+        raise typer.Exit(130) from None
+
+
+@contextlib.contextmanager
+def _executor(executor: str, address: str | None) -> Iterator[None]:
+    """Ray for the sweep, connected before its progress bar shows (a refusal is then the last line); nothing locally."""
+    if executor == "local":
+        yield
+        return
+    from pivotctl import cluster
+
+    with contextlib.ExitStack() as stack:
+        try:
+            stack.enter_context(cluster.session(address))
+        except cluster.ClusterError as exc:
+            fail(str(exc))
+        yield
+
+
+def _check_executor(executor: str, workers: int, address: str | None) -> None:
+    """``--executor`` with the options that belong to it."""
+    check_choice("executor", executor, EXECUTORS)
+    if executor == "ray" and workers != 1:
+        fail("--workers sets local worker processes; with --executor ray the cluster's CPUs run the cells")
+    if executor == "local" and address is not None:
+        fail("--address names a Ray cluster; give it with --executor ray")
+    if address is not None and not address.strip():
+        fail("--address is empty; give HOST:PORT")
 
 
 def _check_options(runs: int, workers: int, record_every: int, seed: int, min_success: float | None,
@@ -136,9 +228,22 @@ def _check_options(runs: int, workers: int, record_every: int, seed: int, min_su
         fail(f"--parts {parts!r} names no part")
 
 
-def _setup(policy: Path | None, controller: str, scene: Path | None, actuator: str | None,
-           observation: str | None, ignore_contract: bool) -> tuple[str, EnvSpec]:
+def _setup(policy: Path | None, controller: str, scene: Path | None, actuator: str | None, observation: str | None,
+           ignore_contract: bool, smoothing: str | None, robot: Path | None) -> tuple[str, EnvSpec]:
     """Who acts (a policy's path or ``scripted``) and the env asked for, its contract checked."""
+    from pivotctl.scene import scene_from_dict
+
+    name, spec = _actor(policy, controller, scene, actuator, observation, ignore_contract)
+    if smoothing is not None or robot is not None:
+        spec = dataclasses.replace(spec, smoothing=smoothing_limits(smoothing or "ruckig", robot, scene_from_dict(spec.scene)))
+    if spec.smoothing is not None and spec.actuator != "position":
+        fail("ruckig smoothing shapes position setpoints; this setup uses the torque actuator")
+    return name, spec
+
+
+def _actor(policy: Path | None, controller: str, scene: Path | None, actuator: str | None,
+           observation: str | None, ignore_contract: bool) -> tuple[str, EnvSpec]:
+    """Who acts (a policy's path or ``scripted``) and the env it asks for, its contract checked."""
     from pivotctl.backends import ACTUATORS
     from pivotctl.policy import check_contract, load_policy
     from pivotctl.rules import OBSERVATION_MODES
@@ -170,7 +275,7 @@ def _write_results(out: Path, report: dict) -> None:
 
     try:
         out.mkdir(parents=True, exist_ok=True)
-        (out / "results.json").write_text(jsonout.dumps(report, indent=2))
+        (out / RESULTS).write_text(jsonout.dumps(report, indent=2))
         with (out / "results.csv").open("w", newline="") as f:
             writer = csv.DictWriter(f, fieldnames=list(report["cells"][0]))
             writer.writeheader()
@@ -182,15 +287,20 @@ def _write_results(out: Path, report: dict) -> None:
 
 
 def _print_sweep(report: dict) -> None:
-    table = Table("backend", "part", "target", "success", "drops", "error mean", "error std", "steps to success",
-                  title=f"{report['policy']}: {report['runs']} runs per cell")
+    """The cells as a table that fits 80 columns, then success overall, per backend and per part."""
+    say(f"{report['policy']}, {report['runs']} runs per cell:")
+    table = Table("backend", "part", "target", "success", "drops", "error", "std", "steps",
+                  caption="angles in deg; steps: mean of the successful runs")
     for c in report["cells"]:
         steps = "-" if c["steps_to_success"] is None else f"{c['steps_to_success']:.0f}"
+        std = "-" if c["runs"] < 2 else f"{c['error_std']:.2f}"
         table.add_row(c["backend"], c["part"], f"{c['target']:+.1f}", f"{c['success_rate']:.0%}",
-                      f"{c['drop_rate']:.0%}", f"{c['error_mean']:+.2f}", f"{c['error_std']:.2f}", steps)
+                      f"{c['drop_rate']:.0%}", f"{c['error_mean']:+.2f}", std, steps)
     console.print(table)
     s = report["summary"]
-    line = f"success {s['success_rate']:.1%}; " + ", ".join(f"{b} {v:.1%}" for b, v in s["per_backend"].items())
+    lines = [f"success {s['success_rate']:.1%}: " + ", ".join(f"{b} {v:.1%}" for b, v in s["per_backend"].items()),
+             "per part: " + ", ".join(f"{p} {v:.1%}" for p, v in s["per_part"].items())]
     if "gap_pp" in s:
-        line += f"; cross-simulator gap {s['gap_pp']:.1f} pp overall, {s['cell_gap_pp']:.1f} pp per cell"
-    console.print(line)
+        lines.append(f"cross-simulator gap: {s['gap_pp']:.1f} pp overall, {s['cell_gap_pp']:.1f} pp per cell")
+    for line in lines:
+        say(line)

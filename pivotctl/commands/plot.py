@@ -13,7 +13,7 @@ from typing import Annotated
 import typer
 
 from pivotctl import caps
-from pivotctl.commands.common import RESULTS, bad_input, console, fail
+from pivotctl.commands.common import RESULTS, bad_input, fail, say
 
 RESULT_RANGES = {"target": (-180.0, 180.0), "error_mean": (-180.0, 180.0), "error_std": (0.0, 360.0),
                  "drop_rate": (0.0, 1.0), "success_rate": (0.0, 1.0)}
@@ -67,7 +67,7 @@ def plot(
             path = draw(out)
         except OSError as exc:
             fail(f"cannot write {out}: {exc.strerror or exc}")
-    console.print(f"wrote {path}")
+    say(f"wrote {path}")
 
 
 def _error_figure(reports: list[dict], labels: list[str], part: str) -> Callable[[Path], Path]:

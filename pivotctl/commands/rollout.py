@@ -26,6 +26,7 @@ from pivotctl.commands.common import (
     check_seed,
     console,
     fail,
+    say,
     smoothing_limits,
 )
 from pivotctl.scripted import SCRIPTED
@@ -103,7 +104,7 @@ def rollout(
         table.add_row(key, f"{value:.3f}" if isinstance(value, float) else str(value))
     console.print(table)
     if record:
-        console.print(f"recorded to {record} (open it with: rerun {record})")
+        say(f"recorded to {record} (open it with: rerun {record})")
 
 
 def _setup(policy: Path | None, controller: str, scene: Path | None, part: str | None, backend: str,

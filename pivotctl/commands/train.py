@@ -19,8 +19,8 @@ from pivotctl.commands.common import (
     check_choice,
     check_range,
     check_seed,
-    console,
     fail,
+    say,
     smoothing_limits,
     split,
 )
@@ -29,6 +29,7 @@ from pivotctl.presets import preset as make_preset
 
 if TYPE_CHECKING:
     from pivotctl.runs import EnvSpec
+    from pivotctl.seeds import SeedRun
 
 FIXED_BY_RUN = ("preset", "actuator", "part", "scene", "backend", "observation", "smoothing", "robot", "envs", "seed",
                 "out")
@@ -62,6 +63,12 @@ def train(
                                                         "(default: the training part).")] = None,
     stop_at_success: Annotated[float | None, typer.Option(help="End early once an evaluation reaches this "
                                                                 "success rate (0-1).")] = None,
+    seeds: Annotated[str | None, typer.Option(help="Comma-separated seeds instead of --seed: a run folder each "
+                                                   "(OUT/seedN with --out), and a summary across them.")] = None,
+    executor: Annotated[str, typer.Option(help="With --seeds: local (one run after another) or ray (each run a "
+                                               "Ray task of one CPU).")] = "local",
+    address: Annotated[str | None, typer.Option(help="With --executor ray: the cluster's HOST:PORT (default: a "
+                                                     "local Ray on 127.0.0.1, started for the runs).")] = None,
     as_json: JsonOption = False,
 ) -> None:
     """Learn pivoting with PPO; Ctrl-C saves a checkpoint that --resume continues from (exit code 130).
@@ -77,15 +84,18 @@ def train(
         pivotctl train --preset deploy --scene examples/randomized.toml --observation integral --smoothing ruckig \\
             --backend mujoco,pybullet --out runs/deploy
         pivotctl train --resume runs/position-part1-seed0 --steps 3000000
+        pivotctl train --seeds 0,1,2 --out runs/default
+        pivotctl train --seeds 0,1,2,3 --executor ray --address 10.0.0.5:6379 --out runs/default
     """
     from pivotctl import runs
-    from pivotctl.train import TrainingError, resume_settings  # torch and stable-baselines3: only for training
-    from pivotctl.train import train as run_training
+    from pivotctl.seeds import SeedRun
+    from pivotctl.train import resume_settings  # torch and stable-baselines3: only for training
 
     _check_numbers(steps, envs, eval_every, checkpoint_every, eval_runs, seed, stop_at_success, eval_parts)
+    seed_list = _check_seeds(ctx, seeds, resume, executor, address)
     backends_ = split(backend) or ()
     overrides = {"total_steps": steps, "n_envs": envs, "eval_every": eval_every, "checkpoint_every": checkpoint_every,
-                 "eval_runs": eval_runs, "eval_parts": split(eval_parts),
+                 "eval_parts": split(eval_parts), "eval_runs": eval_runs,
                  "train_backends": backends_ if len(backends_) > 1 else None}
     with bad_input():
         if resume is not None:
@@ -94,42 +104,139 @@ def train(
                 fail(f"--resume continues the run as it was made; drop {', '.join('--' + n.replace('_', '-') for n in fixed)}")
             spec, preset, config, seed = resume_settings(resume)
             config = dataclasses.replace(config, **{k: v for k, v in overrides.items() if v is not None})
-            run_dir = resume
-        else:
-            check_choice("preset", preset, tuple(PRESETS))
-            for name in backends_[1:]:
-                check_backend(name)
-            spec = _new_spec(scene, part, backends_[0] if backends_ else backend, actuator, observation, smoothing, robot,
-                             overrides["eval_parts"] or ())
-            config = make_preset(preset, **overrides)
-            shaping = "-ruckig" if spec.smoothing is not None else ""
-            run_dir = out or Path("runs") / f"{actuator}{shaping}-part{part}-seed{seed}"
-        runs.check_writable(run_dir)  # a folder that holds a run is refused under its lock, by training
+            job = SeedRun(spec, preset, config, seed, resume, tuple(_command_line(ctx, explicit_only=True)),
+                          stop_at_success)
+            _train_one(job, resume=True, as_json=as_json)
+            return
+        check_choice("preset", preset, tuple(PRESETS))
+        for name in backends_[1:]:
+            check_backend(name)
+        spec = _new_spec(scene, part, backends_[0] if backends_ else backend, actuator, observation, smoothing, robot,
+                         overrides["eval_parts"] or ())
+        config = make_preset(preset, **overrides)
         _check_intervals(config)
-        try:
-            result = run_training(spec, preset, config, seed, run_dir, resume=resume is not None,
-                                  command=_command_line(ctx, explicit_only=resume is not None),
-                                  stop_at_success=stop_at_success)
-        except TrainingError as exc:
-            typer.echo(f"pivotctl: {exc}", err=True)
-            raise typer.Exit(1) from None
-        except KeyboardInterrupt:  # before learning began (demonstrations, cloning): nothing to checkpoint yet
-            kept = (f"{run_dir} is as it was; --resume {run_dir} continues from its last checkpoint" if resume
-                    else f"nothing was kept ({run_dir} holds no run)")
-            typer.echo(f"pivotctl: interrupted before training began; {kept}", err=True)
-            raise typer.Exit(130) from None
+        shaping = "-ruckig" if spec.smoothing is not None else ""
+        jobs = []
+        for s in seed_list or [seed]:
+            run_dir = (out / f"seed{s}" if out else Path("runs") / f"{actuator}{shaping}-part{part}-seed{s}") if seed_list \
+                else out or Path("runs") / f"{actuator}{shaping}-part{part}-seed{s}"
+            runs.check_writable(run_dir)  # a folder that holds a run is refused under its lock, by training
+            command = _command_line(ctx, {"seed": s, "out": str(run_dir), "seeds": None, "executor": None, "address": None})
+            jobs.append(SeedRun(spec, preset, config, s, run_dir, tuple(command), stop_at_success))
+        if seed_list is None:
+            _train_one(jobs[0], resume=False, as_json=as_json)
+        else:
+            _train_seeds(jobs, executor, address, out, as_json)
+
+
+def _train_one(job: SeedRun, resume: bool, as_json: bool) -> None:
+    """Train one run here, with its progress on stderr; report it, and exit 130 if interrupted."""
+    from rich.console import Console
+
+    from pivotctl.train import TrainingError
+    from pivotctl.train import train as run_training
+
+    try:
+        result = run_training(job.spec, job.preset, job.config, job.seed, job.run_dir, resume=resume,
+                              console=Console(stderr=True), command=list(job.command),
+                              stop_at_success=job.stop_at_success)
+    except TrainingError as exc:
+        typer.echo(f"pivotctl: {exc}", err=True)
+        raise typer.Exit(1) from None
+    except KeyboardInterrupt:  # before learning began (demonstrations, cloning): nothing to checkpoint yet
+        kept = (f"{job.run_dir} is as it was; --resume {job.run_dir} continues from its last checkpoint" if resume
+                else f"nothing was kept ({job.run_dir} holds no run)")
+        typer.echo(f"pivotctl: interrupted before training began; {kept}", err=True)
+        raise typer.Exit(130) from None
     if as_json:
         typer.echo(jsonout.dumps(dataclasses.asdict(result)))
     else:
         latest = result.latest_eval
-        console.print(f"{result.status}: {result.steps_done:,} steps in {result.wall_time:.0f} s -> {result.run_dir}")
+        say(f"{result.status}: {result.steps_done:,} steps in {result.wall_time:.0f} s -> {result.run_dir}")
         if latest:
-            console.print(f"latest evaluation: success {latest['success_rate']:.0%}, mean |error| "
-                          f"{latest['mean_abs_error']:.2f} deg, drops {latest['drop_rate']:.0%}")
+            say(f"latest evaluation: success {latest['success_rate']:.0%}, mean |error| "
+                f"{latest['mean_abs_error']:.2f} deg, drops {latest['drop_rate']:.0%}")
     if result.status == "interrupted":
         typer.echo(f"pivotctl: interrupted at step {result.steps_done:,}; checkpoint saved, --resume {result.run_dir} "
                    "continues", err=True)
         raise typer.Exit(130)  # like a shell's Ctrl-C
+
+
+def _train_seeds(jobs: list[SeedRun], executor: str, address: str | None, out: Path | None, as_json: bool) -> None:
+    """Train every seed here one after another, or as Ray tasks; report each and the summary across them."""
+    from rich.console import Console
+
+    from pivotctl import cluster, seeds
+
+    results: dict[int, object] = {}
+
+    def finished(i: int, result) -> None:
+        results[i] = result
+        if not as_json:
+            say(f"seed {jobs[i].seed}: {result.status} at {result.steps_done:,} steps, best success "
+                f"{_rate(result.best_success_rate)} -> {result.run_dir}")
+
+    try:
+        if executor == "ray":
+            with cluster.session(address):
+                cluster.run_all(seeds.train_seed, jobs, on_result=finished)
+        else:
+            for i, job in enumerate(jobs):
+                finished(i, seeds.train_seed(job, Console(stderr=True, quiet=as_json)))
+                if results[i].status == "interrupted":
+                    break
+    except cluster.ClusterError as exc:
+        fail(str(exc))
+    except KeyboardInterrupt:
+        pass
+    done = [jobs[i] for i in sorted(results)]
+    _report_seeds(seeds.summary(done, [results[i] for i in sorted(results)]), out, as_json)
+    stopped = len(done) < len(jobs) or any(results[i].status == "interrupted" for i in results)
+    if stopped:
+        typer.echo(f"pivotctl: interrupted with {len(done)} of {len(jobs)} seeds done; every run folder keeps its "
+                   "last checkpoint, --resume DIR continues each", err=True)
+        raise typer.Exit(130)
+
+
+def _report_seeds(report: dict, out: Path | None, as_json: bool) -> None:
+    """The summary across seeds: to OUT/summary.json, and as JSON or two lines."""
+    if out is not None and report["seeds"]:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "summary.json").write_text(jsonout.dumps(report, indent=2))
+    if as_json:
+        typer.echo(jsonout.dumps(report))
+        return
+    for key, name in (("best_success_rate", "best"), ("last_success_rate", "last")):
+        if report[key]:
+            say(f"{name} evaluation over {len(report['seeds'])} seeds: success {report[key]['mean']:.1%} "
+                f"(std {report[key]['std']:.1%})")
+
+
+def _rate(value: float | None) -> str:
+    return "-" if value is None else f"{value:.0%}"
+
+
+def _check_seeds(ctx: typer.Context, seeds: str | None, resume: Path | None, executor: str,
+                 address: str | None) -> list[int] | None:
+    """``--seeds`` as a list (None: one run, ``--seed``), checked with the options that go with it."""
+    check_choice("executor", executor, ("local", "ray"))
+    if seeds is None:
+        if executor != "local" or address is not None:
+            fail("--executor and --address run the seeds of --seeds; give --seeds")
+        return None
+    if resume is not None or _given(ctx, "seed"):
+        fail("--seeds trains new runs, one per seed; drop " + ("--resume" if resume is not None else "--seed"))
+    try:
+        values = [int(item) for item in split(seeds) or ()]
+    except ValueError:
+        fail(f"--seeds must be whole numbers separated by commas, got {seeds!r}")
+    if not values or len(set(values)) != len(values):
+        fail(f"--seeds must name at least one seed, each once, got {seeds!r}")
+    if len(values) > caps.SEEDS_MAX:
+        fail(f"--seeds names {len(values)} seeds; at most {caps.SEEDS_MAX} are trained at once")
+    for value in values:
+        check_seed(value)
+    return values
 
 
 def _check_numbers(steps: int | None, envs: int | None, eval_every: int | None, checkpoint_every: int | None,
@@ -182,12 +289,13 @@ def _given(ctx: typer.Context, name: str) -> bool:
     return source is not None and source.name == "COMMANDLINE"
 
 
-def _command_line(ctx: typer.Context, explicit_only: bool = False) -> list[str]:
-    """The invocation as an equivalent command line for run files: every option spelt out, or with
-    ``explicit_only`` just those given (a resume, whose other options come from the run)."""
+def _command_line(ctx: typer.Context, replace: dict | None = None, explicit_only: bool = False) -> list[str]:
+    """The invocation as an equivalent command line for run files: every option spelt out (with the
+    values in ``replace``; None drops an option), or with ``explicit_only`` just those given (a
+    resume, whose other options come from the run)."""
     words = ["pivotctl", ctx.info_name or ""]
     flags = {param.name: param.opts[0] for param in ctx.command.params}
-    for name, value in ctx.params.items():
+    for name, value in (ctx.params | (replace or {})).items():
         if explicit_only and not _given(ctx, name):
             continue
         if isinstance(value, bool):

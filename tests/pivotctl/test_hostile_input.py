@@ -489,7 +489,7 @@ def test_an_eval_with_nan_errors_writes_valid_json(monkeypatch: pytest.MonkeyPat
     monkeypatch.chdir(tmp_path)
     nan_cell = CellResult(backend="mujoco", part="1", target=0.0, runs=1, success_rate=0.0, drop_rate=1.0,
                           error_mean=math.nan, error_std=math.nan, abs_error_mean=math.nan, steps_to_success=None)
-    monkeypatch.setattr(pivotctl.sweep, "sweep", lambda todo, workers=1: [nan_cell for _ in todo])
+    monkeypatch.setattr(pivotctl.sweep, "sweep", lambda todo, workers=1, on_result=None: [nan_cell for _ in todo])
     outcome = run((*SCRIPTED, "--targets", "0", "--runs", "1", "--out", "ev", "--json"))
     assert outcome.code == 0, outcome.stderr
     strict = {"parse_constant": lambda name: pytest.fail(f"{name} in JSON output")}

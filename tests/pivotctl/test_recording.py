@@ -78,7 +78,16 @@ def test_a_recorded_deploy_holds_the_commanded_smoothed_and_measured_arm(tmp_pat
         assert steps == list(range(report["control_steps"] + 1))
     commanded, smoothed = (series(path, f"/deploy/angles/{n}")[1] for n in ("arm_commanded", "arm_smoothed"))
     assert commanded != smoothed
+    assert report["recording"] == str(path)
     verify(path)
+
+
+@pytest.mark.parametrize("command", [["rollout", "--target", "20"], ["deploy", SMOOTHED, "--target", "20"]])
+def test_a_recording_command_says_where_the_file_went(tmp_path, command):
+    path = tmp_path / "where.rrd"
+    result = runner.invoke(app, [*command, "--record", str(path)])
+    assert result.exit_code == 0, result.output
+    assert f"recorded to {path} (open it with: rerun {path})" in result.stdout and path.stat().st_size > 0
 
 
 def test_eval_records_one_file_per_cell_with_every_kth_run(tmp_path):
@@ -87,6 +96,7 @@ def test_eval_records_one_file_per_cell_with_every_kth_run(tmp_path):
     assert result.exit_code == 0, result.output
     files = sorted(tmp_path.glob("*.rrd"))
     assert [f.name for f in files] == ["mujoco-part1-target-10.rrd", "mujoco-part1-target10.rrd"]
+    assert f"recorded 2 cells to {tmp_path}/" in result.stdout
     runs_recorded = {e.split("/")[5] for e in entities(files[1]) if e.startswith("/eval/mujoco/part1/target10/")}
     assert runs_recorded == {"run0", "run2"}
     for f in files:

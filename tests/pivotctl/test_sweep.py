@@ -1,13 +1,20 @@
 """pivotctl eval: sweeps over targets x parts x backends, independent of the worker count."""
 
+import dataclasses
 import json
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import matplotlib.pyplot as plt
 import pytest
 from typer.testing import CliRunner
 
+from pivotctl import sweep
 from pivotctl.cli import app
+from pivotctl.policy import PolicyError, load_policy
 from pivotctl.sweep import SweepError, parse_targets
 
 runner = CliRunner()
@@ -41,6 +48,49 @@ def test_results_do_not_depend_on_the_number_of_workers(tmp_path):
     assert one == two
     report = json.loads(one)
     assert len(report["cells"]) == 4 and (tmp_path / "1" / "results.csv").read_text().count("\n") == 5
+
+
+def tiny_sweep() -> list[sweep.Cell]:
+    """Three one-run cells of the example policy on MuJoCo."""
+    learned = load_policy(EXAMPLE)
+    return sweep.cells(str(learned.path), learned.spec, ["mujoco"], ["1"], [-30, 10, 30], 1, 7)
+
+
+@pytest.fixture
+def worker_takes_second(monkeypatch):
+    """This process takes a sweep's first cell, then waits until a spawned worker has taken one (so both run
+    cells however fast the cells are and however slowly the worker starts); the indices it ran are returned."""
+    take, here = sweep._take, []
+
+    def waiting_take(taken, count):
+        deadline = time.monotonic() + 120
+        while here and taken.value <= len(here) and time.monotonic() < deadline:
+            time.sleep(0.01)
+        i = take(taken, count)
+        if i is not None:
+            here.append(i)
+        return i
+
+    monkeypatch.setattr(sweep, "_take", waiting_take)
+    return here
+
+
+def test_each_finished_cell_is_reported_once_and_results_come_in_the_order_of_the_cells(worker_takes_second):
+    todo = tiny_sweep()
+    seen = {1: [], 2: []}
+    alone = sweep.sweep(todo, workers=1, on_result=lambda i, r: seen[1].append((i, r)))
+    shared = sweep.sweep(todo, workers=2, on_result=lambda i, r: seen[2].append((i, r)))
+    assert shared == alone and [r.target for r in alone] == [-30, 10, 30]
+    assert seen[1] == list(enumerate(alone)) and sorted(seen[2], key=lambda x: x[0]) == seen[1]
+    assert 0 < len(worker_takes_second) < len(todo)  # this process and the worker each ran cells
+
+
+def test_a_workers_error_is_raised_in_the_caller(tmp_path, worker_takes_second):
+    todo = tiny_sweep()
+    todo[1] = dataclasses.replace(todo[1], policy=str(tmp_path / "missing"))  # the worker takes it
+    with pytest.raises(PolicyError, match="no policy at"):
+        sweep.sweep(todo, workers=2)
+    assert 1 not in worker_takes_second
 
 
 def test_the_scripted_baseline_across_both_simulators_reports_the_gap():
@@ -156,3 +206,57 @@ def test_a_believed_cell_without_the_swept_part_is_refused(tmp_path):
     result = invoke("--controller", "scripted", "--parts", "4", "--scene", str(EXAMPLES / "part4.toml"),
                     "--controller-scene", str(tmp_path / "believed.toml"), "--targets", "10", "--runs", "1")
     assert result.exit_code == 2 and "has no part '4'" in result.stderr
+
+
+SCRIPTED_EVAL = ("--controller", "scripted", "--targets", "-20,20", "--runs", "1")
+
+
+def test_an_out_folder_that_holds_results_is_kept_unless_forced(tmp_path):
+    out = tmp_path / "ev"
+    assert invoke(*SCRIPTED_EVAL, "--out", str(out)).exit_code == 0
+    before = (out / "results.json").read_text()
+    again = invoke(*SCRIPTED_EVAL, "--seed", "1", "--out", str(out))
+    assert again.exit_code == 2 and "already holds results; give --force" in again.stderr
+    assert (out / "results.json").read_text() == before
+    forced = invoke(*SCRIPTED_EVAL, "--seed", "1", "--out", str(out), "--force")
+    assert forced.exit_code == 0 and json.loads((out / "results.json").read_text())["seed"] == 1
+
+
+def test_the_table_gives_success_per_part_and_no_spread_for_single_runs():
+    result = runner.invoke(app, ["eval", *SCRIPTED_EVAL, "--parts", "1,2"], env={"COLUMNS": "80"})
+    assert result.exit_code == 0, result.output
+    lines = result.stdout.splitlines()
+    assert max(map(len, lines)) <= 80
+    assert "per part: 1 100.0%, 2 100.0%" in lines
+    rows = [line for line in lines if line.startswith("│ mujoco")]
+    assert len(rows) == 4 and all(row.split("│")[7].strip() == "-" for row in rows)  # the std column
+
+
+def test_a_sweep_shows_its_progress_on_stderr_and_none_with_json():
+    shown = invoke(*SCRIPTED_EVAL)
+    assert "cells" in shown.stderr and "2/2" in shown.stderr
+    assert "2/2" not in invoke(*SCRIPTED_EVAL, "--json").stderr
+
+
+def test_ctrl_c_during_a_sweep_says_nothing_was_written(tmp_path):
+    out = tmp_path / "ev"
+    proc = subprocess.Popen([sys.executable, "-m", "pivotctl", "eval", EXAMPLE, "--backend", "all", "--targets",
+                             "-40:40:1", "--runs", "10", "--out", str(out)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # Python's own handler
+    time.sleep(4)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("pivotctl: interrupted after ") and last.endswith(" of 162 cells; no results were written")
+    assert "Traceback" not in err and not out.exists()
+
+
+def test_plot_of_one_source_writes_beside_it_and_of_several_needs_out(tmp_path):
+    out = tmp_path / "ev"
+    assert invoke(*SCRIPTED_EVAL, "--out", str(out)).exit_code == 0
+    (out / "error_vs_target.png").unlink()
+    assert runner.invoke(app, ["plot", str(out)]).exit_code == 0 and (out / "error_vs_target.png").is_file()
+    several = runner.invoke(app, ["plot", str(out), str(out)])
+    assert several.exit_code == 2 and "give --out FILE.png for a plot of several sources" in several.stderr

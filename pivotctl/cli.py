@@ -16,6 +16,7 @@ from pivotctl.commands.parity import parity
 from pivotctl.commands.plot import plot
 from pivotctl.commands.rollout import rollout
 from pivotctl.commands.train import train
+from pivotctl.commands.tune import tune
 
 app = typer.Typer(
     help="Teach industrial robots in-hand pivoting: simulate, train, evaluate and deploy.",
@@ -24,7 +25,7 @@ app = typer.Typer(
     rich_markup_mode=None,  # click's plain help: flags without a "<bool>" type, no boxes to wrap at 80 columns
     add_completion=False,
 )
-for command in (info, rollout, train, plot, parity):
+for command in (info, rollout, train, tune, plot, parity):
     app.command()(command)
 app.command("eval")(eval_command)
 app.command()(deploy)

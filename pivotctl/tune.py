@@ -1,0 +1,613 @@
+"""``pivotctl tune``: a grid search over training settings and seeds on Ray Tune, one run folder per trial.
+
+An experiment folder holds::
+
+    DIR/
+      experiment.json  the experiment as read from its TOML file; --resume checks the file against it
+      trials/NAME/     one training run per trial, as ``pivotctl train`` makes it (eval, train --resume work on it)
+      tune/            Ray Tune's working state for the current run of the experiment (never read back)
+      summary.json     per trial, per configuration (trials grouped by all but the seed), and the best
+
+Each trial runs :func:`pivotctl.train.train` on one CPU and reports each periodic evaluation to Tune:
+the metric is its success rate (maximised), the time its env step. ASHA stops the trials that trail at
+its milestones (grace_period x reduction_factor^k env steps). A trial that starts again (after an error,
+or on ``--resume``) continues its run folder from its last checkpoint; a finished one is not trained again.
+
+``--resume`` does not restore Ray Tune's own state, which is pickles (restoring them can run code, and
+pivotctl loads no file that can): it runs the same grid afresh, and each trial first reports to Tune
+the evaluations its run folder logged, up to its last checkpoint, so that the scheduler decides
+again from what the trials had reached. Only the run folders, read as data, carry an experiment on.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import dataclasses
+import itertools
+import json
+import logging
+import math
+import os
+import re
+import reprlib
+import shutil
+import statistics
+import threading
+import types
+import typing
+from collections.abc import Collection, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from pivotctl import caps, jsonout
+from pivotctl.errors import InputError
+from pivotctl.presets import PRESETS, TrainConfig
+from pivotctl.presets import preset as make_preset
+
+if TYPE_CHECKING:
+    from pivotctl.evaluation import Summary
+
+TRIALS_MAX = 1_000
+"""Trials in one experiment (the product of the search lists): each is a training run and a folder;
+a grid past this is a slip (a list pasted twice), or a search that wants a smarter algorithm than a grid."""
+EPOCHS_MAX = 1_000
+"""``n_epochs`` and ``demo_epochs`` (passes over a rollout, over the demonstrations), and ``demo_anchor``
+(imitation steps per update): the presets use 2-100."""
+DEMOS_MAX = 100_000
+"""Scripted demonstration episodes (``demos``): the presets use 180-2000, and each costs an episode."""
+REDUCTION_FACTOR_MAX = 16
+"""ASHA's reduction factor: a milestone keeps the best 1/factor of the trials; the usual is 2-4."""
+TRIAL_RETRIES = 1
+"""Starts of a failed trial (its worker died, or training raised) beyond the first, each continuing
+its run folder from its last checkpoint; ``--resume`` starts any that failed again."""
+LOCK_WAIT_S = 30.0
+"""Longest wait of a trial for its run folder's lock (held by a stopping worker of an interrupted run)."""
+NAME_MAX = 100
+"""Longest trial folder name spelt from its values; longer (or clashing) names become ``trial000``..."""
+
+METRIC, TIME = "success_rate", "step"
+EXPERIMENT, TRIALS, STATE, SUMMARY = "experiment.json", "trials", "tune", "summary.json"
+TOP_KEYS = ("preset", "steps", "env", "train", "scheduler", "search")
+ENV_KEYS = ("part", "backend", "actuator", "observation", "smoothing", "robot", "scene")
+SCHEDULER_KEYS = ("grace_period", "max_t", "reduction_factor")
+SEED = "seed"
+
+_HINTS = typing.get_type_hints(TrainConfig)
+SETTINGS = tuple(name for name in _HINTS if name != "total_steps")
+"""The TrainConfig fields a tune file may fix or search (``total_steps`` is the file's ``steps``)."""
+RANGES: dict[str, tuple[float, float]] = {
+    "n_envs": (1, caps.ENVS_MAX), "rollout_steps": (1, caps.TRAIN_STEPS_MAX), "batch_size": (1, caps.TRAIN_STEPS_MAX),
+    "n_epochs": (1, EPOCHS_MAX), "learning_rate": (0, 1), "gamma": (0, 1), "gae_lambda": (0, 1), "clip_range": (0, 10),
+    "ent_coef": (0, 10), "vf_coef": (0, 10), "max_grad_norm": (0, 1e3), "target_kl": (0, 10),
+    "net_arch": (1, caps.NETWORK_WIDTH_MAX), "log_std_init": (-20, 2), "demos": (0, DEMOS_MAX),
+    "demo_epochs": (1, EPOCHS_MAX), "demo_noise": (0, 1), "demo_anchor": (0, EPOCHS_MAX),
+    "eval_every": (1, caps.TRAIN_STEPS_MAX), "eval_runs": (1, caps.RUNS_PER_CELL_MAX),
+    "checkpoint_every": (1, caps.TRAIN_STEPS_MAX),
+}
+"""Inclusive range of each numeric setting (of each item, for a list); the counts are capped as ``pivotctl train``'s."""
+CHOICES = {"lr_schedule": ("constant", "linear")}
+
+
+Outcome = tuple[bool, str | None]
+"""What Tune says of a trial: whether it saw the trial end (finished, or stopped by the scheduler), and its error."""
+
+
+class TuneConfigError(InputError):
+    """A tune file, or an experiment folder, that cannot be used."""
+
+
+@dataclass(frozen=True)
+class Trial:
+    """One point of the grid: its folder name and its search values (the seed last)."""
+
+    name: str
+    values: dict[str, Any]
+
+    @property
+    def config(self) -> dict[str, Any]:
+        """The search values but the seed: what trials of the same configuration share."""
+        return {key: value for key, value in self.values.items() if key != SEED}
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """A tune file, checked: the base preset and env, the steps per trial, fixed and searched settings, ASHA's."""
+
+    preset: str
+    steps: int
+    env: dict[str, Any]
+    """The keyword arguments of :class:`pivotctl.runs.EnvSpec`."""
+    fixed: dict[str, Any]
+    """Settings every trial takes (the ``[train]`` table), TOML values (lists for tuples)."""
+    search: dict[str, list[Any]]
+    """Values to try per setting, the seeds last: every combination is a trial."""
+    grace_period: int
+    max_t: int
+    reduction_factor: int
+
+    def trials(self) -> list[Trial]:
+        """Every combination of the search values, in the file's order (the last setting varying fastest)."""
+        combos = [dict(zip(self.search, values, strict=True)) for values in itertools.product(*self.search.values())]
+        names = [",".join(f"{key}={_text(value)}" for key, value in combo.items()) for combo in combos]
+        if len(set(names)) < len(names) or max(map(len, names)) > NAME_MAX:
+            names = [f"trial{i:03d}" for i in range(len(combos))]
+        return [Trial(name, combo) for name, combo in zip(names, combos, strict=True)]
+
+    def train_config(self, values: dict[str, Any]) -> TrainConfig:
+        """The preset with the fixed settings, then a trial's search values, and the steps per trial.
+
+        Unless set, ``checkpoint_every`` is the trial's ``eval_every``: Tune stops and interrupts trials
+        at the reports of their evaluations, and a trial that starts again then goes on from the
+        evaluation before, not from further back.
+        """
+        settings = self.fixed | {key: value for key, value in values.items() if key != SEED}
+        tuples = {key: tuple(value) if isinstance(value, list) else value for key, value in settings.items()}
+        config = make_preset(self.preset, **tuples, total_steps=self.steps)
+        if "checkpoint_every" not in settings:
+            config = dataclasses.replace(config, checkpoint_every=config.eval_every)
+        return config
+
+    def to_dict(self) -> dict[str, Any]:
+        """The experiment as JSON data (what ``experiment.json`` holds)."""
+        return json.loads(jsonout.dumps(dataclasses.asdict(self)))
+
+
+def _text(value: Any) -> str:
+    """A search value as it reads in a folder name: floats exactly, list items joined by x."""
+    if isinstance(value, list):
+        return "x".join(_text(item) for item in value)
+    if isinstance(value, bool):
+        return str(value).lower()
+    if isinstance(value, float):
+        return repr(value)
+    return re.sub(r"[^A-Za-z0-9._-]", "_", str(value))
+
+
+def load_experiment(path: Path) -> Experiment:
+    """The experiment the tune file at ``path`` describes, every key and value checked (TOML read as data)."""
+    from pivotctl.scene import read_toml, scene_from_dict
+
+    data = read_toml(path, "tune file", TuneConfigError)
+    _known(data, TOP_KEYS, f"{path}")
+    base = data.get("preset", "default")
+    if not isinstance(base, str) or base not in PRESETS:
+        raise TuneConfigError(f"unknown preset {reprlib.repr(base)} in {path}; choose from {', '.join(PRESETS)}")
+    steps = _number("steps", data.get("steps", PRESETS[base].total_steps), int, 1, caps.TRAIN_STEPS_MAX)
+    env = _env(_table(data, "env", path), path.parent)
+    parts = scene_from_dict(env["scene"]).parts
+    fixed = {name: _setting(f"[train] {_known_setting(name, '[train]')}", name, value, parts)
+             for name, value in _table(data, "train", path).items()}
+    search = _search(data.get("search"), path, parts)
+    both = sorted(fixed.keys() & search.keys())
+    if both:
+        raise TuneConfigError(f"{', '.join(both)} in both [train] and [search] of {path}; give each in one of them")
+    trials = math.prod(len(values) for values in search.values())
+    if trials > TRIALS_MAX:
+        raise TuneConfigError(f"[search] in {path} makes {trials:,} trials; at most {TRIALS_MAX:,}")
+    draft = Experiment(base, steps, env, fixed, search, 1, steps, 2)
+    configs = [draft.train_config(trial.values) for trial in draft.trials()]
+    for config in configs:
+        _check_trial(config, env, path)
+    scheduler = _table(data, "scheduler", path)
+    _known(scheduler, SCHEDULER_KEYS, "[scheduler]")
+    max_t = _number("[scheduler] max_t", scheduler.get("max_t", steps), int, 1, steps)
+    grace = _number("[scheduler] grace_period", scheduler.get("grace_period", min(max(c.eval_every for c in configs), max_t)),
+                    int, 1, max_t)
+    factor = _number("[scheduler] reduction_factor", scheduler.get("reduction_factor", 2), int, 2, REDUCTION_FACTOR_MAX)
+    return dataclasses.replace(draft, grace_period=grace, max_t=max_t, reduction_factor=factor)
+
+
+def _known(table: dict[str, Any], keys: Collection[str], where: str) -> None:
+    """Refuse a key of ``table`` that is not one of ``keys``."""
+    for key in table:
+        if key not in keys:
+            raise TuneConfigError(f"unknown key {key!r} in {where}; choose from {', '.join(keys)}")
+
+
+def _table(data: dict[str, Any], name: str, path: Path) -> dict[str, Any]:
+    """The table ``name`` of the file (empty if absent)."""
+    table = data.get(name, {})
+    if not isinstance(table, dict):
+        raise TuneConfigError(f"{name} in {path} must be a table ([{name}]), got {reprlib.repr(table)}")
+    return table
+
+
+def _number(where: str, value: Any, kind: type, low: float, high: float) -> Any:
+    """``value`` if it is a finite number of ``kind`` (a whole number for int) within ``[low, high]``."""
+    whole = type(value) is int
+    if not (whole or (kind is float and type(value) is float and math.isfinite(value))):
+        raise TuneConfigError(f"{where} must be {'a whole number' if kind is int else 'a number'}, got {reprlib.repr(value)}")
+    if not low <= value <= high:
+        raise TuneConfigError(f"{where} must be between {low:,} and {high:,}, got {value}")
+    return float(value) if kind is float else value
+
+
+def _env(table: dict[str, Any], folder: Path) -> dict[str, Any]:
+    """The ``[env]`` table as EnvSpec keyword arguments; scene and robot files are relative to the tune file."""
+    from pivotctl import backends
+    from pivotctl.backends import ACTUATORS
+    from pivotctl.robots.limits import load_limits
+    from pivotctl.rules import OBSERVATION_MODES
+    from pivotctl.scene import load_scene, scene_to_dict
+
+    _known(table, ENV_KEYS, "[env]")
+    for key, value in table.items():
+        if not isinstance(value, str) or not value:
+            raise TuneConfigError(f"[env] {key} must be a non-empty string, got {reprlib.repr(value)}")
+    env = {"part": "1", "backend": "mujoco", "actuator": "position", "observation": "full", "smoothing": "none"} | table
+    for key, choices in (("backend", backends.names()), ("actuator", ACTUATORS), ("observation", OBSERVATION_MODES),
+                         ("smoothing", ("none", "ruckig"))):
+        if env[key] not in choices:
+            raise TuneConfigError(f"unknown [env] {key} {env[key]!r}; choose from {', '.join(choices)}")
+    scene = load_scene(folder / env["scene"] if "scene" in env else None)
+    if env["part"] not in scene.parts:
+        raise TuneConfigError(f"unknown [env] part {env['part']!r}; the scene has parts {', '.join(sorted(scene.parts))}")
+    if env["smoothing"] == "none" and "robot" in env:
+        raise TuneConfigError("[env] robot sets the limits of smoothing = \"ruckig\"; give both or neither")
+    if env["smoothing"] == "ruckig" and env["actuator"] != "position":
+        raise TuneConfigError("[env] smoothing = \"ruckig\" shapes position setpoints; it needs actuator = \"position\"")
+    robot = folder / env["robot"] if "robot" in env else None
+    smoothing = load_limits(robot, scene).to_dict() if env["smoothing"] == "ruckig" else None
+    return {"scene": scene_to_dict(scene), "part": env["part"], "backend": env["backend"], "actuator": env["actuator"],
+            "observation": env["observation"], "smoothing": smoothing}
+
+
+def _search(table: Any, path: Path, parts: Collection[str]) -> dict[str, list[Any]]:
+    """The ``[search]`` table: a list of distinct values per setting, and the seeds (``[0]`` if not given) last."""
+    if table is None:
+        raise TuneConfigError(f"{path} has no [search] table: give lists of values to try, e.g. learning_rate = [1e-4, 3e-4]")
+    if not isinstance(table, dict):
+        raise TuneConfigError(f"search in {path} must be a table ([search]), got {reprlib.repr(table)}")
+    if not table:
+        raise TuneConfigError(f"[search] in {path} is empty: give lists of values to try, e.g. seed = [0, 1, 2]")
+    search = {}
+    for name, values in table.items():
+        where = f"[search] {name}"
+        if not isinstance(values, list):
+            raise TuneConfigError(f"{where} must be a list of values to try, got {reprlib.repr(values)}")
+        if not values:
+            raise TuneConfigError(f"{where} is an empty list: give at least one value")
+        if name == SEED:
+            if len(values) > caps.SEEDS_MAX:
+                raise TuneConfigError(f"{where} lists {len(values)} seeds; at most {caps.SEEDS_MAX}")
+            checked = [_number(f"{where}[{i}]", v, int, 0, caps.SEED_MAX) for i, v in enumerate(values)]
+        else:
+            _known_setting(name, "[search]")
+            checked = [_setting(f"{where}[{i}]", name, v, parts) for i, v in enumerate(values)]
+        if len({json.dumps(v) for v in checked}) < len(checked):
+            raise TuneConfigError(f"{where} lists a value twice")
+        search[name] = checked
+    return {key: value for key, value in search.items() if key != SEED} | {SEED: search.get(SEED, [0])}
+
+
+def _known_setting(name: str, table: str) -> str:
+    """``name`` if a tune file may set it (a TrainConfig field but ``total_steps``)."""
+    if name == "total_steps":
+        raise TuneConfigError(f"total_steps in {table}: the steps per trial are the file's steps = N at its top")
+    if name not in SETTINGS:
+        raise TuneConfigError(f"unknown training setting {name!r} in {table}; choose from {', '.join(SETTINGS)}")
+    return name
+
+
+def _setting(where: str, name: str, value: Any, parts: Collection[str]) -> Any:
+    """``value`` for the TrainConfig field ``name``: of the field's type, in its range, a known choice or part."""
+    checked = _typed(where, value, _HINTS[name])
+    listed = isinstance(checked, list)
+    items = checked if listed else [checked]
+    if name in RANGES:
+        low, high = RANGES[name]
+        for i, item in enumerate(items):
+            if not low <= item <= high:
+                at = f"{where}[{i}]" if listed else where
+                raise TuneConfigError(f"{at} must be between {low:g} and {high:g}, got {item}")
+    if name == "net_arch" and len(items) > caps.NETWORK_LAYERS_MAX:
+        raise TuneConfigError(f"{where} has {len(items)} layers; at most {caps.NETWORK_LAYERS_MAX}")
+    if name in CHOICES and checked not in CHOICES[name]:
+        raise TuneConfigError(f"unknown {where} {checked!r}; choose from {', '.join(CHOICES[name])}")
+    if name in ("eval_parts", "train_backends"):
+        _check_names(where, name, items, parts)
+    return checked
+
+
+def _check_names(where: str, name: str, items: list[str], parts: Collection[str]) -> None:
+    """The parts of ``eval_parts`` (the scene's) or the backends of ``train_backends`` (registered ones)."""
+    from pivotctl import backends
+
+    kind, known = ("part", sorted(parts)) if name == "eval_parts" else ("backend", backends.names())
+    for item in items:
+        if item not in known:
+            raise TuneConfigError(f"{where} names {kind} {item!r}; choose from {', '.join(known)}")
+
+
+def _typed(where: str, value: Any, hint: Any) -> Any:
+    """``value`` checked against the type ``hint`` of a TrainConfig field: a float may be written as a whole
+    number, a tuple as a TOML list; ``X | None`` takes an X (TOML has no null). Lists come back as lists."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (types.UnionType, typing.Union):
+        return _typed(where, value, next(arg for arg in args if arg is not type(None)))
+    if origin is tuple:
+        any_length = len(args) == 2 and args[1] is Ellipsis
+        if not isinstance(value, list) or not value or not (any_length or len(value) == len(args)):
+            size = "a list of" if any_length else f"a list of {len(args)}"
+            raise TuneConfigError(f"{where} must be {size} {KINDS[args[0]][1]}, got {reprlib.repr(value)}")
+        return [_typed(f"{where}[{i}]", item, args[0] if any_length else args[i]) for i, item in enumerate(value)]
+    kind, _, fits = KINDS[hint]
+    if not fits(value):
+        raise TuneConfigError(f"{where} must be {kind}, got {reprlib.repr(value)}")
+    return float(value) if hint is float else value
+
+
+KINDS: dict[type, tuple[str, str, typing.Callable[[Any], bool]]] = {
+    bool: ("true or false", "booleans", lambda v: type(v) is bool),
+    int: ("a whole number", "whole numbers", lambda v: type(v) is int),
+    float: ("a number", "numbers", lambda v: type(v) is int or (type(v) is float and math.isfinite(v))),
+    str: ("a string", "strings", lambda v: isinstance(v, str)),
+}
+"""How a message names one value and several of each type a TrainConfig field has, and the TOML values that are one."""
+
+
+def _check_trial(config: TrainConfig, env: dict[str, Any], path: Path) -> None:
+    """What a trial's whole config must satisfy: as many evaluations and checkpoints as ``pivotctl train``
+    allows, and demonstrations only with the scripted teacher's position actuator."""
+    for name, every in (("eval_every", config.eval_every), ("checkpoint_every", config.checkpoint_every)):
+        if config.total_steps / every > caps.INTERVALS_MAX:
+            raise TuneConfigError(f"{name} {every} makes more than {caps.INTERVALS_MAX} of them in {config.total_steps} steps")
+    if config.demos and env["actuator"] != "position":
+        raise TuneConfigError(f"{path}: demos = {config.demos} (the preset's or the file's) need the scripted teacher, "
+                              "which sets positions: give [env] actuator = \"position\", or demos = 0, or a preset "
+                              "without demonstrations (scratch or paper)")
+
+
+def check_folder(experiment: Experiment, out: Path, resume: bool) -> None:
+    """Refuse ``out`` unless it is new (a fresh experiment) or, with ``resume``, holds this same experiment."""
+    record = out / EXPERIMENT
+    if not resume:
+        if record.exists() or (out / STATE).exists():
+            raise TuneConfigError(f"{out} already holds an experiment; continue it with --resume or choose another --out")
+        return
+    if not record.is_file():
+        raise TuneConfigError(f"{out} holds no experiment to resume (no {EXPERIMENT})")
+    try:
+        recorded = json.loads(record.read_text())
+    except (OSError, ValueError, RecursionError) as exc:
+        raise TuneConfigError(f"cannot read {record}: {exc}") from None
+    if not isinstance(recorded, dict) or recorded.get("experiment") != experiment.to_dict():
+        raise TuneConfigError(f"the tune file differs from the experiment in {out} (see {record}); resume with the "
+                              "file that made it, or choose another --out")
+
+
+def run(experiment: Experiment, out: Path, command: list[str], address: str | None = None,
+        resume: bool = False) -> dict[str, Any]:
+    """Run the experiment in ``out`` (with ``resume``, continue it), on the Ray at ``address`` or a local one;
+    its summary, also written to ``out/summary.json``.
+
+    ``command`` is recorded in each trial's run file. A resumed experiment whose trials all ended
+    without an error is summarised again, without starting Ray.
+    """
+    from pivotctl import cluster, runs
+
+    out = out.absolute()
+    check_folder(experiment, out, resume)
+    outcomes = _previous_outcomes(out) if resume else None
+    if outcomes is None:
+        if not resume:
+            (out / TRIALS).mkdir(parents=True, exist_ok=True)
+            record = {"experiment": experiment.to_dict(), "command": command}
+            (out / EXPERIMENT).write_text(jsonout.dumps(record, indent=2))
+        with cluster.session(address), _quiet_tune():
+            outcomes = _fit(experiment, out, command, resume)
+    summary = summarize(experiment, out, outcomes)
+    runs.atomic_write(out / SUMMARY, lambda tmp: tmp.write_text(jsonout.dumps(summary, indent=2)))
+    return summary
+
+
+def _fit(experiment: Experiment, out: Path, command: list[str], resume: bool) -> dict[str, Outcome]:
+    """Tune's run of the trials; the outcome per trial name. With ``resume``, the trials go on from
+    their run folders (see the module's docstring)."""
+    from ray import tune
+    from ray.tune.schedulers import ASHAScheduler
+
+    trainable = tune.with_resources(tune.with_parameters(_trial, experiment=experiment, out=str(out), command=command),
+                                    {"cpu": 1})
+    if resume:
+        shutil.rmtree(out / STATE, ignore_errors=True)  # the last run's working state: replaced, never unpickled
+    scheduler = ASHAScheduler(time_attr=TIME, max_t=experiment.max_t, grace_period=experiment.grace_period,
+                              reduction_factor=experiment.reduction_factor)
+    space = {"trial": tune.grid_search([dataclasses.asdict(trial) for trial in experiment.trials()])}
+    tuner = tune.Tuner(
+        trainable, param_space=space,
+        tune_config=tune.TuneConfig(metric=METRIC, mode="max", scheduler=scheduler, reuse_actors=False,
+                                    trial_name_creator=_trial_name, trial_dirname_creator=_trial_name),
+        run_config=tune.RunConfig(name=STATE, storage_path=str(out), verbose=0,
+                                  failure_config=tune.FailureConfig(max_failures=TRIAL_RETRIES)),
+    )
+    outcomes = {}
+    for result in tuner.fit():
+        if result.config:  # a trial the interrupted run never started has none
+            error = None if result.error is None else _last_line(str(result.error))
+            outcomes[result.config["trial"]["name"]] = (bool(result.metrics.get("done")), error)
+    return outcomes
+
+
+def _trial_name(trial: Any) -> str:
+    """Tune's name and folder for a trial: its run folder's name."""
+    return trial.config["trial"]["name"]
+
+
+def _last_line(text: str) -> str:
+    """The last line of an error's text (the exception itself, after Ray's traceback), shortened."""
+    lines = [line.strip() for line in text.splitlines() if line.strip()]
+    line = lines[-1] if lines else text
+    return line if len(line) <= 300 else line[:297] + "..."
+
+
+@contextlib.contextmanager
+def _quiet_tune() -> Iterator[None]:
+    """Ray Tune without its own printing: no progress tables on stdout (where --json prints), no log lines."""
+    saved = os.environ.get("RAY_AIR_NEW_OUTPUT")
+    os.environ["RAY_AIR_NEW_OUTPUT"] = "0"  # the older reporter, which verbose=0 silences
+    loggers = [logging.getLogger(name) for name in ("ray.tune", "ray.train", "ray.air")]
+    levels = [logger.level for logger in loggers]
+    for logger in loggers:
+        logger.setLevel(logging.CRITICAL)
+    try:
+        yield
+    finally:
+        for logger, level in zip(loggers, levels, strict=True):
+            logger.setLevel(level)
+        if saved is None:
+            os.environ.pop("RAY_AIR_NEW_OUTPUT", None)
+        else:
+            os.environ["RAY_AIR_NEW_OUTPUT"] = saved
+
+
+def _trial(config: dict[str, Any], experiment: Experiment, out: str, command: list[str]) -> None:
+    """One trial, in its Ray worker: train its run folder, or continue it from its last checkpoint, and
+    report each periodic evaluation to Tune.
+
+    Tune stops a trial (its scheduler's decision, or the experiment's end) by raising SystemExit in
+    the report it is waiting on, and then ends its worker. The trial waits for that end there, so that
+    its run folder stays as the report left it: train() would take the exit for a failure, and remove
+    a new run that has no checkpoint yet. The final evaluation is reported only once the run is saved
+    and marked finished, so that a stop on it costs nothing.
+    """
+    from ray import tune
+    from rich.console import Console
+
+    from pivotctl import runs
+    from pivotctl.train import train
+
+    trial = Trial(**config["trial"])
+    run_dir = Path(out) / TRIALS / trial.name
+    train_config = experiment.train_config(trial.values)
+
+    def report(step: int, success_rate: float) -> None:
+        try:
+            tune.report({METRIC: success_rate, TIME: step})
+        except SystemExit:
+            threading.Event().wait()  # until Tune ends this worker (this thread is a daemon)
+
+    def on_evaluation(step: int, summary: Summary) -> None:
+        if step < train_config.total_steps:
+            report(step, summary.success_rate)
+
+    if _run_status(run_dir) == "finished":
+        for step, success_rate in read_evaluations(run_dir):  # what it reached, for the scheduler to decide again
+            report(step, success_rate)
+        return
+    _wait_for_lock(run_dir)
+    checkpoint = runs.latest_checkpoint(run_dir)
+    if checkpoint is not None:  # a trial that starts again: what it logged up to its checkpoint first
+        for step, success_rate in read_evaluations(run_dir):
+            if step <= checkpoint[0]:
+                report(step, success_rate)
+    train(runs.EnvSpec(**experiment.env), experiment.preset, train_config, trial.values[SEED], run_dir,
+          resume=checkpoint is not None, console=Console(quiet=True), command=command, on_evaluation=on_evaluation)
+    evaluations = read_evaluations(run_dir)
+    if evaluations:
+        report(evaluations[-1][0], evaluations[-1][1])
+
+
+def _wait_for_lock(run_dir: Path) -> None:
+    """Wait up to :data:`LOCK_WAIT_S` for the run folder's lock, which the worker of an interrupted
+    experiment's trial may hold for a moment after its driver ended (then train() refuses the folder)."""
+    import time
+
+    from pivotctl import runs
+
+    deadline = time.monotonic() + LOCK_WAIT_S
+    while run_dir.is_dir() and time.monotonic() < deadline:
+        try:
+            with runs.RunLock(run_dir):
+                return
+        except runs.RunError:
+            time.sleep(0.5)
+
+
+def _run_status(run_dir: Path) -> str | None:
+    """The status in a trial's run file, or None if it has none yet."""
+    from pivotctl import runs
+
+    if not (run_dir / runs.RUN_FILE).is_file():
+        return None
+    return runs.read_run_file(run_dir).get("status")
+
+
+def read_evaluations(run_dir: Path) -> list[tuple[int, float]]:
+    """(step, success rate) of each periodic evaluation logged in a run folder, in order."""
+    from pivotctl import runs
+
+    path = run_dir / runs.EVALUATIONS
+    if not path.is_file():
+        return []
+    with path.open(newline="") as f:
+        return [(int(row["step"]), float(row["success_rate"])) for row in csv.DictReader(f)]
+
+
+def _previous_outcomes(out: Path) -> dict[str, Outcome] | None:
+    """The trials' outcomes in the summary of an experiment that ended with none unfinished or failed, else None."""
+    try:
+        summary = json.loads((out / SUMMARY).read_text())
+        trials = summary["trials"]
+        if all(t["status"] in ("finished", "stopped") for t in trials):
+            return {t["name"]: (True, None) for t in trials}
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
+    return None
+
+
+def summarize(experiment: Experiment, out: Path, outcomes: dict[str, Outcome]) -> dict[str, Any]:
+    """Per trial (from its run folder, and ``outcomes``: whether Tune saw it end, its error) its values,
+    status, best and last success and steps; per configuration the mean and spread of its trials' best
+    success over seeds; and the best configuration (highest mean) and trial."""
+    trials = [_trial_summary(trial, out / TRIALS / trial.name, outcomes.get(trial.name, (False, None)))
+              for trial in experiment.trials()]
+    groups = _configurations(trials)
+    scored = [g for g in groups if g["success_mean"] is not None]
+    best_trial = max((t for t in trials if t["best_success"] is not None), key=lambda t: t["best_success"], default=None)
+    return {
+        "experiment": str(out), "preset": experiment.preset, "steps": experiment.steps, "metric": METRIC,
+        "scheduler": {"name": "ASHA", "time_attr": TIME, "grace_period": experiment.grace_period,
+                      "max_t": experiment.max_t, "reduction_factor": experiment.reduction_factor},
+        "complete": all(t["status"] != "unfinished" for t in trials),
+        "trials": trials, "configs": groups,
+        "best_config": max(scored, key=lambda g: g["success_mean"]) if scored else None,
+        "best_trial": best_trial["name"] if best_trial else None,
+    }
+
+
+def _trial_summary(trial: Trial, run_dir: Path, outcome: Outcome) -> dict[str, Any]:
+    """One trial's line of the summary. Its status: ``error`` if Tune says so, ``finished`` if its run is,
+    ``stopped`` (by the scheduler) if Tune saw it end before, else ``unfinished`` (the experiment was cut)."""
+    from pivotctl import runs
+
+    ended, error = outcome
+    finished = _run_status(run_dir) == "finished"
+    evaluations = read_evaluations(run_dir)
+    policy = run_dir / (runs.POLICY if finished else runs.BEST)
+    return {
+        "name": trial.name, "run_dir": str(run_dir), "config": trial.config, "seed": trial.values[SEED],
+        "status": "error" if error else "finished" if finished else "stopped" if ended else "unfinished",
+        "error": error, "evaluations": len(evaluations),
+        "best_success": max((success for _, success in evaluations), default=None),
+        "last_success": evaluations[-1][1] if evaluations else None,
+        "steps": evaluations[-1][0] if evaluations else 0,
+        "policy": str(policy) if policy.is_file() else None,
+    }
+
+
+def _configurations(trials: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The trials grouped by their values but the seed, in order, with the mean and sample standard
+    deviation of their best success (over the trials evaluated at least once; None for none, or one)."""
+    groups: dict[str, dict[str, Any]] = {}
+    for t in trials:
+        group = groups.setdefault(json.dumps(t["config"]), {"config": t["config"], "trials": [], "seeds": [], "best": []})
+        group["trials"].append(t["name"])
+        group["seeds"].append(t["seed"])
+        if t["best_success"] is not None:
+            group["best"].append(t["best_success"])
+    return [{"config": g["config"], "trials": g["trials"], "seeds": g["seeds"], "evaluated": len(g["best"]),
+             "success_mean": statistics.fmean(g["best"]) if g["best"] else None,
+             "success_std": statistics.stdev(g["best"]) if len(g["best"]) > 1 else None} for g in groups.values()]

@@ -1,0 +1,278 @@
+"""pivotctl tune: a grid of real PPO trials on a real local Ray, summarised, refused when malformed, and resumed."""
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from pivotctl import runs
+from pivotctl import tune as tuning
+from pivotctl.cli import app
+from pivotctl.policy import load_policy
+
+runner = CliRunner()
+
+SMOKE = """
+preset = "smoke"
+steps = {steps}
+[env]
+scene = "short.toml"  # beside the tune file: episodes of 3 s, so that the nine of each evaluation are quick
+[train]
+eval_every = 512
+[scheduler]
+grace_period = {steps}  # ASHA's only milestone is the end: no trial is stopped early, whatever its success
+[search]
+"""
+
+DEMOS = """
+preset = "smoke"
+steps = 1024
+[env]
+scene = "short.toml"
+[train]
+eval_every = 512
+demo_epochs = 30
+log_std_init = [-3.0, -4.5]
+[scheduler]
+grace_period = 512  # ASHA's milestones: 512 and 1024 env steps
+[search]
+demos = [20, 0]  # imitation of 20 scripted episodes pivots far better than PPO's first 512 steps
+seed = [0, 1]
+"""
+"""Four trials on two CPUs: the two with demonstrations start first, so that the two without meet a milestone
+that one of them has reached already, with a success they trail: ASHA stops them there."""
+NAMES = ["demos=20,seed=0", "demos=20,seed=1", "demos=0,seed=0", "demos=0,seed=1"]
+
+
+def tune_file(folder: Path, text: str) -> Path:
+    """The tune file ``text`` in ``folder``, beside the scene of short episodes that it may name."""
+    (folder / "short.toml").write_text("[task]\nmax_steps = 300\n")
+    path = folder / "tune.toml"
+    path.write_text(text)
+    return path
+
+
+def tune(*args):
+    return runner.invoke(app, ["tune", *map(str, args)])
+
+
+def rows(path: Path) -> list[dict]:
+    with path.open() as f:
+        return list(csv.DictReader(f))
+
+
+def acts(policy_path: str) -> bool:
+    policy = load_policy(policy_path)
+    obs, _ = policy.spec.make().reset(seed=1, options={"target": 20.0})
+    return bool(np.isfinite(policy.act(obs)).all())
+
+
+@pytest.fixture(scope="module")
+def demo_grid(ray_cluster, tmp_path_factory):
+    """The four trials of :data:`DEMOS`, run to the end of the experiment."""
+    folder = tmp_path_factory.mktemp("tune")
+    config = tune_file(folder, DEMOS)
+    result = tune(config, "--out", folder / "exp", "--json")
+    assert result.exit_code == 0, result.output
+    return config, folder / "exp", json.loads(result.stdout)
+
+
+def test_each_trial_is_a_training_run_of_its_values_whose_policy_loads(demo_grid):
+    _, out, summary = demo_grid
+    assert [t["name"] for t in summary["trials"]] == NAMES
+    for trial in summary["trials"]:
+        run_dir = out / tuning.TRIALS / trial["name"]
+        run = runs.read_run_file(run_dir)
+        assert run["config"]["demos"] == trial["config"]["demos"] and run["seed"] == trial["seed"]
+        assert acts(trial["policy"])
+        if trial["status"] == "finished":  # its latest policy, as pivotctl eval takes the folder
+            assert run["status"] == "finished" and trial["steps"] == 1024 and trial["policy"] == str(run_dir / runs.POLICY)
+            assert acts(run_dir)
+    assert "finished" in [t["status"] for t in summary["trials"][:2]]
+
+
+def test_trials_that_trail_at_a_milestone_are_stopped_early_and_keep_their_best_policy(demo_grid):
+    _, out, summary = demo_grid
+    for trial in summary["trials"][2:]:
+        run_dir = out / tuning.TRIALS / trial["name"]
+        assert trial["status"] == "stopped" and trial["steps"] == 512 and trial["evaluations"] == 1
+        assert runs.read_run_file(run_dir)["status"] == "running"  # cut off at the milestone, as Tune's report left it
+        assert trial["policy"] == str(run_dir / runs.BEST)
+
+
+def test_every_periodic_evaluation_is_reported_to_tune_at_its_env_step(demo_grid):
+    _, out, summary = demo_grid
+    for trial in summary["trials"]:
+        logged = [(int(r["step"]), float(r["success_rate"]))
+                  for r in rows(out / tuning.TRIALS / trial["name"] / runs.EVALUATIONS)]
+        reported = [(int(r["step"]), float(r["success_rate"]))
+                    for r in rows(out / tuning.STATE / trial["name"] / "progress.csv")]
+        assert reported == logged and logged[-1][0] == trial["steps"]
+        assert trial["best_success"] == max(success for _, success in logged) and trial["last_success"] == logged[-1][1]
+    assert [step for step, _ in logged] == [512]  # without demonstrations, none before training
+    assert rows(out / tuning.TRIALS / NAMES[0] / runs.EVALUATIONS)[0]["step"] == "0"  # the imitation's, at the start
+
+
+def test_the_summary_gives_each_configuration_over_its_seeds_and_the_best(demo_grid):
+    _, out, summary = demo_grid
+    assert summary["complete"] and json.loads((out / tuning.SUMMARY).read_text()) == summary
+    imitated, scratch = summary["configs"]
+    assert imitated["config"] == {"demos": 20} and scratch["config"] == {"demos": 0}
+    for group, trials in ((imitated, summary["trials"][:2]), (scratch, summary["trials"][2:])):
+        best = [t["best_success"] for t in trials]
+        assert group["seeds"] == [0, 1] and group["trials"] == [t["name"] for t in trials]
+        assert group["success_mean"] == pytest.approx(np.mean(best))
+        assert group["success_std"] == pytest.approx(np.std(best, ddof=1))
+    assert summary["best_config"] == imitated and imitated["success_mean"] > scratch["success_mean"]
+    assert summary["best_trial"] == max(summary["trials"], key=lambda t: t["best_success"])["name"]
+
+
+def test_resuming_an_ended_experiment_trains_nothing_and_gives_the_same_summary(demo_grid):
+    config, out, summary = demo_grid
+    files = sorted((out / tuning.TRIALS).rglob("*"))
+    before = [(f, f.stat().st_mtime_ns) for f in files]
+    result = tune(config, "--out", out, "--resume", "--json")
+    assert result.exit_code == 0, result.output
+    assert json.loads(result.stdout) == summary
+    assert [(f, f.stat().st_mtime_ns) for f in sorted((out / tuning.TRIALS).rglob("*"))] == before
+
+
+def test_the_summary_prints_as_tables(demo_grid):
+    config, out, _ = demo_grid
+    result = tune(config, "--out", out, "--resume")
+    assert result.exit_code == 0, result.output
+    assert all(name in result.stdout for name in NAMES) and "stopped" in result.stdout
+    assert "best configuration: demos=20, success" in result.stdout
+
+
+def test_a_folder_that_holds_an_experiment_is_not_started_again(demo_grid):
+    config, out, _ = demo_grid
+    result = tune(config, "--out", out)
+    assert result.exit_code == 2 and "already holds an experiment" in result.output and "--resume" in result.output
+
+
+def test_resume_refuses_a_tune_file_other_than_the_experiments(demo_grid, tmp_path):
+    _, out, _ = demo_grid
+    other = tune_file(tmp_path, DEMOS.replace("demos = [20, 0]", "demos = [30, 0]"))
+    result = tune(other, "--out", out, "--resume")
+    assert result.exit_code == 2 and "differs from the experiment" in result.output
+
+
+def test_an_interrupted_experiment_resumes_and_its_cut_trial_goes_on_from_its_checkpoint(ray_cluster, tmp_path):
+    import ray
+
+    config = tune_file(tmp_path, SMOKE.format(steps=1536) + "seed = [3]\n")
+    out = tmp_path / "exp"
+    driver = subprocess.Popen(  # a second driver on the test's Ray: Ctrl-C reaches it alone
+        [sys.executable, "-m", "pivotctl", "tune", str(config), "--out", str(out), "--address",
+         ray.get_runtime_context().gcs_address, "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    run_dir = out / tuning.TRIALS / "seed=3"
+    while not (run_dir / runs.CHECKPOINTS / "pivot_512_steps.zip").exists() and time.monotonic() < deadline:
+        time.sleep(0.2)
+    driver.send_signal(signal.SIGINT)
+    stdout, stderr = driver.communicate(timeout=120)
+    assert driver.returncode == 130, stderr
+    assert stderr.strip().splitlines()[-1].endswith(f"pivotctl tune {config} --out {out} --resume continues")
+    (cut,) = json.loads(stdout)["trials"]
+    assert cut["status"] == "unfinished" and runs.read_run_file(run_dir)["status"] == "running"
+    assert runs.latest_checkpoint(run_dir)[0] < 1536
+
+    result = tune(config, "--out", out, "--resume", "--json")
+    assert result.exit_code == 0, result.output
+    (trial,) = json.loads(result.stdout)["trials"]
+    run = runs.read_run_file(run_dir)
+    assert trial["status"] == "finished" and run["status"] == "finished" and trial["steps"] == 1536
+    assert run["resumes"]  # it went on from its checkpoint rather than start over
+    steps = [int(r["step"]) for r in rows(run_dir / runs.EVALUATIONS)]
+    assert steps == [512, 1024, 1536]  # each evaluation once, however the trial was cut and continued
+
+
+def test_configurations_group_trials_by_all_but_the_seed(tmp_path):
+    config = tune_file(tmp_path, SMOKE.format(steps=2048) + "learning_rate = [1e-4, 1e-3]\nseed = [0, 1]\n")
+    experiment = tuning.load_experiment(config)
+    best = {"learning_rate=0.0001,seed=0": 0.5, "learning_rate=0.0001,seed=1": 0.7, "learning_rate=0.001,seed=0": 0.9}
+    for name, success in best.items():
+        run_dir = tmp_path / tuning.TRIALS / name
+        run_dir.mkdir(parents=True)
+        (run_dir / runs.EVALUATIONS).write_text(f"step,success_rate\n1024,{success}\n2048,0.25\n")
+        status = "finished" if name.endswith("seed=0") else "running"
+        (run_dir / runs.RUN_FILE).write_text(json.dumps({"format": runs.FORMAT, "status": status}))
+    outcomes = {name: (True, None) for name in best} | {"learning_rate=0.001,seed=1": (False, "RuntimeError: boom")}
+    summary = tuning.summarize(experiment, tmp_path, outcomes)
+    assert [t["status"] for t in summary["trials"]] == ["finished", "stopped", "finished", "error"]
+    assert [t["best_success"] for t in summary["trials"]] == [0.5, 0.7, 0.9, None]
+    assert [t["last_success"] for t in summary["trials"]] == [0.25, 0.25, 0.25, None]
+    low, high = summary["configs"]
+    assert low["config"] == {"learning_rate": 1e-4} and low["seeds"] == [0, 1]
+    assert low["success_mean"] == pytest.approx(0.6) and low["success_std"] == pytest.approx(np.std([0.5, 0.7], ddof=1))
+    assert high["evaluated"] == 1 and high["success_mean"] == 0.9 and high["success_std"] is None
+    assert summary["best_config"] == high and summary["best_trial"] == "learning_rate=0.001,seed=0"
+    assert not tuning.summarize(experiment, tmp_path, {})["complete"]  # no trial seen to end: an interrupted run
+
+
+BAD = [
+    ('colour = "red"\n', "unknown key 'colour'"),
+    ('[env]\nmaterial = "steel"\n', "unknown key 'material' in [env]"),
+    ('[search]\nlearning_rat = [1e-4]\n', "unknown training setting 'learning_rat' in [search]"),
+    ('[search]\nlearning_rate = ["fast"]\n', "[search] learning_rate[0] must be a number, got 'fast'"),
+    ('[search]\nn_epochs = [2.5]\n', "[search] n_epochs[0] must be a whole number"),
+    ('[search]\nlog_std_init = [[-1.0]]\n', "log_std_init[0] must be a list of 2 numbers"),
+    ('[search]\nnet_arch = [[64, 0]]\n', "net_arch[0][1] must be between 1 and 4096"),
+    ('[search]\nlearning_rate = []\n', "[search] learning_rate is an empty list"),
+    ('[search]\n', "[search] in"),
+    ('preset = "smoke"\n', "has no [search] table"),
+    ('[search]\nlearning_rate = 1e-4\n', "[search] learning_rate must be a list of values to try"),
+    ('[search]\nseed = [0, 0]\n', "[search] seed lists a value twice"),
+    ('[search]\nseed = [-1]\n', "[search] seed[0] must be between 0 and"),
+    ('[search]\ntotal_steps = [1000]\n', "total_steps in [search]: the steps per trial are the file's steps = N"),
+    (f'[search]\nseed = {list(range(101))}\n', "[search] seed lists 101 seeds; at most 100"),
+    (f'[search]\nn_epochs = {list(range(1, 12))}\nseed = {list(range(100))}\n', "makes 1,100 trials; at most 1,000"),
+    ('steps = 1e9\n[search]\nseed = [0]\n', "steps must be a whole number"),
+    ('[train]\neval_every = 1\n[search]\nseed = [0]\n', "eval_every 1 makes more than 1000"),
+    ('preset = "default"\n[env]\nactuator = "torque"\n[search]\nseed = [0]\n', "demos = 180 (the preset's or the file's)"),
+    ('[env]\npart = "9"\n[search]\nseed = [0]\n', "unknown [env] part '9'"),
+    ('[search]\neval_parts = [["1", "9"]]\n', "names part '9'"),
+    ('[search]\nlr_schedule = ["cosine"]\n', "choose from constant, linear"),
+    ('[scheduler]\ngrace_period = 0\n[search]\nseed = [0]\n', "[scheduler] grace_period must be between 1 and"),
+    ('[train]\nn_epochs = 2\n[search]\nn_epochs = [3]\n', "n_epochs in both [train] and [search]"),
+    ('[search]\nseed = [0\n', "malformed TOML"),
+]
+
+
+@pytest.mark.parametrize(("text", "message"), BAD)
+def test_a_bad_tune_file_is_refused_in_one_line_with_exit_code_2(tmp_path, text, message):
+    config = tune_file(tmp_path, 'steps = 2048\n' + text if "steps =" not in text else text)
+    result = tune(config, "--out", tmp_path / "exp")
+    assert result.exit_code == 2, result.output
+    assert result.output.startswith("pivotctl: error: ") and result.output.count("\n") == 1, result.output
+    assert message in result.output and "Traceback" not in result.output
+    assert not (tmp_path / "exp").exists()
+
+
+def test_resume_needs_an_experiment_to_resume(tmp_path):
+    config = tune_file(tmp_path, SMOKE.format(steps=2048) + "seed = [0]\n")
+    result = tune(config, "--out", tmp_path, "--resume")
+    assert result.exit_code == 2 and "holds no experiment to resume" in result.output
+
+
+def test_the_example_tune_file_is_valid():
+    experiment = tuning.load_experiment(Path(__file__).resolve().parents[2] / "examples" / "tune.toml")
+    assert len(experiment.trials()) == 12 and experiment.grace_period == 25_000
+    assert {t.values["seed"] for t in experiment.trials()} == {0, 1}
+
+
+def test_help_imports_no_ray():
+    code = "import sys\nfrom pivotctl.cli import app\ntry:\n    app(['tune', '--help'])\nexcept SystemExit:\n    pass\n" \
+           "print('ray' in sys.modules)"
+    printed = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=60,
+                             cwd=os.path.dirname(__file__)).stdout
+    assert printed.splitlines()[-1] == "False"

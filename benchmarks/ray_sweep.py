@@ -1,11 +1,12 @@
 """The same eval sweep on local workers and on Ray, in one run: wall time, and how it grows with the cells.
 
-For each sweep size (cells = backends x parts x targets, ``--runs`` runs each) it times
-``pivotctl eval POLICY --workers N --json`` and ``pivotctl eval POLICY --executor ray --json`` as
-fresh processes, as a user runs them: each pays its own start (local worker processes; a local Ray
-of N CPUs started for the sweep and stopped after). It checks that both give the same cells, prints
-the ratio Ray / local per size, and with ``--plot`` draws wall time against cells for each.
-Goal (issue 15): Ray's wall time at most 1.15x the local one.
+For each sweep size (cells = backends x parts x targets, ``--runs`` runs each) it times, as fresh
+processes, as a user runs them: ``pivotctl eval POLICY --workers N --json`` (local worker processes),
+``pivotctl eval POLICY --executor ray --json`` (a local Ray of N CPUs started for the sweep and
+stopped after), and the same with ``--address`` of a Ray of N CPUs that this script keeps running
+(as a cluster is used: its idle workers stay, with their imports and the policy loaded). It checks
+that all give the same cells, prints the ratios to local per size, and with ``--plot`` draws wall
+time against cells for each. Goal (issue 15): Ray's wall time at most 1.15x the local one.
 
     python benchmarks/ray_sweep.py [--policy examples/policy-position-part1] [--workers 2] [--runs 4]
         [--targets 3,9,27] [--plot docs/ray_sweep.png]
@@ -22,6 +23,9 @@ import time
 from pathlib import Path
 
 import matplotlib
+import ray
+
+from pivotctl import cluster
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
@@ -54,25 +58,32 @@ def main() -> None:
     base = ["pivotctl", "eval", args.policy, "--backend", "all", "--parts", "1,2,3", "--runs", str(args.runs), "--json"]
     print(f"machine: {platform.machine()} python {platform.python_version()}, {os.cpu_count()} cores; "
           f"{args.workers} local workers against a local Ray of {args.workers} CPUs; {args.runs} runs per cell")
+    cluster.start(num_cpus=args.workers)
+    address = ray.get_runtime_context().gcs_address
     rows = []
-    for count in map(int, args.targets.split(",")):
-        sweep = [*base, "--targets", targets(count)]
-        local, local_report = timed([*sweep, "--workers", str(args.workers)])
-        ray, ray_report = timed([*sweep, "--executor", "ray"])
-        same = local_report["cells"] == ray_report["cells"]
-        cells = len(local_report["cells"])
-        rows.append((cells, local, ray))
-        print(f"{cells:4d} cells: local {local:6.1f} s, ray {ray:6.1f} s, ratio ray / local {ray / local:.2f}; "
-              f"same cells: {same}")
-    worst = max(ray / local for _, local, ray in rows)
-    largest = rows[-1][2] / rows[-1][1]
-    print(f"ratio at the largest sweep {largest:.2f}, worst {worst:.2f} (goal at most {GOAL}): "
-          f"{'met' if largest <= GOAL else 'not met'} at the largest sweep")
+    try:
+        for count in map(int, args.targets.split(",")):
+            sweep = [*base, "--targets", targets(count)]
+            local, local_report = timed([*sweep, "--workers", str(args.workers)])
+            started, started_report = timed([*sweep, "--executor", "ray"])
+            running, running_report = timed([*sweep, "--executor", "ray", "--address", address])
+            same = local_report["cells"] == started_report["cells"] == running_report["cells"]
+            cells = len(local_report["cells"])
+            rows.append((cells, local, started, running))
+            print(f"{cells:4d} cells: local {local:6.1f} s; Ray started for it {started:6.1f} s ({started / local:.2f}x); "
+                  f"running Ray {running:6.1f} s ({running / local:.2f}x); same cells: {same}")
+    finally:
+        cluster.stop()
+    for name, column in (("Ray started for the sweep", 2), ("running Ray", 3)):
+        ratios = [row[column] / row[1] for row in rows]
+        print(f"{name}: ratio to local {min(ratios):.2f}-{max(ratios):.2f}, {ratios[-1]:.2f} at the largest sweep "
+              f"(goal at most {GOAL}): {'met' if max(ratios) <= GOAL else 'not met at every size'}")
     if args.plot:
         figure, axes = plt.subplots(figsize=(6, 4))
-        cells = [c for c, _, _ in rows]
-        axes.plot(cells, [local for _, local, _ in rows], "o-", label=f"local, {args.workers} workers")
-        axes.plot(cells, [ray for _, _, ray in rows], "s-", label=f"Ray, {args.workers} CPUs (started for the sweep)")
+        cells = [row[0] for row in rows]
+        axes.plot(cells, [row[1] for row in rows], "o-", label=f"local, {args.workers} workers")
+        axes.plot(cells, [row[2] for row in rows], "s-", label=f"Ray, {args.workers} CPUs, started for the sweep")
+        axes.plot(cells, [row[3] for row in rows], "^-", label=f"Ray, {args.workers} CPUs, already running (--address)")
         axes.set(xlabel=f"cells ({args.runs} runs each)", ylabel="wall time, s", title="eval sweep: local workers and Ray")
         axes.grid(alpha=0.3)
         axes.legend()

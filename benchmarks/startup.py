@@ -18,7 +18,7 @@ import sys
 import time
 
 GOAL = 1 / 3
-COMMANDS = ("info", "rollout", "train", "plot", "parity", "eval", "deploy", "export")
+COMMANDS = ("info", "rollout", "train", "tune", "plot", "parity", "eval", "deploy", "export")
 
 
 def seconds(argv: list[str]) -> float:

@@ -379,12 +379,13 @@ def check_folder(experiment: Experiment, out: Path, resume: bool) -> None:
 
 
 def run(experiment: Experiment, out: Path, command: list[str], address: str | None = None,
-        resume: bool = False) -> dict[str, Any]:
+        resume: bool = False, progress: bool = False) -> dict[str, Any]:
     """Run the experiment in ``out`` (with ``resume``, continue it), on the Ray at ``address`` or a local one;
     its summary, also written to ``out/summary.json``.
 
     ``command`` is recorded in each trial's run file. A resumed experiment whose trials all ended
-    without an error is summarised again, without starting Ray.
+    without an error is summarised again, without starting Ray. With ``progress``, a progress bar on
+    stderr counts the trials that ended and shows the best success reported so far.
     """
     from pivotctl import cluster, runs
 
@@ -397,13 +398,13 @@ def run(experiment: Experiment, out: Path, command: list[str], address: str | No
             record = {"experiment": experiment.to_dict(), "command": command}
             (out / EXPERIMENT).write_text(jsonout.dumps(record, indent=2))
         with cluster.session(address), _quiet_tune():
-            outcomes = _fit(experiment, out, command, resume)
+            outcomes = _fit(experiment, out, command, resume, progress)
     summary = summarize(experiment, out, outcomes)
     runs.atomic_write(out / SUMMARY, lambda tmp: tmp.write_text(jsonout.dumps(summary, indent=2)))
     return summary
 
 
-def _fit(experiment: Experiment, out: Path, command: list[str], resume: bool) -> dict[str, Outcome]:
+def _fit(experiment: Experiment, out: Path, command: list[str], resume: bool, progress: bool) -> dict[str, Outcome]:
     """Tune's run of the trials; the outcome per trial name. With ``resume``, the trials go on from
     their run folders (see the module's docstring)."""
     from ray import tune
@@ -421,6 +422,7 @@ def _fit(experiment: Experiment, out: Path, command: list[str], resume: bool) ->
         tune_config=tune.TuneConfig(metric=METRIC, mode="max", scheduler=scheduler, reuse_actors=False,
                                     trial_name_creator=_trial_name, trial_dirname_creator=_trial_name),
         run_config=tune.RunConfig(name=STATE, storage_path=str(out), verbose=0,
+                                  callbacks=[_progress(len(experiment.trials()))] if progress else None,
                                   failure_config=tune.FailureConfig(max_failures=TRIAL_RETRIES)),
     )
     outcomes = {}
@@ -429,6 +431,38 @@ def _fit(experiment: Experiment, out: Path, command: list[str], resume: bool) ->
             error = None if result.error is None else _last_line(str(result.error))
             outcomes[result.config["trial"]["name"]] = (bool(result.metrics.get("done")), error)
     return outcomes
+
+
+def _progress(trials: int) -> Any:
+    """A Tune callback, run in this process: a progress bar of the trials that ended, with the best success so far."""
+    from ray import tune
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    class TrialProgress(tune.Callback):
+        def setup(self, **info: Any) -> None:
+            columns = (TextColumn("[bold]trials"), BarColumn(bar_width=24), MofNCompleteColumn(),
+                       TextColumn("best {task.fields[best]}"), TimeElapsedColumn())
+            self.bar = Progress(*columns, console=Console(stderr=True))
+            self.task = self.bar.add_task("trials", total=trials, best="-")
+            self.best: float | None = None
+            self.bar.start()
+
+        def on_trial_result(self, iteration: int, trials: list, trial: Any, result: dict, **info: Any) -> None:
+            if METRIC in result and (self.best is None or result[METRIC] > self.best):
+                self.best = result[METRIC]
+                self.bar.update(self.task, best=f"{self.best:.0%}")
+
+        def on_trial_complete(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
+            self.bar.advance(self.task)
+
+        def on_trial_error(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
+            self.bar.advance(self.task)
+
+        def on_experiment_end(self, trials: list, **info: Any) -> None:
+            self.bar.stop()
+
+    return TrialProgress()
 
 
 def _trial_name(trial: Any) -> str:

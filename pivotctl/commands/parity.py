@@ -9,7 +9,7 @@ import typer
 from rich.table import Table
 
 from pivotctl import jsonout
-from pivotctl.commands.common import JsonOption, SceneOption, bad_input, console
+from pivotctl.commands.common import JsonOption, SceneOption, bad_input, console, say
 
 
 def parity(
@@ -37,11 +37,12 @@ def parity(
         typer.echo(jsonout.dumps(dataclasses.asdict(report)))
         return
     first, second = report.backends
-    table = Table("manoeuvre", "RMS diff deg", "steps", f"final {first}", f"final {second}", "final diff",
-                  f"held {first}", f"held {second}", title=f"part {report.part}: {second} against {first} (angles in deg)")
+    table = Table("manoeuvre", "RMS diff", "steps", f"final, {first} / {second}", "final diff",
+                  f"held, {first} / {second}", title=f"part {report.part}: {second} against {first}, angles in deg")
     for m in report.manoeuvres:
         rms = "-" if m.rms_difference is None else f"{m.rms_difference:.3f}"
-        table.add_row(m.manoeuvre, rms, str(m.compared_steps), f"{m.final_angle[first]:+.2f}", f"{m.final_angle[second]:+.2f}",
-                      f"{m.final_difference:+.2f}", str(m.held[first]), str(m.held[second]))
+        held = " / ".join("yes" if m.held[name] else "no" for name in (first, second))
+        table.add_row(m.manoeuvre, rms, str(m.compared_steps), f"{m.final_angle[first]:+.2f} / {m.final_angle[second]:+.2f}",
+                      f"{m.final_difference:+.2f}", held)
     console.print(table)
-    console.print("RMS over the steps in which both held the part; after a drop the part falls or lies on the floor.")
+    say("RMS over the steps in which both held the part; after a drop the part falls or lies on the floor.")

@@ -176,6 +176,9 @@ def _train_seeds(jobs: list[SeedRun], executor: str, address: str | None, out: P
             say(f"seed {jobs[i].seed}: {result.status} at {result.steps_done:,} steps, best success "
                 f"{_rate(result.best_success_rate)} -> {result.run_dir}")
 
+    if not as_json:
+        where = "as Ray tasks; a line as each ends" if executor == "ray" else "one after another"
+        typer.echo(f"pivotctl: training {len(jobs)} seeds {where}", err=True)
     try:
         if executor == "ray":
             with cluster.session(address):

@@ -56,7 +56,7 @@ def tune(
             typer.echo(f"pivotctl: {'resuming' if resume else 'running'} {trials} trial{'s' * (trials != 1)} of "
                        f"{experiment.steps:,} steps in {out} (Ray Tune's working state in {out / tuning.STATE})", err=True)
         try:
-            summary = tuning.run(experiment, out, command, address=address, resume=resume)
+            summary = tuning.run(experiment, out, command, address=address, resume=resume, progress=not as_json)
         except ClusterError as exc:
             fail(str(exc))
     if as_json:

@@ -276,3 +276,10 @@ def test_help_imports_no_ray():
     printed = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=60,
                              cwd=os.path.dirname(__file__)).stdout
     assert printed.splitlines()[-1] == "False"
+
+
+def test_an_experiment_shows_its_trials_ending_on_stderr(ray_cluster, tmp_path):
+    config = tune_file(tmp_path, SMOKE.format(steps=512) + "seed = [0, 1]\n")
+    result = tune(config, "--out", tmp_path / "exp")
+    assert result.exit_code == 0, result.output
+    assert "trials" in result.stderr and "2/2" in result.stderr and "best " in result.stderr

@@ -1,0 +1,180 @@
+"""ABB EGM (Externally Guided Motion): joint streaming over UDP with the controller's protobuf messages.
+
+The robot controller is the UDP client. Every cycle (4 ms at 250 Hz) it sends an ``EgmRobot`` message
+to the PC's port: a header (sequence number, controller time in ms, message type), the measured and
+the planned joints in degrees, the motor state and RAPID's execution state. The PC answers each with
+an ``EgmSensor`` message (a header and the joint target in degrees), sent to the address the robot's
+message came from.
+
+The messages are abb-robot-client's compiled ones. The socket is this module's own, so that it binds
+where it is told (127.0.0.1 unless a cell says otherwise) and a packet that is not an EGM robot
+message is an :class:`EgmError`, never a crash.
+"""
+
+from __future__ import annotations
+
+import math
+import socket
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from abb_robot_client._egm_protobuf import egm_pb2
+from google.protobuf.message import DecodeError
+
+from pivotctl.robots.driver import DriverFault
+
+DEFAULT_PORT = 6510
+"""The PC port an EGM controller is usually configured to send to."""
+LOCALHOST = "127.0.0.1"
+MAX_PACKET = 4096
+"""Largest datagram taken as an EGM message, bytes: a robot message with every field is a few hundred."""
+MAX_JOINTS = 12
+"""Most joints in one message: six or seven robot axes, and external axes sent as joints."""
+MAX_SEQUENCE = 2**32 - 1
+"""EGM's sequence numbers are uint32; they wrap to 0."""
+
+_DATA = egm_pb2.EgmHeader.MessageType.Value("MSGTYPE_DATA")
+_CORRECTION = egm_pb2.EgmHeader.MessageType.Value("MSGTYPE_CORRECTION")
+_MOTORS_ON = egm_pb2.EgmMotorState.MotorStateType.Value("MOTORS_ON")
+_MOTORS_OFF = egm_pb2.EgmMotorState.MotorStateType.Value("MOTORS_OFF")
+_RAPID_RUNNING = egm_pb2.EgmRapidCtrlExecState.RapidCtrlExecStateType.Value("RAPID_RUNNING")
+_RAPID_STOPPED = egm_pb2.EgmRapidCtrlExecState.RapidCtrlExecStateType.Value("RAPID_STOPPED")
+
+
+class EgmError(DriverFault):
+    """A datagram that is not the EGM message expected; the message says what is wrong with it."""
+
+
+@dataclass(frozen=True)
+class RobotFeedback:
+    """What one ``EgmRobot`` message says. Angles in degrees, as EGM sends them."""
+
+    sequence: int
+    time_ms: int
+    """The controller's time stamp in the header, ms."""
+    measured: np.ndarray
+    """Joint angles the controller measured (``feedBack``)."""
+    planned: np.ndarray
+    """Joint angles the controller is moving to (``planned``)."""
+    motors_on: bool
+    rapid_running: bool
+
+
+def encode_robot(feedback: RobotFeedback) -> bytes:
+    """The ``EgmRobot`` datagram for ``feedback``: what a controller (or the emulator) sends."""
+    message = egm_pb2.EgmRobot()
+    message.header.seqno, message.header.tm, message.header.mtype = feedback.sequence, feedback.time_ms, _DATA
+    message.feedBack.joints.joints.extend(float(a) for a in feedback.measured)
+    message.planned.joints.joints.extend(float(a) for a in feedback.planned)
+    message.motorState.state = _MOTORS_ON if feedback.motors_on else _MOTORS_OFF
+    message.rapidExecState.state = _RAPID_RUNNING if feedback.rapid_running else _RAPID_STOPPED
+    return message.SerializeToString()
+
+
+def decode_robot(data: bytes) -> RobotFeedback:
+    """An ``EgmRobot`` datagram's content, or :class:`EgmError` saying why it is not one."""
+    message = _parse(egm_pb2.EgmRobot(), data, "EGM robot message")
+    if not message.HasField("header") or message.header.mtype != _DATA:
+        raise EgmError("not an EGM robot message: its header is missing or not of type DATA")
+    if not (message.HasField("feedBack") and message.feedBack.HasField("joints")):
+        raise EgmError("an EGM robot message without measured joints")
+    measured = _joints(message.feedBack.joints.joints, "measured")
+    planned = _joints(message.planned.joints.joints, "planned") if message.planned.HasField("joints") else measured
+    if len(planned) != len(measured):
+        raise EgmError(f"an EGM robot message with {len(measured)} measured joints and {len(planned)} planned")
+    return RobotFeedback(sequence=message.header.seqno, time_ms=message.header.tm, measured=measured, planned=planned,
+                         motors_on=message.motorState.state == _MOTORS_ON,
+                         rapid_running=message.rapidExecState.state == _RAPID_RUNNING)
+
+
+def encode_sensor(sequence: int, time_ms: int, joints: Sequence[float]) -> bytes:
+    """The ``EgmSensor`` datagram that sets the joint target (degrees): what the PC answers."""
+    if not all(math.isfinite(a) for a in joints):
+        raise EgmError(f"a joint target that is not finite: {list(joints)}")
+    message = egm_pb2.EgmSensor()
+    message.header.seqno, message.header.tm, message.header.mtype = sequence % (MAX_SEQUENCE + 1), time_ms, _CORRECTION
+    message.planned.joints.joints.extend(float(a) for a in joints)
+    return message.SerializeToString()
+
+
+def decode_sensor(data: bytes) -> tuple[int, np.ndarray]:
+    """An ``EgmSensor`` datagram's sequence number and joint target (degrees): what the controller reads."""
+    message = _parse(egm_pb2.EgmSensor(), data, "EGM sensor message")
+    if not message.HasField("header") or message.header.mtype != _CORRECTION:
+        raise EgmError("not an EGM sensor message: its header is missing or not of type CORRECTION")
+    if not message.planned.HasField("joints"):
+        raise EgmError("an EGM sensor message without a joint target")
+    return message.header.seqno, _joints(message.planned.joints.joints, "target")
+
+
+def _parse(message, data: bytes, what: str):
+    """``message`` filled from ``data``, refused when too large or not protobuf."""
+    if len(data) > MAX_PACKET:
+        raise EgmError(f"a datagram of {len(data)} bytes is not an {what} (at most {MAX_PACKET})")
+    try:
+        message.ParseFromString(data)
+    except (DecodeError, RuntimeError, ValueError) as exc:
+        raise EgmError(f"a datagram that is not an {what}: {exc}") from None
+    return message
+
+
+def _joints(values: Sequence[float], what: str) -> np.ndarray:
+    """A message's joint angles: one to :data:`MAX_JOINTS`, all finite."""
+    if not 1 <= len(values) <= MAX_JOINTS:
+        raise EgmError(f"an EGM message with {len(values)} {what} joints (1 to {MAX_JOINTS})")
+    joints = np.array(values, dtype=float)
+    if not np.isfinite(joints).all():
+        raise EgmError(f"an EGM message whose {what} joints are not finite: {joints.tolist()}")
+    return joints
+
+
+class EgmEndpoint:
+    """The PC's side of EGM: receives the controller's messages on ``host:port`` and answers each.
+
+    Messages older than the newest received (their sequence number is not ahead of it, allowing for
+    the wrap at 2**32) are dropped and counted in ``out_of_order``: UDP may deliver them late.
+    """
+
+    def __init__(self, host: str = LOCALHOST, port: int = DEFAULT_PORT) -> None:
+        self._socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            self._socket.bind((host, port))
+        except OSError as exc:
+            self._socket.close()
+            raise EgmError(f"cannot listen for EGM on {host}:{port}: {exc.strerror or exc}") from None
+        self._robot: tuple[str, int] | None = None
+        self._last: int | None = None
+        self._sent = 0
+        self.out_of_order = 0
+
+    @property
+    def address(self) -> tuple[str, int]:
+        """Where this endpoint listens (the port is the one bound, if 0 was asked for)."""
+        return self._socket.getsockname()
+
+    def receive(self, timeout: float) -> RobotFeedback | None:
+        """The next message in order, or None if none came within ``timeout`` seconds."""
+        self._socket.settimeout(max(timeout, 1e-6))
+        while True:
+            try:
+                data, sender = self._socket.recvfrom(MAX_PACKET + 1)
+            except TimeoutError:
+                return None
+            feedback = decode_robot(data)
+            if self._last is not None and not 0 < (feedback.sequence - self._last) % (MAX_SEQUENCE + 1) < 2**31:
+                self.out_of_order += 1
+                continue
+            self._last, self._robot = feedback.sequence, sender
+            return feedback
+
+    def send(self, joints: Sequence[float], time_ms: int) -> None:
+        """Answer the controller (at the address of its latest message) with the joint target, degrees."""
+        if self._robot is None:
+            raise EgmError("no EGM robot message received yet: the controller's address is unknown")
+        self._sent += 1
+        self._socket.sendto(encode_sensor(self._sent, time_ms, joints), self._robot)
+
+    def close(self) -> None:
+        """Stop listening."""
+        self._socket.close()

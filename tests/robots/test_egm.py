@@ -1,0 +1,122 @@
+"""ABB EGM messages and the PC's endpoint, over real UDP sockets on 127.0.0.1."""
+
+import socket
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from pivotctl.robots.egm import (
+    LOCALHOST,
+    MAX_PACKET,
+    EgmEndpoint,
+    EgmError,
+    RobotFeedback,
+    decode_robot,
+    decode_sensor,
+    encode_robot,
+    encode_sensor,
+)
+
+FEEDBACK = RobotFeedback(sequence=7, time_ms=28, measured=np.array([0.0, 10.0, -5.0, 0.0, 30.0, 12.5]),
+                         planned=np.array([0.0, 10.0, -5.0, 0.0, 30.5, 12.5]), motors_on=True, rapid_running=True)
+
+
+@pytest.fixture
+def link():
+    """An endpoint on a free loopback port, and a socket that plays the controller."""
+    endpoint = EgmEndpoint(LOCALHOST, 0)
+    controller = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    controller.bind((LOCALHOST, 0))
+    controller.settimeout(2.0)
+    yield endpoint, controller
+    endpoint.close()
+    controller.close()
+
+
+def same(a: RobotFeedback, b: RobotFeedback) -> bool:
+    return (a.sequence, a.time_ms, a.motors_on, a.rapid_running) == (b.sequence, b.time_ms, b.motors_on, b.rapid_running) \
+        and np.array_equal(a.measured, b.measured) and np.array_equal(a.planned, b.planned)
+
+
+def test_a_robot_message_round_trips_with_its_header_joints_and_states():
+    assert same(decode_robot(encode_robot(FEEDBACK)), FEEDBACK)
+    stopped = RobotFeedback(1, 0, np.zeros(6), np.zeros(6), motors_on=False, rapid_running=False)
+    assert same(decode_robot(encode_robot(stopped)), stopped)
+
+
+def test_a_sensor_message_carries_its_sequence_and_joint_target():
+    sequence, joints = decode_sensor(encode_sensor(3, 12, [1.5, -2.0, 0.0, 0.0, 45.0, 0.0]))
+    assert sequence == 3 and joints.tolist() == [1.5, -2.0, 0.0, 0.0, 45.0, 0.0]
+    with pytest.raises(EgmError, match="not finite"):
+        encode_sensor(4, 16, [0.0, float("nan")])
+
+
+@pytest.mark.parametrize(("data", "message"), [
+    (b"\xff\xff\xff", "not an EGM robot message"),
+    (b"x" * (MAX_PACKET + 1), "at most"),
+    (encode_sensor(1, 0, [0.0] * 6), "not of type DATA"),
+    (encode_robot(RobotFeedback(1, 0, np.array([]), np.array([]), True, True)), "0 measured joints"),
+    (encode_robot(RobotFeedback(1, 0, np.array([0.0, np.inf]), np.array([0.0, 0.0]), True, True)), "not finite"),
+    (encode_robot(RobotFeedback(1, 0, np.zeros(6), np.zeros(5), True, True)), "6 measured joints and 5 planned"),
+])
+def test_a_malformed_robot_message_is_an_egm_error(data, message):
+    with pytest.raises(EgmError, match=message):
+        decode_robot(data)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=600))
+def test_any_datagram_is_a_robot_message_or_an_egm_error_never_a_crash(data):
+    try:
+        decode_robot(data)
+    except EgmError:
+        pass
+
+
+def test_the_endpoint_answers_each_message_at_the_address_it_came_from(link):
+    endpoint, controller = link
+    assert endpoint.address[0] == LOCALHOST
+    with pytest.raises(EgmError, match="address is unknown"):
+        endpoint.send([0.0] * 6, 0)
+    for i in range(3):
+        controller.sendto(encode_robot(RobotFeedback(10 + i, 4 * i, FEEDBACK.measured, FEEDBACK.planned, True, True)),
+                          endpoint.address)
+        received = endpoint.receive(timeout=1.0)
+        assert received is not None and received.sequence == 10 + i
+        endpoint.send([float(i)] * 6, 4 * i)
+        sequence, joints = decode_sensor(controller.recvfrom(MAX_PACKET)[0])
+        assert sequence == i + 1 and joints.tolist() == [float(i)] * 6
+
+
+def test_a_late_message_is_dropped_and_counted_and_silence_is_none(link):
+    endpoint, controller = link
+    for sequence in (5, 4, 6):
+        controller.sendto(encode_robot(RobotFeedback(sequence, 0, FEEDBACK.measured, FEEDBACK.planned, True, True)),
+                          endpoint.address)
+    assert [endpoint.receive(1.0).sequence, endpoint.receive(1.0).sequence] == [5, 6]
+    assert endpoint.out_of_order == 1
+    assert endpoint.receive(timeout=0.05) is None
+
+
+def test_sequence_numbers_wrap_at_two_to_the_32(link):
+    endpoint, controller = link
+    for sequence in (2**32 - 1, 0):
+        controller.sendto(encode_robot(RobotFeedback(sequence, 0, FEEDBACK.measured, FEEDBACK.planned, True, True)),
+                          endpoint.address)
+    assert [endpoint.receive(1.0).sequence, endpoint.receive(1.0).sequence] == [2**32 - 1, 0]
+    assert endpoint.out_of_order == 0
+
+
+def test_a_malformed_datagram_on_the_wire_is_an_egm_error(link):
+    endpoint, controller = link
+    controller.sendto(b"\x08\x96\x01garbage", endpoint.address)
+    with pytest.raises(EgmError):
+        endpoint.receive(timeout=1.0)
+
+
+def test_a_port_in_use_is_one_clear_error(link):
+    endpoint, _ = link
+    with pytest.raises(EgmError, match=f"cannot listen for EGM on {LOCALHOST}:{endpoint.address[1]}"):
+        EgmEndpoint(LOCALHOST, endpoint.address[1])

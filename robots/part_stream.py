@@ -1,0 +1,132 @@
+"""The part's angle over the network: one small UDP datagram per reading, the stand-in for a camera or
+tactile node, and the :class:`PartSensor` that receives them.
+
+A reading is 33 bytes, big-endian (``struct`` format ``!4sIdddB``):
+
+    ======  =======  ===========================================================
+    bytes   type     field
+    ======  =======  ===========================================================
+    0-3     4 chars  ``PVA1``, the format's name and version
+    4-7     uint32   sequence number, +1 per reading, wrapping at 2**32
+    8-15    float64  the sender's time stamp of the reading, s
+    16-23   float64  the part's angle relative to the gripper, deg
+    24-31   float64  its rate, deg/s
+    32      uint8    1 while the part is held, 0 once it has dropped
+    ======  =======  ===========================================================
+
+The receiver keeps the newest reading in order: a datagram whose sequence number is not ahead of the
+newest (allowing for the wrap) arrived out of order and is dropped and counted, and a reading older
+than ``max_age`` seconds (by the receiver's clock, from its arrival) is stale, a fault.
+"""
+
+from __future__ import annotations
+
+import math
+import socket
+import struct
+import time
+from dataclasses import dataclass
+
+from pivotctl.robots.driver import DriverFault
+from pivotctl.robots.sensor import PartReading, PartSensor
+
+MAGIC = b"PVA1"
+FORMAT = struct.Struct("!4sIdddB")
+DEFAULT_PORT = 6520
+LOCALHOST = "127.0.0.1"
+SEQUENCE_MOD = 2**32
+
+
+class PartStreamError(DriverFault):
+    """A part-angle datagram that is malformed, or a stream that went stale."""
+
+
+@dataclass(frozen=True)
+class PartMessage:
+    """One reading as sent: sequence number, the sender's time stamp (s), and the part."""
+
+    sequence: int
+    stamp: float
+    angle: float
+    velocity: float
+    held: bool
+
+
+def encode(message: PartMessage) -> bytes:
+    """The datagram of ``message``."""
+    return FORMAT.pack(MAGIC, message.sequence % SEQUENCE_MOD, message.stamp, message.angle, message.velocity,
+                       int(message.held))
+
+
+def decode(data: bytes) -> PartMessage:
+    """A datagram's reading, or :class:`PartStreamError` saying why it is not one."""
+    if len(data) != FORMAT.size:
+        raise PartStreamError(f"a part-angle datagram of {len(data)} bytes (the format has {FORMAT.size})")
+    magic, sequence, stamp, angle, velocity, held = FORMAT.unpack(data)
+    if magic != MAGIC:
+        raise PartStreamError(f"a datagram that is not a part-angle reading: it starts {magic!r}, not {MAGIC!r}")
+    if not all(math.isfinite(v) for v in (stamp, angle, velocity)) or held not in (0, 1):
+        raise PartStreamError(f"a part-angle reading with a value out of range: stamp {stamp}, angle {angle}, "
+                              f"rate {velocity}, held {held}")
+    return PartMessage(sequence, stamp, angle, velocity, bool(held))
+
+
+class UdpPartSensor(PartSensor):
+    """Receives part-angle datagrams on ``host:port`` and reads the newest in order.
+
+    :param max_age: how old the newest reading may be when read, s; older is a fault (the sender stopped).
+    """
+
+    def __init__(self, host: str = LOCALHOST, port: int = DEFAULT_PORT, max_age: float = 0.05) -> None:
+        self.max_age = max_age
+        self._socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            self._socket.bind((host, port))
+        except OSError as exc:
+            self._socket.close()
+            raise PartStreamError(f"cannot listen for part readings on {host}:{port}: {exc.strerror or exc}") from None
+        self._socket.setblocking(False)
+        self._newest: PartMessage | None = None
+        self._arrived = 0.0
+        self.out_of_order = 0
+
+    @property
+    def address(self) -> tuple[str, int]:
+        """Where this sensor listens (the port bound, if 0 was asked for)."""
+        return self._socket.getsockname()
+
+    def read(self) -> PartReading:
+        """The newest reading in order; :class:`PartStreamError` if none is younger than ``max_age``."""
+        self._drain()
+        if self._newest is None:
+            raise PartStreamError("no part-angle reading received yet")
+        age = time.monotonic() - self._arrived
+        if age > self.max_age:
+            raise PartStreamError(f"the part-angle stream is stale: the newest reading arrived {age * 1000:.0f} ms "
+                                  f"ago (at most {self.max_age * 1000:.0f} ms)")
+        return PartReading(angle=self._newest.angle, velocity=self._newest.velocity, held=self._newest.held)
+
+    def wait(self, timeout: float) -> bool:
+        """Wait up to ``timeout`` seconds for a first reading; whether one came."""
+        deadline = time.monotonic() + timeout
+        while self._newest is None and time.monotonic() < deadline:
+            self._drain()
+            time.sleep(0.001)
+        return self._newest is not None
+
+    def _drain(self) -> None:
+        """Take every datagram waiting, keeping the newest in order."""
+        while True:
+            try:
+                data = self._socket.recv(FORMAT.size + 1)
+            except BlockingIOError:
+                return
+            message = decode(data)
+            if self._newest is not None and not 0 < (message.sequence - self._newest.sequence) % SEQUENCE_MOD < 2**31:
+                self.out_of_order += 1
+                continue
+            self._newest, self._arrived = message, time.monotonic()
+
+    def close(self) -> None:
+        """Stop listening."""
+        self._socket.close()

@@ -1,0 +1,94 @@
+"""The part-angle stream: a documented UDP datagram, received in order, stale when the sender stops."""
+
+import socket
+import struct
+import time
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from pivotctl.robots.part_stream import (
+    FORMAT,
+    LOCALHOST,
+    PartMessage,
+    PartStreamError,
+    UdpPartSensor,
+    decode,
+    encode,
+)
+
+
+@pytest.fixture
+def stream():
+    """A sensor on a free loopback port, and a socket that plays the camera."""
+    sensor = UdpPartSensor(LOCALHOST, 0, max_age=0.2)
+    camera = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    yield sensor, lambda message: camera.sendto(message if isinstance(message, bytes) else encode(message),
+                                                 sensor.address)
+    sensor.close()
+    camera.close()
+
+
+def test_a_reading_round_trips_in_33_bytes():
+    message = PartMessage(sequence=41, stamp=12.004, angle=-17.25, velocity=3.5, held=True)
+    data = encode(message)
+    assert len(data) == FORMAT.size == 33 and data[:4] == b"PVA1"
+    assert decode(data) == message
+
+
+@pytest.mark.parametrize(("data", "message"), [
+    (b"PVA1" + bytes(10), "of 14 bytes"),
+    (b"XXXX" + encode(PartMessage(1, 0.0, 0.0, 0.0, True))[4:], "not a part-angle reading"),
+    (struct.pack("!4sIdddB", b"PVA1", 1, 0.0, float("nan"), 0.0, 1), "out of range"),
+    (struct.pack("!4sIdddB", b"PVA1", 1, 0.0, 0.0, 0.0, 7), "held 7"),
+])
+def test_a_malformed_datagram_is_refused(data, message):
+    with pytest.raises(PartStreamError, match=message):
+        decode(data)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=64))
+def test_any_datagram_is_a_reading_or_a_stream_error(data):
+    try:
+        decode(data)
+    except PartStreamError:
+        pass
+
+
+def until_read(sensor: UdpPartSensor):
+    assert sensor.wait(1.0)
+    time.sleep(0.02)  # the later datagrams on their way
+    return sensor.read()
+
+
+def test_the_newest_reading_in_order_is_read_and_late_ones_are_counted(stream):
+    sensor, send = stream
+    for sequence, angle in ((5, 1.0), (7, 3.0), (6, 2.0)):
+        send(PartMessage(sequence, 0.0, angle, 0.0, True))
+    assert until_read(sensor).angle == 3.0 and sensor.out_of_order == 1
+    send(PartMessage(2**32 - 1, 0.0, 4.0, 0.0, True))  # far behind 7 on the wrapped circle: late
+    send(PartMessage(8, 0.0, 5.0, 0.0, False))
+    time.sleep(0.02)
+    reading = sensor.read()
+    assert (reading.angle, reading.held) == (5.0, False) and sensor.out_of_order == 2
+
+
+def test_a_stream_that_stops_goes_stale(stream):
+    sensor, send = stream
+    with pytest.raises(PartStreamError, match="no part-angle reading received yet"):
+        sensor.read()
+    send(PartMessage(1, 0.0, 1.0, 0.0, True))
+    until_read(sensor)
+    time.sleep(0.25)
+    with pytest.raises(PartStreamError, match="stale"):
+        sensor.read()
+
+
+def test_a_malformed_datagram_on_the_wire_is_a_fault(stream):
+    sensor, send = stream
+    send(b"hello")
+    time.sleep(0.02)
+    with pytest.raises(PartStreamError, match="of 5 bytes"):
+        sensor.read()

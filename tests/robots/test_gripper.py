@@ -1,0 +1,105 @@
+"""The gripper over Modbus TCP: Robotiq's register map, activation, requests and status, over loopback."""
+
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from pivotctl.robots.gripper import (
+    LOCALHOST,
+    GripperCommand,
+    GripperError,
+    GripperServer,
+    GripperStatus,
+    ModbusGripper,
+    to_position,
+    to_stroke,
+)
+
+TRAVEL = 0.0025
+
+
+class InstantGripper:
+    """A gripper that activates after two status reads and is at once where it is asked to be."""
+
+    def __init__(self) -> None:
+        self.commands: list[GripperCommand] = []
+        self.reads, self.fault = 0, 0
+
+    def on_command(self, command: GripperCommand) -> None:
+        self.commands.append(command)
+
+    def status(self) -> GripperStatus:
+        self.reads += 1
+        last = self.commands[-1] if self.commands else GripperCommand(0, activate=False, go=False)
+        activation = 0 if not last.activate else 3 if self.reads > 2 else 1
+        return GripperStatus(activation=activation, object=3, fault=self.fault, requested=last.position,
+                             position=last.position, current=12, go=last.go)
+
+
+@pytest.fixture
+def cell():
+    model = InstantGripper()
+    server = GripperServer(model, LOCALHOST, 0).start()
+    gripper = ModbusGripper(TRAVEL, LOCALHOST, server.port)
+    yield model, server, gripper
+    gripper.close()
+    server.stop()
+
+
+@given(st.integers(0, 255), st.integers(0, 255), st.integers(0, 255), st.booleans(), st.booleans())
+def test_a_command_round_trips_through_its_three_registers(position, speed, force, activate, go):
+    command = GripperCommand(position, speed, force, activate, go)
+    registers = command.to_registers()
+    assert len(registers) == 3 and all(0 <= r <= 0xFFFF for r in registers)
+    assert GripperCommand.from_registers(registers) == command
+
+
+def test_the_registers_follow_robotiqs_byte_layout():
+    assert GripperCommand(position=0xAB, speed=0x12, force=0x34).to_registers() == [0x0900, 0x00AB, 0x1234]
+    status = GripperStatus(activation=3, object=3, fault=0x05, requested=0xAB, position=0xAA, current=0x0C)
+    assert status.to_registers() == [0xF900, 0x05AB, 0xAA0C]
+    assert GripperStatus.from_registers(status.to_registers()) == status
+
+
+def test_strokes_map_onto_0_to_255():
+    assert [to_position(s, TRAVEL) for s in (0.0, TRAVEL / 2, TRAVEL, 2 * TRAVEL, -1.0)] == [0, 128, 255, 255, 0]
+    assert to_stroke(255, TRAVEL) == TRAVEL
+
+
+def test_connect_activates_and_a_request_reaches_the_gripper(cell):
+    model, _, gripper = cell
+    assert gripper.connect().activated
+    assert [c.activate for c in model.commands[:2]] == [False, True]
+    gripper.command(TRAVEL / 2, speed=100, force=50)
+    assert model.commands[-1] == GripperCommand(position=128, speed=100, force=50)
+    assert gripper.stroke() == pytest.approx(TRAVEL * 128 / 255)
+
+
+def test_a_fault_the_gripper_reports_is_an_error(cell):
+    model, _, gripper = cell
+    gripper.connect()
+    model.fault = 0x0B
+    with pytest.raises(GripperError, match="reports fault 0x0b"):
+        gripper.status()
+
+
+def test_a_gripper_that_stops_answering_is_an_error(cell):
+    _, server, gripper = cell
+    gripper.connect()
+    server.stop()
+    with pytest.raises(GripperError):
+        gripper.status()
+
+
+def test_nothing_listening_is_one_error(cell):
+    _, server, _ = cell
+    port = server.port
+    server.stop()
+    with pytest.raises(GripperError, match=f"cannot reach the gripper at {LOCALHOST}:{port}"):
+        ModbusGripper(TRAVEL, LOCALHOST, port).connect()
+
+
+def test_a_port_in_use_is_one_error(cell):
+    _, server, _ = cell
+    with pytest.raises(GripperError, match=f"cannot serve the gripper on {LOCALHOST}:{server.port}"):
+        GripperServer(InstantGripper(), LOCALHOST, server.port).start()

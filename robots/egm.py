@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 import socket
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -178,3 +179,86 @@ class EgmEndpoint:
     def close(self) -> None:
         """Stop listening."""
         self._socket.close()
+
+
+@dataclass(frozen=True)
+class EgmAxis:
+    """Which robot axis is the cell's joint R, and how its angle maps: ``axis = sign * R + offset`` (deg)."""
+
+    index: int = 5
+    """0-based axis in EGM's joint list: 5 is axis 6, the wrist's last."""
+    sign: float = 1.0
+    offset_deg: float = 0.0
+
+
+class EgmArm:
+    """The cell's joint R streamed to an ABB robot over EGM; every other axis is held where it was.
+
+    The controller sets the cycle: :meth:`wait` returns when its next message has come. A message that
+    does not come within ``period`` x 1.5 is counted in ``lost`` and the cycle goes on, the controller
+    holding the last target; ``silence`` seconds without one, or a message saying the motors are off
+    or RAPID has stopped, is a :class:`DriverFault`.
+    """
+
+    def __init__(self, endpoint: EgmEndpoint, axis: EgmAxis = EgmAxis(), period: float = 0.004,
+                 silence: float = 0.1) -> None:
+        self.endpoint, self.axis, self.period, self.silence = endpoint, axis, period, silence
+        self.feedback: RobotFeedback | None = None
+        self._held: np.ndarray | None = None
+        self._heard = 0.0
+        self.lost = 0
+
+    def connect(self, timeout: float = 5.0) -> float:
+        """Wait for the controller's first message; the planned angle of R, rad (a stream starts there)."""
+        feedback = self.endpoint.receive(timeout)
+        if feedback is None:
+            raise DriverFault(f"no EGM message from the controller within {timeout:g} s on "
+                              f"{self.endpoint.address[0]}:{self.endpoint.address[1]}")
+        self._accept(feedback)
+        if not self.axis.index < len(feedback.planned):
+            raise DriverFault(f"the robot streams {len(feedback.planned)} axes; axis index {self.axis.index} is not one")
+        self._held = feedback.planned.copy()
+        return self.planned()
+
+    def measured(self) -> float:
+        """R as the controller measured it in its latest message, rad."""
+        return self._to_r(self._latest().measured)
+
+    def planned(self) -> float:
+        """R as the controller is moving to in its latest message, rad."""
+        return self._to_r(self._latest().planned)
+
+    def write(self, r: float) -> None:
+        """The target of R for this cycle, rad: the held axes with R's set."""
+        if self._held is None:
+            raise DriverFault("EGM stream not connected")
+        target = self._held.copy()
+        target[self.axis.index] = self.axis.sign * math.degrees(r) + self.axis.offset_deg
+        self.endpoint.send(target, self._latest().time_ms)
+
+    def wait(self) -> RobotFeedback:
+        """The controller's next message (or, when it is late, the latest one, its loss counted)."""
+        feedback = self.endpoint.receive(1.5 * self.period)
+        if feedback is not None:
+            self._accept(feedback)
+            return feedback
+        self.lost += 1
+        silent = time.monotonic() - self._heard
+        if silent > self.silence:
+            raise DriverFault(f"the EGM controller stopped sending: nothing for {silent * 1000:.0f} ms")
+        return self._latest()
+
+    def _accept(self, feedback: RobotFeedback) -> None:
+        if not feedback.motors_on:
+            raise DriverFault("the robot's motors are off")
+        if not feedback.rapid_running:
+            raise DriverFault("the robot's RAPID program has stopped")
+        self.feedback, self._heard = feedback, time.monotonic()
+
+    def _latest(self) -> RobotFeedback:
+        if self.feedback is None:
+            raise DriverFault("EGM stream not connected")
+        return self.feedback
+
+    def _to_r(self, joints: np.ndarray) -> float:
+        return math.radians((joints[self.axis.index] - self.axis.offset_deg) / self.axis.sign)

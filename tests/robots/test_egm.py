@@ -1,15 +1,21 @@
 """ABB EGM messages and the PC's endpoint, over real UDP sockets on 127.0.0.1."""
 
+import math
 import socket
+import threading
+import time
 
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from pivotctl.robots.driver import DriverFault
 from pivotctl.robots.egm import (
     LOCALHOST,
     MAX_PACKET,
+    EgmArm,
+    EgmAxis,
     EgmEndpoint,
     EgmError,
     RobotFeedback,
@@ -120,3 +126,98 @@ def test_a_port_in_use_is_one_clear_error(link):
     endpoint, _ = link
     with pytest.raises(EgmError, match=f"cannot listen for EGM on {LOCALHOST}:{endpoint.address[1]}"):
         EgmEndpoint(LOCALHOST, endpoint.address[1])
+
+
+class Controller(threading.Thread):
+    """A robot controller on loopback: an ``EgmRobot`` message every 4 ms, each axis at the last target it got.
+
+    ``loss``: the share of its messages it drops; ``stop_after``: messages before it falls silent;
+    ``motors_off_after``: messages before it reports the motors off.
+    """
+
+    def __init__(self, endpoint: tuple[str, int], loss: float = 0.0, stop_after: int | None = None,
+                 motors_off_after: int | None = None, start: np.ndarray = FEEDBACK.planned) -> None:
+        super().__init__(daemon=True)
+        self.endpoint, self.loss, self.stop_after, self.motors_off_after = endpoint, loss, stop_after, motors_off_after
+        self.joints, self.targets, self.done = start.copy(), [], threading.Event()
+        self.socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.socket.bind((LOCALHOST, 0))
+        self.socket.settimeout(0.001)
+
+    def run(self) -> None:
+        rng, sequence, next_time = np.random.default_rng(0), 0, time.monotonic()
+        while not self.done.is_set() and (self.stop_after is None or sequence < self.stop_after):
+            motors = self.motors_off_after is None or sequence < self.motors_off_after
+            if rng.random() >= self.loss:
+                self.socket.sendto(encode_robot(RobotFeedback(sequence, 4 * sequence, self.joints, self.joints, motors,
+                                                              True)), self.endpoint)
+            sequence += 1
+            next_time += 0.004
+            while time.monotonic() < next_time:
+                try:
+                    _, target = decode_sensor(self.socket.recv(MAX_PACKET))
+                    self.targets.append(target)
+                    self.joints = target
+                except TimeoutError:
+                    pass
+
+    def stop(self) -> None:
+        self.done.set()
+        self.join(2)
+        self.socket.close()
+
+
+def stream(arm: EgmArm, cycles: int, r: float) -> None:
+    for _ in range(cycles):
+        arm.write(r)
+        arm.wait()
+
+
+def test_the_arm_streams_r_on_its_axis_and_holds_the_others(link):
+    endpoint, _ = link
+    controller = Controller(endpoint.address)
+    controller.start()
+    arm = EgmArm(endpoint, EgmAxis(index=4, sign=-1.0, offset_deg=10.0))
+    try:
+        assert arm.connect(timeout=2.0) == pytest.approx(math.radians((30.5 - 10.0) / -1.0))
+        stream(arm, 50, math.radians(5.0))
+        assert controller.targets[-1].tolist() == [0.0, 10.0, -5.0, 0.0, 10.0 - 5.0, 12.5]
+        assert arm.measured() == pytest.approx(math.radians(5.0)) and arm.planned() == pytest.approx(math.radians(5.0))
+    finally:
+        controller.stop()
+
+
+def test_lost_packets_hold_and_are_counted(link):
+    endpoint, _ = link
+    controller = Controller(endpoint.address, loss=0.05)
+    controller.start()
+    arm = EgmArm(endpoint)
+    try:
+        arm.connect(timeout=2.0)
+        stream(arm, 250, 0.1)
+        assert arm.lost > 0 and arm.measured() == pytest.approx(0.1)
+    finally:
+        controller.stop()
+
+
+@pytest.mark.parametrize(("options", "message"), [
+    ({"stop_after": 60}, "stopped sending"),
+    ({"motors_off_after": 60}, "motors are off"),
+])
+def test_a_controller_that_stops_or_loses_its_motors_is_a_fault(link, options, message):
+    endpoint, _ = link
+    controller = Controller(endpoint.address, **options)
+    controller.start()
+    arm = EgmArm(endpoint)
+    try:
+        arm.connect(timeout=2.0)
+        with pytest.raises(DriverFault, match=message):
+            stream(arm, 500, 0.0)
+    finally:
+        controller.stop()
+
+
+def test_silence_at_connect_is_one_fault(link):
+    endpoint, _ = link
+    with pytest.raises(DriverFault, match="no EGM message from the controller within 0.05 s"):
+        EgmArm(endpoint).connect(timeout=0.05)

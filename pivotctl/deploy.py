@@ -36,7 +36,7 @@ from pivotctl.policy import LearnedPolicy, PolicyError
 from pivotctl.recording import Pose, RolloutTrace
 from pivotctl.robots.cell import CellJoints
 from pivotctl.robots.driver import Driver
-from pivotctl.robots.limits import JOINTS, RobotLimits, cell_limits, load_limits
+from pivotctl.robots.limits import JOINTS, RobotLimits, cell_limits, cycles_in_step, load_limits
 from pivotctl.robots.mock import MockDriver
 from pivotctl.robots.sensor import MockPartSensor, PartSensor
 from pivotctl.robots.smoother import REST_VELOCITY, Smoother
@@ -190,7 +190,6 @@ class DeployLoop:
         self.trace, self.part_pose = trace, part_pose
         self.driver, self.sensor, self.joints, self.smoother = driver, sensor, joints, smoother
         self.limits: RobotLimits = driver.limits
-        self.cycles_per_step = round(scene.sim.control_dt / self.limits.period)
         self._setpoint = np.zeros(len(JOINTS))
         self._target = np.zeros(len(JOINTS))
         self._command = (0.0, 1.0)
@@ -269,7 +268,7 @@ class DeployLoop:
             self._error_integral = rules.integrate_error(self._error_integral, error, scene.sim.control_dt)
             self._act(rules.observation(state, target, self.observation, self.part, command=self._command,
                                         error_integral=self._error_integral))
-            for _ in range(self.cycles_per_step):
+            for _ in range(cycles_in_step(step, self.limits.period, scene.sim.control_dt)):
                 self._cycle()
             self._steps = step + 1
         return "timeout"

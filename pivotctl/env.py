@@ -15,7 +15,7 @@ from pivotctl.backends.base import Actuator, State
 from pivotctl.errors import InputError
 from pivotctl.randomization import draw
 from pivotctl.robots.cell import CellJoints
-from pivotctl.robots.limits import RobotLimits
+from pivotctl.robots.limits import RobotLimits, cycles_in_step
 from pivotctl.robots.smoother import Smoother
 from pivotctl.scene import Part, Scene, load_scene
 
@@ -106,7 +106,6 @@ class PivotEnv(gym.Env):
             if actuator != "position":
                 raise ValueError("setpoint smoothing needs the position actuator")
             self.smoother, self._joints = Smoother(smoothing), CellJoints(self.scene, part)
-            self._cycles = round(self.scene.sim.control_dt / smoothing.period)
             self._cycle_physics_steps = round(smoothing.period / self.scene.sim.physics_dt)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
@@ -176,7 +175,7 @@ class PivotEnv(gym.Env):
             self.sim.command(arm, grip)
             return self.sim.step()
         self.smoother.set_target(self._joints.from_command(arm, grip))
-        for _ in range(self._cycles):
+        for _ in range(cycles_in_step(self._steps, self.smoother.limits.period, self.scene.sim.control_dt)):
             self.sim.command(*self._joints.to_command(self.smoother.update()))
             self.sim.advance(self._cycle_physics_steps)
         return self.sim.state()  # once per control step: the cycles in between need no reading

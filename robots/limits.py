@@ -4,16 +4,16 @@ The cell streams two joints: the wrist joint ``R`` (rad) and the gripper's ``fin
 0 open to the scene's travel closed). The defaults describe a wrist like a UR e-series' at 500 Hz
 (RTDE servoj) and a small electric gripper; a TOML file overrides any of them::
 
-    period = 0.004          # s: ABB EGM at 250 Hz (with a scene whose control step is 8 or 12 ms)
+    period = 0.004          # s: ABB EGM at 250 Hz (the policy acts every 3 and 2 cycles in turn)
     [R]
     max_velocity = 2.0      # rad/s
     [finger]
     max_jerk = 100.0        # m/s^3
 
-The cycle must be a whole number of physics steps and divide the control step, so that the
-policy acts every N cycles in deploy as in training. Position limits default to the cell's own
-(joint R's +-limit, the finger's travel), so the robot and the simulated cell never disagree
-about where a joint can go.
+The cycle must be a whole number of physics steps and at most the control step; the policy acts on
+the first cycle at or after each control step (:func:`cycles_in_step`), in deploy as in training.
+Position limits default to the cell's own (joint R's +-limit, the finger's travel), so the robot
+and the simulated cell never disagree about where a joint can go.
 """
 
 from __future__ import annotations
@@ -140,9 +140,19 @@ def _number(value: Any, key: str, source: str, bounds: tuple[float, float]) -> f
 
 
 def _check_period(period: float, scene: Scene, source: str) -> None:
-    """The cycle must be a whole number of physics steps, and the control step a whole number of cycles."""
+    """The cycle must be a whole number of physics steps, and no longer than the control step."""
     physics, control = scene.sim.physics_dt, scene.sim.control_dt
-    for ratio, what in ((period / physics, f"a whole multiple of the physics step {physics} s"),
-                        (control / period, f"a whole fraction of the control step {control} s")):
-        if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
-            raise LimitsError(f"period {period} s in {source} must be {what}")
+    ratio = period / physics
+    if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
+        raise LimitsError(f"period {period} s in {source} must be a whole multiple of the physics step {physics} s")
+    if period > control * (1 + 1e-9):
+        raise LimitsError(f"period {period} s in {source} must be at most the control step {control} s")
+
+
+def cycles_in_step(step: int, period: float, control_dt: float) -> int:
+    """The driver cycles of control step ``step`` (0-based): the policy acts on the first cycle that starts
+    at or after each multiple of ``control_dt``. That is ``control_dt / period`` cycles every step when it
+    is whole (5 at 500 Hz and 10 ms), else its floor and ceiling in turn (ABB EGM's 4 ms: 3, 2, 3, 2, ...).
+    Training through the smoother and deploy both step this way, so a policy sees the same stream."""
+    cycle, step_us = round(period * 1e6), round(control_dt * 1e6)  # whole microseconds: exact arithmetic
+    return -(-(step + 1) * step_us // cycle) + (-step * step_us // cycle)

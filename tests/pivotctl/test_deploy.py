@@ -47,9 +47,9 @@ def sigint_as_in_a_terminal():
     signal.signal(signal.SIGINT, previous)
 
 
-def loop(policy, setup: MockSetup | None = None):
-    robot, sensor, joints = mock_robot(SCENE, "1", LIMITS, setup or MockSetup())
-    return DeployLoop(policy, "full", SCENE, robot, sensor, joints, Smoother(LIMITS)), robot
+def loop(policy, setup: MockSetup | None = None, limits: RobotLimits = LIMITS):
+    robot, sensor, joints = mock_robot(SCENE, "1", limits, setup or MockSetup())
+    return DeployLoop(policy, "full", SCENE, robot, sensor, joints, Smoother(limits)), robot
 
 
 def scripted(target: float):
@@ -58,11 +58,12 @@ def scripted(target: float):
     return controller.act
 
 
-@pytest.mark.parametrize("target", [-30.0, 15.0])
-def test_deploy_in_lock_step_is_the_smoothed_env_step_for_step(target):
-    deployed, _ = loop(scripted(target), MockSetup(seed=4))
+@pytest.mark.parametrize(("target", "limits"), [(-30.0, LIMITS), (15.0, LIMITS),
+                                               (20.0, dataclasses.replace(LIMITS, period=0.004))])  # EGM's 250 Hz
+def test_deploy_in_lock_step_is_the_smoothed_env_step_for_step(target, limits):
+    deployed, _ = loop(scripted(target), MockSetup(seed=4), limits)
     report = deployed.run(target, duration=40.0)
-    env = EnvSpec(scene=scene_to_dict(SCENE), smoothing=LIMITS.to_dict()).make()
+    env = EnvSpec(scene=scene_to_dict(SCENE), smoothing=limits.to_dict()).make()
     simulated = rollout(env, ScriptedController.for_env(env), target, seed=4)
     assert report.outcome == "success" and simulated.success
     assert report.control_steps == simulated.steps and report.final_error == pytest.approx(simulated.final_error, abs=1e-9)

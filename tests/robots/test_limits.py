@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from pivotctl.robots.limits import JOINTS, LimitsError, cell_limits, load_limits
+from pivotctl.robots.limits import JOINTS, LimitsError, cell_limits, cycles_in_step, load_limits
 from pivotctl.scene import load_scene
 
 SCENE = load_scene()
@@ -36,7 +36,7 @@ def test_a_file_overrides_only_the_values_it_names(tmp_path):
     ("[finger]\nlower = 0.003", "finger.lower must be below"),
     ("[R]\nmax_velocity = 'fast'", "must be a finite number"),
     ("period = 0.003", "whole multiple of the physics step"),
-    ("period = 0.008", "whole fraction of the control step"),
+    ("period = 0.02", "at most the control step"),
 ])
 def test_bad_limits_are_refused_naming_the_problem(tmp_path, text, message):
     path = tmp_path / "robot.toml"
@@ -57,3 +57,17 @@ def test_the_documented_example_file_spells_out_the_built_in_limits():
     for joint in JOINTS:
         ours, theirs = written.joints[joint], built_in.joints[joint]
         assert dataclasses.astuple(ours) == pytest.approx(dataclasses.astuple(theirs), rel=1e-5), joint
+
+
+@pytest.mark.parametrize(("period", "cycles"), [(0.002, [5, 5, 5, 5]), (0.004, [3, 2, 3, 2]), (0.01, [1, 1, 1, 1]),
+                                                (0.003, [4, 3, 3, 4])])
+def test_the_policy_acts_on_the_first_cycle_at_or_after_each_control_step(period, cycles):
+    assert [cycles_in_step(step, period, 0.01) for step in range(4)] == cycles
+    steps = 1000
+    assert sum(cycles_in_step(step, period, 0.01) for step in range(steps)) == math.ceil(steps * 0.01 / period - 1e-9)
+
+
+def test_egms_250_hz_is_a_period_the_cell_takes(tmp_path):
+    path = tmp_path / "egm.toml"
+    path.write_text("period = 0.004\n")
+    assert load_limits(path, SCENE).period == 0.004

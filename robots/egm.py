@@ -14,7 +14,6 @@ message is an :class:`EgmError`, never a crash.
 from __future__ import annotations
 
 import math
-import socket
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -24,6 +23,7 @@ from abb_robot_client._egm_protobuf import egm_pb2
 from google.protobuf.message import DecodeError
 
 from pivotctl.robots.driver import DriverFault
+from pivotctl.robots.udp import SEQUENCE_MOD, is_ahead, listen
 
 DEFAULT_PORT = 6510
 """The PC port an EGM controller is usually configured to send to."""
@@ -32,8 +32,6 @@ MAX_PACKET = 4096
 """Largest datagram taken as an EGM message, bytes: a robot message with every field is a few hundred."""
 MAX_JOINTS = 12
 """Most joints in one message: six or seven robot axes, and external axes sent as joints."""
-MAX_SEQUENCE = 2**32 - 1
-"""EGM's sequence numbers are uint32; they wrap to 0."""
 
 _DATA = egm_pb2.EgmHeader.MessageType.Value("MSGTYPE_DATA")
 _CORRECTION = egm_pb2.EgmHeader.MessageType.Value("MSGTYPE_CORRECTION")
@@ -94,7 +92,7 @@ def encode_sensor(sequence: int, time_ms: int, joints: Sequence[float]) -> bytes
     if not all(math.isfinite(a) for a in joints):
         raise EgmError(f"a joint target that is not finite: {list(joints)}")
     message = egm_pb2.EgmSensor()
-    message.header.seqno, message.header.tm, message.header.mtype = sequence % (MAX_SEQUENCE + 1), time_ms, _CORRECTION
+    message.header.seqno, message.header.tm, message.header.mtype = sequence % SEQUENCE_MOD, time_ms, _CORRECTION
     message.planned.joints.joints.extend(float(a) for a in joints)
     return message.SerializeToString()
 
@@ -138,12 +136,7 @@ class EgmEndpoint:
     """
 
     def __init__(self, host: str = LOCALHOST, port: int = DEFAULT_PORT) -> None:
-        self._socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        try:
-            self._socket.bind((host, port))
-        except OSError as exc:
-            self._socket.close()
-            raise EgmError(f"cannot listen for EGM on {host}:{port}: {exc.strerror or exc}") from None
+        self._socket = listen(host, port, EgmError, "EGM")
         self._robot: tuple[str, int] | None = None
         self._last: int | None = None
         self._sent = 0
@@ -163,7 +156,7 @@ class EgmEndpoint:
             except TimeoutError:
                 return None
             feedback = decode_robot(data)
-            if self._last is not None and not 0 < (feedback.sequence - self._last) % (MAX_SEQUENCE + 1) < 2**31:
+            if self._last is not None and not is_ahead(feedback.sequence, self._last):
                 self.out_of_order += 1
                 continue
             self._last, self._robot = feedback.sequence, sender

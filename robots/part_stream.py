@@ -22,19 +22,18 @@ than ``max_age`` seconds (by the receiver's clock, from its arrival) is stale, a
 from __future__ import annotations
 
 import math
-import socket
 import struct
 import time
 from dataclasses import dataclass
 
 from pivotctl.robots.driver import DriverFault
 from pivotctl.robots.sensor import PartReading, PartSensor
+from pivotctl.robots.udp import SEQUENCE_MOD, is_ahead, listen
 
 MAGIC = b"PVA1"
 FORMAT = struct.Struct("!4sIdddB")
 DEFAULT_PORT = 6520
 LOCALHOST = "127.0.0.1"
-SEQUENCE_MOD = 2**32
 
 
 class PartStreamError(DriverFault):
@@ -79,12 +78,7 @@ class UdpPartSensor(PartSensor):
 
     def __init__(self, host: str = LOCALHOST, port: int = DEFAULT_PORT, max_age: float = 0.05) -> None:
         self.max_age = max_age
-        self._socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        try:
-            self._socket.bind((host, port))
-        except OSError as exc:
-            self._socket.close()
-            raise PartStreamError(f"cannot listen for part readings on {host}:{port}: {exc.strerror or exc}") from None
+        self._socket = listen(host, port, PartStreamError, "part readings")
         self._socket.setblocking(False)
         self._newest: PartMessage | None = None
         self._arrived = 0.0
@@ -122,7 +116,7 @@ class UdpPartSensor(PartSensor):
             except BlockingIOError:
                 return
             message = decode(data)
-            if self._newest is not None and not 0 < (message.sequence - self._newest.sequence) % SEQUENCE_MOD < 2**31:
+            if self._newest is not None and not is_ahead(message.sequence, self._newest.sequence):
                 self.out_of_order += 1
                 continue
             self._newest, self._arrived = message, time.monotonic()

@@ -14,8 +14,9 @@ message is an :class:`EgmError`, never a crash.
 from __future__ import annotations
 
 import math
+import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -255,3 +256,51 @@ class EgmArm:
 
     def _to_r(self, joints: np.ndarray) -> float:
         return math.radians((joints[self.axis.index] - self.axis.offset_deg) / self.axis.sign)
+
+
+class EgmController(threading.Thread):
+    """The controller's side of EGM on this machine, for the emulator and tests: every ``period`` it sends
+    an ``EgmRobot`` message to the PC at ``pc`` and takes the targets the PC answers with.
+
+    ``follow(target)`` turns the latest target (degrees; None before the first) into the measured
+    joints; by default the axes are at once where they were sent. ``loss`` is the share of its messages
+    it drops, ``stop_after`` the messages before it falls silent, ``motors_off_after`` those before it
+    reports the motors off. Every target received is kept in ``targets``.
+    """
+
+    def __init__(self, pc: tuple[str, int], start: Sequence[float], period: float = 0.004, loss: float = 0.0,
+                 stop_after: int | None = None, motors_off_after: int | None = None, seed: int = 0,
+                 follow: Callable[[np.ndarray], np.ndarray] | None = None, host: str = LOCALHOST) -> None:
+        super().__init__(name="egm-controller", daemon=True)
+        self.pc, self.period, self.loss, self.seed = pc, period, loss, seed
+        self.stop_after, self.motors_off_after = stop_after, motors_off_after
+        self.follow = follow or (lambda target: target)
+        self.joints, self.targets = np.array(start, dtype=float), []
+        self._done = threading.Event()
+        self._socket = listen(host, 0, EgmError, "the EGM PC's answers")
+        self._socket.settimeout(min(0.001, period / 4))
+
+    def run(self) -> None:
+        rng, sequence, next_time = np.random.default_rng(self.seed), 0, time.monotonic()
+        while not self._done.is_set() and (self.stop_after is None or sequence < self.stop_after):
+            motors = self.motors_off_after is None or sequence < self.motors_off_after
+            if rng.random() >= self.loss:
+                feedback = RobotFeedback(sequence, round(sequence * self.period * 1000), self.joints, self.joints,
+                                         motors, True)
+                self._socket.sendto(encode_robot(feedback), self.pc)
+            sequence += 1
+            next_time += self.period
+            while time.monotonic() < next_time:
+                try:
+                    _, target = decode_sensor(self._socket.recv(MAX_PACKET))
+                except TimeoutError:
+                    continue
+                self.targets.append(target)
+                self.joints = np.asarray(self.follow(target), dtype=float)
+
+    def stop(self) -> None:
+        """Stop sending and close the socket."""
+        self._done.set()
+        if self.is_alive():
+            self.join(2)
+        self._socket.close()

@@ -125,9 +125,12 @@ class ModbusGripper:
         self._client = ModbusTcpClient(host, port=port, timeout=timeout, retries=0)
 
     def connect(self, activation_timeout: float = 3.0) -> GripperStatus:
-        """Connect and activate the gripper (rACT); its status once activated."""
+        """Connect, and activate the gripper (rACT) unless it is already: activating moves the fingers
+        through their stroke, which a gripper already holding the part must not do. Its status, activated."""
         if not self._client.connect():
             raise GripperError(f"cannot reach the gripper at {self.address}")
+        if (status := self.status()).activated:
+            return status
         self._write(GripperCommand(position=0, activate=False, go=False))
         self._write(GripperCommand(position=0, activate=True, go=False))
         deadline = time.monotonic() + activation_timeout

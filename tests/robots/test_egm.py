@@ -2,8 +2,6 @@
 
 import math
 import socket
-import threading
-import time
 
 import numpy as np
 import pytest
@@ -16,6 +14,7 @@ from pivotctl.robots.egm import (
     MAX_PACKET,
     EgmArm,
     EgmAxis,
+    EgmController,
     EgmEndpoint,
     EgmError,
     RobotFeedback,
@@ -128,43 +127,9 @@ def test_a_port_in_use_is_one_clear_error(link):
         EgmEndpoint(LOCALHOST, endpoint.address[1])
 
 
-class Controller(threading.Thread):
-    """A robot controller on loopback: an ``EgmRobot`` message every 4 ms, each axis at the last target it got.
-
-    ``loss``: the share of its messages it drops; ``stop_after``: messages before it falls silent;
-    ``motors_off_after``: messages before it reports the motors off.
-    """
-
-    def __init__(self, endpoint: tuple[str, int], loss: float = 0.0, stop_after: int | None = None,
-                 motors_off_after: int | None = None, start: np.ndarray = FEEDBACK.planned) -> None:
-        super().__init__(daemon=True)
-        self.endpoint, self.loss, self.stop_after, self.motors_off_after = endpoint, loss, stop_after, motors_off_after
-        self.joints, self.targets, self.done = start.copy(), [], threading.Event()
-        self.socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.socket.bind((LOCALHOST, 0))
-        self.socket.settimeout(0.001)
-
-    def run(self) -> None:
-        rng, sequence, next_time = np.random.default_rng(0), 0, time.monotonic()
-        while not self.done.is_set() and (self.stop_after is None or sequence < self.stop_after):
-            motors = self.motors_off_after is None or sequence < self.motors_off_after
-            if rng.random() >= self.loss:
-                self.socket.sendto(encode_robot(RobotFeedback(sequence, 4 * sequence, self.joints, self.joints, motors,
-                                                              True)), self.endpoint)
-            sequence += 1
-            next_time += 0.004
-            while time.monotonic() < next_time:
-                try:
-                    _, target = decode_sensor(self.socket.recv(MAX_PACKET))
-                    self.targets.append(target)
-                    self.joints = target
-                except TimeoutError:
-                    pass
-
-    def stop(self) -> None:
-        self.done.set()
-        self.join(2)
-        self.socket.close()
+def Controller(pc: tuple[str, int], **options) -> EgmController:
+    """A 250 Hz controller on loopback whose axes start at :data:`FEEDBACK`'s planned joints."""
+    return EgmController(pc, FEEDBACK.planned, **options)
 
 
 def stream(arm: EgmArm, cycles: int, r: float) -> None:

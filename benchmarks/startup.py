@@ -18,7 +18,6 @@ import sys
 import time
 
 GOAL = 1 / 3
-COMMANDS = ("info", "rollout", "train", "tune", "plot", "parity", "eval", "deploy", "export")
 
 
 def seconds(argv: list[str]) -> float:
@@ -34,7 +33,10 @@ def main() -> None:
     args = parser.parse_args()
     pivotctl = shutil.which("pivotctl") or sys.exit("pivotctl is not on PATH; install the project first")
     cases = {"python -c 'import torch'": [sys.executable, "-c", "import torch"], "pivotctl --help": [pivotctl, "--help"]}
-    cases |= {f"pivotctl {name} --help": [pivotctl, name, "--help"] for name in COMMANDS}
+    from pivotctl.cli import app  # typer and pivotctl's light modules: the commands it registers
+
+    commands = [c.name or c.callback.__name__ for c in app.registered_commands]
+    cases |= {f"pivotctl {name} --help": [pivotctl, name, "--help"] for name in commands}
     times: dict[str, list[float]] = {name: [] for name in cases}
     for _ in range(args.repeats):
         for name, argv in cases.items():

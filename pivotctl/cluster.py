@@ -16,6 +16,8 @@ import sys
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any, TypeVar
 
+from pivotctl.errors import InputError
+
 T = TypeVar("T")
 R = TypeVar("R")
 
@@ -31,8 +33,8 @@ OBJECT_STORE_BYTES = 256 * 2**20
 """Object store of a Ray that pivotctl starts: its tasks pass cells, configs and small results only."""
 
 
-class ClusterError(RuntimeError):
-    """Ray could not be started or reached."""
+class ClusterError(InputError):
+    """Ray could not be started, or not reached at the address given: refused in one line like other bad input."""
 
 
 def is_connected() -> bool:

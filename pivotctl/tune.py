@@ -22,7 +22,6 @@ again from what the trials had reached. Only the run folders, read as data, carr
 from __future__ import annotations
 
 import contextlib
-import csv
 import dataclasses
 import itertools
 import json
@@ -571,13 +570,9 @@ def _run_status(run_dir: Path) -> str | None:
 
 def read_evaluations(run_dir: Path) -> list[tuple[int, float]]:
     """(step, success rate) of each periodic evaluation logged in a run folder, in order."""
-    from pivotctl import runs
+    from pivotctl.plots import evaluation_success
 
-    path = run_dir / runs.EVALUATIONS
-    if not path.is_file():
-        return []
-    with path.open(newline="") as f:
-        return [(int(row["step"]), float(row["success_rate"])) for row in csv.DictReader(f)]
+    return [(int(step), float(success)) for step, success in zip(*evaluation_success(run_dir), strict=True)]
 
 
 def _previous_outcomes(out: Path) -> dict[str, Outcome] | None:

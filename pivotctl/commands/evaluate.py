@@ -5,7 +5,6 @@ from __future__ import annotations
 import contextlib
 import csv
 import dataclasses
-from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
@@ -185,20 +184,13 @@ def _run(todo: list[Cell], workers: int, executor: str, address: str | None, qui
         raise typer.Exit(130) from None
 
 
-@contextlib.contextmanager
-def _executor(executor: str, address: str | None) -> Iterator[None]:
-    """Ray for the sweep, connected before its progress bar shows (a refusal is then the last line); nothing locally."""
+def _executor(executor: str, address: str | None) -> contextlib.AbstractContextManager:
+    """Ray for the sweep (connected before its progress bar shows, so that a refusal is the last line); nothing locally."""
     if executor == "local":
-        yield
-        return
+        return contextlib.nullcontext()
     from pivotctl import cluster
 
-    with contextlib.ExitStack() as stack:
-        try:
-            stack.enter_context(cluster.session(address))
-        except cluster.ClusterError as exc:
-            fail(str(exc))
-        yield
+    return cluster.session(address)
 
 
 def _check_executor(executor: str, workers: int, address: str | None) -> None:

@@ -188,8 +188,6 @@ def _train_seeds(jobs: list[SeedRun], executor: str, address: str | None, out: P
                 finished(i, seeds.train_seed(job, Console(stderr=True, quiet=as_json)))
                 if results[i].status == "interrupted":
                     break
-    except cluster.ClusterError as exc:
-        fail(str(exc))
     except KeyboardInterrupt:
         pass
     done = [jobs[i] for i in sorted(results)]

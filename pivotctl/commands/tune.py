@@ -9,7 +9,7 @@ import typer
 from rich.table import Table
 
 from pivotctl import jsonout
-from pivotctl.commands.common import JsonOption, bad_input, check_creatable, check_named, console, fail, say
+from pivotctl.commands.common import JsonOption, bad_input, check_creatable, check_named, console, say
 
 
 def tune(
@@ -41,7 +41,6 @@ def tune(
         pivotctl tune examples/tune.toml --out runs/tune-lr --json
     """
     from pivotctl import tune as tuning
-    from pivotctl.cluster import ClusterError
 
     check_named("--address", address)
     out = out or Path("runs") / f"tune-{config.stem}"
@@ -55,10 +54,7 @@ def tune(
             trials = len(experiment.trials())
             typer.echo(f"pivotctl: {'resuming' if resume else 'running'} {trials} trial{'s' * (trials != 1)} of "
                        f"{experiment.steps:,} steps in {out} (Ray Tune's working state in {out / tuning.STATE})", err=True)
-        try:
-            summary = tuning.run(experiment, out, command, address=address, resume=resume, progress=not as_json)
-        except ClusterError as exc:
-            fail(str(exc))
+        summary = tuning.run(experiment, out, command, address=address, resume=resume, progress=not as_json)
     if as_json:
         typer.echo(jsonout.dumps(summary))
     else:

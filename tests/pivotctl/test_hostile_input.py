@@ -432,6 +432,34 @@ for name, member in (("model garbage", "policy.onnx"), ("contract garbage", "pol
         add(*command, policy=f"{SMOOTHED}/export", files={f"pol/{member}": b"\x00garbage"},
             id=f"{command[0]} exported {name}")
 
+# The executors, seeds and the tune file (issue 15), and a results folder eval would overwrite.
+TUNE = 'preset = "smoke"\nsteps = 1024\n[search]\nseed = [0, 1]\n'
+for name, text in (("malformed TOML", "preset = \n"), ("unknown key", TUNE + "nonsense = 1\n"),
+                   ("unknown preset", TUNE.replace('"smoke"', '"turbo"')),
+                   ("a value of the wrong type", TUNE + 'learning_rate = "fast"\n'),
+                   ("an empty search", 'preset = "smoke"\nsteps = 1024\n[search]\nseed = []\n'),
+                   ("a seed repeated", TUNE.replace("[0, 1]", "[1, 1]")),
+                   ("a field that does not exist", TUNE + "warp_drive = [1, 2]\n"),
+                   ("demonstrations with torque",
+                    TUNE.replace("[search]", '[env]\nactuator = "torque"\n[train]\ndemos = 20\n[search]')),
+                   ("steps beyond the cap", TUNE.replace("1024", "1_000_000_000")),
+                   ("binary", "\x00\xff")):
+    add("tune", "tune.toml", "--out", "exp", files={"tune.toml": text}, id=f"tune file: {name}")
+add("tune", "missing.toml", id="tune file missing")
+add("tune", "tune.toml", "--out", "exp", "--resume", files={"tune.toml": TUNE}, id="tune --resume without an experiment")
+add("tune", "tune.toml", "--address", " ", files={"tune.toml": TUNE}, id="tune with an empty address")
+for seeds in ("0,x", "1,1", ",", "-1", "0," * 101 + "0"):
+    add("train", "--preset", "smoke", "--seeds", seeds, id=f"train --seeds {seeds[:12]}")
+add("train", "--executor", "ray", id="train --executor without --seeds")
+add("train", "--seeds", "0,1", "--executor", "slurm", id="train an unknown executor")
+add("train", "--seeds", "0,1", "--seed", "3", id="train --seeds with --seed")
+add(*SCRIPTED, "--executor", "slurm", id="eval an unknown executor")
+add(*SCRIPTED, "--executor", "ray", "--workers", "2", id="eval --workers with ray")
+add(*SCRIPTED, "--address", "127.0.0.1:1", id="eval --address without ray")
+add(*SCRIPTED, "--targets", "0", "--runs", "1", "--out", "ev", files={"ev/results.json": "{}"},
+    id="eval --out that holds results")
+add("plot", "ev", "ev", files={"ev/results.json": results()}, id="plot of several sources without --out")
+
 
 @pytest.mark.parametrize("case", CASES)
 def test_hostile_input_is_refused_in_one_line_and_leaves_nothing_behind(case: Case, tmp_path: Path,
@@ -451,7 +479,7 @@ def test_hostile_input_is_refused_in_one_line_and_leaves_nothing_behind(case: Ca
 def test_the_corpus_is_large_and_covers_every_command() -> None:
     commands = {case.values[0].args[0] for case in CASES}
     assert len(CASES) >= 120
-    assert {"info", "rollout", "train", "plot", "parity", "eval", "deploy", "export"} <= commands
+    assert {"info", "rollout", "train", "tune", "plot", "parity", "eval", "deploy", "export"} <= commands
 
 
 def test_every_unsigned_scene_number_has_a_range() -> None:

@@ -118,8 +118,8 @@ def train(
         shaping = "-ruckig" if spec.smoothing is not None else ""
         jobs = []
         for s in seed_list or [seed]:
-            run_dir = (out / f"seed{s}" if out else Path("runs") / f"{actuator}{shaping}-part{part}-seed{s}") if seed_list \
-                else out or Path("runs") / f"{actuator}{shaping}-part{part}-seed{s}"
+            default = Path("runs") / f"{actuator}{shaping}-part{part}-seed{s}"
+            run_dir = (out / f"seed{s}" if out else default) if seed_list else out or default
             runs.check_writable(run_dir)  # a folder that holds a run is refused under its lock, by training
             command = _command_line(ctx, {"seed": s, "out": str(run_dir), "seeds": None, "executor": None, "address": None})
             jobs.append(SeedRun(spec, preset, config, s, run_dir, tuple(command), stop_at_success))

@@ -46,6 +46,10 @@ robot max_acceleration                   1e-3 to 1e5 per s^2             robots.
 robot max_jerk                           1e-2 to 1e7 per s^3             robots.limits
 robot position limits                    +-2 pi rad (R), +-2 m (finger)  robots.limits
 scene and robot TOML files               1 MiB, regular files only       scene.read_toml
+robot file [egm], [gripper],             ports 1-65535, times and ids    robots.connections
+[part_sensor]                            as stated there
+emulate egm --runs                       10 000 runs                     cli
+emulate egm --max-time                   1 day                           cli
 =======================================  ==============================  ==================
 """
 
@@ -185,3 +189,6 @@ POLICY_CONTRACT_BYTES_MAX = 4 * 2**20
 NETWORK_LAYERS_MAX, NETWORK_WIDTH_MAX = 8, 4096
 """A recorded network: hidden layers, units per layer (the presets use 2-3 layers of 10-64)."""
 
+
+EMULATE_MAX_S = 86_400.0
+"""Longest ``pivotctl emulate egm --max-time``: a day of rehearsal; without it, the emulator runs until Ctrl-C."""

@@ -9,6 +9,7 @@ from __future__ import annotations
 import typer
 
 from pivotctl.commands.deploy import deploy
+from pivotctl.commands.emulate import emulate_app
 from pivotctl.commands.evaluate import eval_command
 from pivotctl.commands.export import export
 from pivotctl.commands.info import info
@@ -30,6 +31,7 @@ for command in (info, rollout, train, tune, plot, parity):
 app.command("eval")(eval_command)
 app.command()(deploy)
 app.command()(export)
+app.add_typer(emulate_app, name="emulate")
 
 
 def main() -> None:

@@ -30,14 +30,14 @@ from types import FrameType, TracebackType
 
 import numpy as np
 
-from pivotctl import backends, rules
+from pivotctl import rules
 from pivotctl.backends.base import State
 from pivotctl.policy import LearnedPolicy, PolicyError
 from pivotctl.recording import Pose, RolloutTrace
 from pivotctl.robots.cell import CellJoints
 from pivotctl.robots.driver import Driver
-from pivotctl.robots.limits import JOINTS, RobotLimits, cell_limits, cycles_in_step, load_limits
-from pivotctl.robots.mock import MockDriver
+from pivotctl.robots.limits import JOINTS, RobotLimits, cell_limits, cycles_in_step, egm_limits, load_limits
+from pivotctl.robots.mock import MockDriver, held_plant
 from pivotctl.robots.sensor import MockPartSensor, PartSensor
 from pivotctl.robots.smoother import REST_VELOCITY, Smoother
 from pivotctl.scene import Part, Scene, scene_from_dict
@@ -141,9 +141,7 @@ class MockSetup:
 def mock_robot(scene: Scene, part: str, limits: RobotLimits, setup: MockSetup,
                init_noise: float = 0.5) -> tuple[MockDriver, MockPartSensor, CellJoints]:
     """A mock robot holding ``part``, perturbed at start as the env's reset with the same seed perturbs it."""
-    plant = backends.make(setup.plant, scene, part=part)
-    arm0, part0 = np.random.default_rng(setup.seed).uniform(-init_noise, init_noise, size=2)
-    plant.reset(arm_angle=float(arm0), part_angle=float(part0), grip=1.0)
+    plant = held_plant(setup.plant, scene, part, setup.seed, init_noise)
     joints = CellJoints(scene, part)
     robot = MockDriver(plant, limits, joints, latency=setup.latency, noise=math.radians(setup.joint_noise),
                        realtime=setup.realtime, watchdog=setup.watchdog, seed=setup.seed)
@@ -164,6 +162,30 @@ def mock_deploy(policy: LearnedPolicy, part: str, setup: MockSetup, robot: Path 
     loop = DeployLoop(policy.act, spec.observation, cell, arm, sensor, joints, Smoother(limits) if smoothing else None,
                       trace=trace, part_pose=arm.plant.part_pose, part=cell.part(part))
     return loop, arm
+
+
+def egm_deploy(policy: LearnedPolicy, part: str, robot: Path | None = None, smoothing: bool = True,
+               trace: RolloutTrace | None = None) -> tuple[DeployLoop, Callable[[], None]]:
+    """``policy`` in closed loop on an ABB cell (EGM, Modbus TCP gripper, UDP part angle) at the connections
+    of the robot file ``robot`` (default: those of ``pivotctl emulate egm``), as ``pivotctl deploy --driver
+    egm`` sets it up: the limits of ``robot``, else those the policy was trained with, at EGM's 250 Hz unless
+    the file sets the period. The sockets are bound here (:class:`~pivotctl.robots.driver.DriverFault` if one
+    cannot be); the cell connects when the loop runs. Returns the loop and what closes the sockets."""
+    from pivotctl.robots.abb_cell import open_abb_cell
+    from pivotctl.robots.connections import load_connections
+
+    spec = policy.spec
+    cell = scene_from_dict(spec.scene)
+    limits = egm_limits(robot, cell, None if robot else spec.smoothing)
+    driver, sensor = open_abb_cell(load_connections(robot), limits)
+
+    def close() -> None:
+        driver.close()
+        sensor.close()
+
+    loop = DeployLoop(policy.act, spec.observation, cell, driver, sensor, CellJoints(cell, part),
+                      Smoother(limits) if smoothing else None, trace=trace, part=cell.part(part))
+    return loop, close
 
 
 class DeployLoop:

@@ -1,35 +1,41 @@
 """The cell on an ABB robot: joint R over EGM and the finger stroke over the gripper's Modbus TCP,
 as one position-streaming :class:`Driver` (the cycle is the controller's, 4 ms at 250 Hz).
 
-The gripper is written only when the requested stroke moves by one of its 256 positions, and read
-once per cycle, so that the Modbus round trips stay a fraction of the cycle; the joint state is
+The gripper is written only when the requested stroke moves by one of its 256 positions, and before
+the arm's target, so that a cycle's gripper request is in before the controller's next message; it is
+read once per cycle, so that the Modbus round trips stay a fraction of the cycle. The joint state is
 measured once per cycle too, and reads of it within the cycle cost nothing.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
+from collections.abc import Iterator
 
 import numpy as np
 
+from pivotctl.robots.connections import Connections
 from pivotctl.robots.driver import Driver, DriverFault, JointState
-from pivotctl.robots.egm import EgmArm
+from pivotctl.robots.egm import EgmArm, EgmAxis, EgmEndpoint
 from pivotctl.robots.gripper import ModbusGripper, to_position, to_stroke
 from pivotctl.robots.limits import RobotLimits
+from pivotctl.robots.part_stream import UdpPartSensor
 
 
 class AbbCell(Driver):
     """Joint R streamed by ``arm`` (EGM) and the finger by ``gripper`` (Modbus TCP) within ``limits``."""
 
-    def __init__(self, limits: RobotLimits, arm: EgmArm, gripper: ModbusGripper) -> None:
-        self.limits, self.arm, self.gripper = limits, arm, gripper
+    def __init__(self, limits: RobotLimits, arm: EgmArm, gripper: ModbusGripper, connect_timeout: float = 5.0) -> None:
+        self.limits, self.arm, self.gripper, self.connect_timeout = limits, arm, gripper, connect_timeout
         self._requested: int | None = None
         self._t0 = 0
         self._state: JointState | None = None
+        self._fault: DriverFault | None = None
 
     def connect(self) -> JointState:
         status = self.gripper.connect()
-        self.arm.connect()
+        self.arm.connect(self.connect_timeout)
         self._requested, self._t0 = status.requested, self.arm.feedback.time_ms
         self._measure(to_stroke(status.position, self.gripper.travel))
         return self.read()
@@ -40,19 +46,38 @@ class AbbCell(Driver):
             raise DriverFault("the cell is not connected")
         return self._state
 
+    @property
+    def late_cycles(self) -> int:
+        """Cycles whose controller message did not come in time (each held the last target)."""
+        return self.arm.lost
+
     def write(self, setpoint: np.ndarray) -> None:
-        r, finger = (float(v) for v in setpoint)
-        if not (math.isfinite(r) and math.isfinite(finger)):
-            raise DriverFault(f"a setpoint that is not finite: {setpoint.tolist()}")
-        self.arm.write(r)
-        position = to_position(finger, self.gripper.travel)
-        if position != self._requested:
-            self.gripper.command(finger)
-            self._requested = position
+        with self._faults():
+            r, finger = (float(v) for v in setpoint)
+            if not (math.isfinite(r) and math.isfinite(finger)):
+                raise DriverFault(f"a setpoint that is not finite: {setpoint.tolist()}")
+            position = to_position(finger, self.gripper.travel)
+            if position != self._requested:
+                self.gripper.command(finger)
+                self._requested = position
+            self.arm.write(r)
 
     def wait(self) -> None:
-        self.arm.wait()
-        self._measure(self.gripper.stroke())
+        with self._faults():
+            self.arm.wait()
+            self._measure(self.gripper.stroke())
+
+    @contextlib.contextmanager
+    def _faults(self) -> Iterator[None]:
+        """The first fault of the controller or the gripper is the cell's: every later write and wait raises it
+        again, so that braking on a cell that is gone reports the one reason rather than a new one each cycle."""
+        if self._fault is not None:
+            raise self._fault
+        try:
+            yield
+        except DriverFault as exc:
+            self._fault = exc
+            raise
 
     def _measure(self, finger: float) -> None:
         """This cycle's state: the controller's message and the gripper's position, the rates by difference
@@ -71,3 +96,20 @@ class AbbCell(Driver):
     def close(self) -> None:
         self.arm.endpoint.close()
         self.gripper.close()
+
+
+def open_abb_cell(connections: Connections, limits: RobotLimits) -> tuple[AbbCell, UdpPartSensor]:
+    """The cell's driver and part sensor on the robot file's ``connections``, listening but not yet connected
+    (:class:`DriverFault` if a port cannot be bound). The gripper's travel is the finger's upper limit."""
+    egm, grip, part = connections.egm, connections.gripper, connections.part_sensor
+    sensor = UdpPartSensor(part.host, part.port, max_age=part.max_age_ms / 1000)
+    try:
+        endpoint = EgmEndpoint(egm.host, egm.port)
+    except DriverFault:
+        sensor.close()
+        raise
+    arm = EgmArm(endpoint, EgmAxis(egm.axis - 1, egm.sign, egm.offset_deg), period=limits.period,
+                 silence=egm.silence_ms / 1000, pose=egm.pose_deg, tolerance_deg=egm.pose_tolerance_deg)
+    gripper = ModbusGripper(limits.joints["finger"].upper, grip.host, grip.port, grip.device_id,
+                            timeout=grip.timeout_ms / 1000, speed=grip.speed, force=grip.force)
+    return AbbCell(limits, arm, gripper, connect_timeout=egm.connect_timeout_s), sensor

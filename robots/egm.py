@@ -13,26 +13,25 @@ message is an :class:`EgmError`, never a crash.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 from abb_robot_client._egm_protobuf import egm_pb2
 from google.protobuf.message import DecodeError
 
+from pivotctl.robots.connections import EGM_PORT, LOCALHOST, MAX_AXES
 from pivotctl.robots.driver import DriverFault
 from pivotctl.robots.udp import SEQUENCE_MOD, is_ahead, listen
 
-DEFAULT_PORT = 6510
-"""The PC port an EGM controller is usually configured to send to."""
-LOCALHOST = "127.0.0.1"
 MAX_PACKET = 4096
 """Largest datagram taken as an EGM message, bytes: a robot message with every field is a few hundred."""
-MAX_JOINTS = 12
-"""Most joints in one message: six or seven robot axes, and external axes sent as joints."""
 
 _DATA = egm_pb2.EgmHeader.MessageType.Value("MSGTYPE_DATA")
 _CORRECTION = egm_pb2.EgmHeader.MessageType.Value("MSGTYPE_CORRECTION")
@@ -98,14 +97,15 @@ def encode_sensor(sequence: int, time_ms: int, joints: Sequence[float]) -> bytes
     return message.SerializeToString()
 
 
-def decode_sensor(data: bytes) -> tuple[int, np.ndarray]:
-    """An ``EgmSensor`` datagram's sequence number and joint target (degrees): what the controller reads."""
+def decode_sensor(data: bytes) -> tuple[int, int, np.ndarray]:
+    """An ``EgmSensor`` datagram's sequence number, time stamp (that of the robot message it answers, ms) and
+    joint target (degrees): what the controller reads."""
     message = _parse(egm_pb2.EgmSensor(), data, "EGM sensor message")
     if not message.HasField("header") or message.header.mtype != _CORRECTION:
         raise EgmError("not an EGM sensor message: its header is missing or not of type CORRECTION")
     if not message.planned.HasField("joints"):
         raise EgmError("an EGM sensor message without a joint target")
-    return message.header.seqno, _joints(message.planned.joints.joints, "target")
+    return message.header.seqno, message.header.tm, _joints(message.planned.joints.joints, "target")
 
 
 def _parse(message, data: bytes, what: str):
@@ -120,9 +120,9 @@ def _parse(message, data: bytes, what: str):
 
 
 def _joints(values: Sequence[float], what: str) -> np.ndarray:
-    """A message's joint angles: one to :data:`MAX_JOINTS`, all finite."""
-    if not 1 <= len(values) <= MAX_JOINTS:
-        raise EgmError(f"an EGM message with {len(values)} {what} joints (1 to {MAX_JOINTS})")
+    """A message's joint angles: one to :data:`MAX_AXES`, all finite."""
+    if not 1 <= len(values) <= MAX_AXES:
+        raise EgmError(f"an EGM message with {len(values)} {what} joints (1 to {MAX_AXES})")
     joints = np.array(values, dtype=float)
     if not np.isfinite(joints).all():
         raise EgmError(f"an EGM message whose {what} joints are not finite: {joints.tolist()}")
@@ -132,16 +132,19 @@ def _joints(values: Sequence[float], what: str) -> np.ndarray:
 class EgmEndpoint:
     """The PC's side of EGM: receives the controller's messages on ``host:port`` and answers each.
 
-    Messages older than the newest received (their sequence number is not ahead of it, allowing for
-    the wrap at 2**32) are dropped and counted in ``out_of_order``: UDP may deliver them late.
+    A message whose sequence number is not ahead of the newest received (allowing for the wrap at
+    2**32) is an :class:`EgmError`: EGM needs a point-to-point link, and one that reorders or repeats
+    datagrams is not one. So is a datagram from another address than the first message's: the
+    endpoint answers one controller only.
     """
 
-    def __init__(self, host: str = LOCALHOST, port: int = DEFAULT_PORT) -> None:
+    def __init__(self, host: str = LOCALHOST, port: int = EGM_PORT) -> None:
         self._socket = listen(host, port, EgmError, "EGM")
         self._robot: tuple[str, int] | None = None
         self._last: int | None = None
         self._sent = 0
-        self.out_of_order = 0
+        self.skipped = 0
+        """Messages skipped because a newer one was waiting."""
 
     @property
     def address(self) -> tuple[str, int]:
@@ -149,19 +152,36 @@ class EgmEndpoint:
         return self._socket.getsockname()
 
     def receive(self, timeout: float) -> RobotFeedback | None:
-        """The next message in order, or None if none came within ``timeout`` seconds."""
+        """The newest message, waiting up to ``timeout`` seconds for one; None if none came.
+
+        Messages that queued up while the PC was busy are read and checked, and all but the newest are
+        skipped (counted in ``skipped``): answering an old one would act on a state cycles out of date,
+        and would keep the PC that many cycles behind the controller from then on.
+        """
         self._socket.settimeout(max(timeout, 1e-6))
+        try:
+            newest = self._take(*self._socket.recvfrom(MAX_PACKET + 1))
+        except TimeoutError:
+            return None
+        self._socket.setblocking(False)
         while True:
             try:
                 data, sender = self._socket.recvfrom(MAX_PACKET + 1)
-            except TimeoutError:
-                return None
-            feedback = decode_robot(data)
-            if self._last is not None and not is_ahead(feedback.sequence, self._last):
-                self.out_of_order += 1
-                continue
-            self._last, self._robot = feedback.sequence, sender
-            return feedback
+            except BlockingIOError:
+                return newest
+            newest = self._take(data, sender)
+            self.skipped += 1
+
+    def _take(self, data: bytes, sender: tuple[str, int]) -> RobotFeedback:
+        """A received datagram's message, checked: well formed, ahead of the last, from the controller."""
+        feedback = decode_robot(data)
+        if self._last is not None and not is_ahead(feedback.sequence, self._last):
+            raise EgmError(f"EGM messages out of order: sequence {feedback.sequence} came after {self._last}")
+        if self._robot is not None and sender != self._robot:
+            raise EgmError(f"an EGM message from {sender[0]}:{sender[1]}, not from the controller at "
+                           f"{self._robot[0]}:{self._robot[1]}")
+        self._last, self._robot = feedback.sequence, sender
+        return feedback
 
     def send(self, joints: Sequence[float], time_ms: int) -> None:
         """Answer the controller (at the address of its latest message) with the joint target, degrees."""
@@ -195,8 +215,9 @@ class EgmArm:
     """
 
     def __init__(self, endpoint: EgmEndpoint, axis: EgmAxis = EgmAxis(), period: float = 0.004,
-                 silence: float = 0.1) -> None:
+                 silence: float = 0.1, pose: Sequence[float] | None = None, tolerance_deg: float = 1.0) -> None:
         self.endpoint, self.axis, self.period, self.silence = endpoint, axis, period, silence
+        self.pose, self.tolerance_deg = pose, tolerance_deg
         self.feedback: RobotFeedback | None = None
         self._held: np.ndarray | None = None
         self._heard = 0.0
@@ -210,9 +231,20 @@ class EgmArm:
                               f"{self.endpoint.address[0]}:{self.endpoint.address[1]}")
         self._accept(feedback)
         if not self.axis.index < len(feedback.planned):
-            raise DriverFault(f"the robot streams {len(feedback.planned)} axes; axis index {self.axis.index} is not one")
+            raise DriverFault(f"the robot streams {len(feedback.planned)} axes; axis {self.axis.index + 1} is not one")
+        if self.pose is not None:
+            self._check_pose(feedback.planned)
         self._held = feedback.planned.copy()
         return self.planned()
+
+    def _check_pose(self, planned: np.ndarray) -> None:
+        """The axes other than R must be within ``tolerance_deg`` of the pose before any is streamed."""
+        if len(planned) != len(self.pose):
+            raise DriverFault(f"the robot streams {len(planned)} axes and the pivoting pose has {len(self.pose)}")
+        for i, (at, wanted) in enumerate(zip(planned, self.pose, strict=True)):
+            if i != self.axis.index and abs(at - wanted) > self.tolerance_deg:
+                raise DriverFault(f"axis {i + 1} is at {at:.2f} deg, not the pivoting pose's {wanted:.2f} deg "
+                                  f"(within {self.tolerance_deg:g}): move the robot to the pose before streaming")
 
     def measured(self) -> float:
         """R as the controller measured it in its latest message, rad."""
@@ -258,45 +290,117 @@ class EgmArm:
         return math.radians((joints[self.axis.index] - self.axis.offset_deg) / self.axis.sign)
 
 
-class EgmController(threading.Thread):
-    """The controller's side of EGM on this machine, for the emulator and tests: every ``period`` it sends
-    an ``EgmRobot`` message to the PC at ``pc`` and takes the targets the PC answers with.
+class Axes(Protocol):
+    """What an :class:`EgmController` moves: the robot's axes, in degrees."""
 
-    ``follow(target)`` turns the latest target (degrees; None before the first) into the measured
-    joints; by default the axes are at once where they were sent. ``loss`` is the share of its messages
-    it drops, ``stop_after`` the messages before it falls silent, ``motors_off_after`` those before it
-    reports the motors off. Every target received is kept in ``targets``.
+    def cycle(self) -> tuple[np.ndarray, np.ndarray, bool]:
+        """Run one cycle; the measured axes, the planned ones, and whether RAPID still runs."""
+
+    def target(self, joints: np.ndarray, sequence: int) -> None:
+        """The PC's joint target arrived, with its message's sequence number."""
+
+
+class InstantAxes:
+    """Axes that are at once where they were sent; every target is kept in ``targets``."""
+
+    def __init__(self, start: Sequence[float]) -> None:
+        self.joints = np.array(start, dtype=float)
+        self.targets: list[np.ndarray] = []
+
+    def cycle(self) -> tuple[np.ndarray, np.ndarray, bool]:
+        return self.joints, self.joints, True
+
+    def target(self, joints: np.ndarray, sequence: int) -> None:
+        self.targets.append(joints)
+        self.joints = joints
+
+
+ROUND_TRIPS_KEPT = 65_536
+"""Round trips a controller keeps (about 4 minutes at 250 Hz); older ones are dropped."""
+
+
+class EgmController(threading.Thread):
+    """The controller's side of EGM on this machine, for the emulator and tests.
+
+    Each cycle it runs ``axes`` one cycle, sends an ``EgmRobot`` message to the PC at ``pc`` and takes the
+    target the PC answers with. In ``realtime`` a message leaves every ``period`` on the wall clock, as a
+    real controller's does; otherwise (lock-step) the next cycle starts as soon as the answer has come, or
+    after ``period`` without one, so a simulated robot runs as fast as the PC answers.
+
+    ``loss`` is the share of the datagrams dropped each way; ``jitter`` delays each message by up to that
+    many seconds (less than the period, so the messages stay in order). ``stop_after`` is the messages
+    before it falls silent, ``motors_off_after`` those before it reports the motors off. It counts the
+    cycles (``cycles``), those no answer came in (``late``), and keeps each answer's round trip, from its
+    message's sending to the answer's arrival (``round_trips``, s).
     """
 
-    def __init__(self, pc: tuple[str, int], start: Sequence[float], period: float = 0.004, loss: float = 0.0,
-                 stop_after: int | None = None, motors_off_after: int | None = None, seed: int = 0,
-                 follow: Callable[[np.ndarray], np.ndarray] | None = None, host: str = LOCALHOST) -> None:
+    def __init__(self, pc: tuple[str, int], axes: Axes | Sequence[float], period: float = 0.004,
+                 realtime: bool = True, loss: float = 0.0, jitter: float = 0.0, stop_after: int | None = None,
+                 motors_off_after: int | None = None, seed: int = 0, host: str = LOCALHOST) -> None:
         super().__init__(name="egm-controller", daemon=True)
-        self.pc, self.period, self.loss, self.seed = pc, period, loss, seed
+        if not (0 <= loss < 1 and 0 <= jitter < period):
+            raise ValueError("the loss must be in [0, 1) and the jitter in [0, period)")
+        self.pc, self.period, self.realtime, self.loss, self.jitter = pc, period, realtime, loss, jitter
+        self.axes = axes if hasattr(axes, "cycle") else InstantAxes(axes)
         self.stop_after, self.motors_off_after = stop_after, motors_off_after
-        self.follow = follow or (lambda target: target)
-        self.joints, self.targets = np.array(start, dtype=float), []
+        self.cycles = self.late = self.dropped = 0
+        self.round_trips: deque[float] = deque(maxlen=ROUND_TRIPS_KEPT)
+        self._rng = np.random.default_rng(seed)
+        self._sent_at: deque[tuple[int, float]] = deque(maxlen=64)
+        self.error: Exception | None = None
+        """What ended the thread, if it failed."""
         self._done = threading.Event()
         self._socket = listen(host, 0, EgmError, "the EGM PC's answers")
-        self._socket.settimeout(min(0.001, period / 4))
 
     def run(self) -> None:
-        rng, sequence, next_time = np.random.default_rng(self.seed), 0, time.monotonic()
-        while not self._done.is_set() and (self.stop_after is None or sequence < self.stop_after):
-            motors = self.motors_off_after is None or sequence < self.motors_off_after
-            if rng.random() >= self.loss:
-                feedback = RobotFeedback(sequence, round(sequence * self.period * 1000), self.joints, self.joints,
-                                         motors, True)
-                self._socket.sendto(encode_robot(feedback), self.pc)
-            sequence += 1
-            next_time += self.period
-            while time.monotonic() < next_time:
-                try:
-                    _, target = decode_sensor(self._socket.recv(MAX_PACKET))
-                except TimeoutError:
-                    continue
-                self.targets.append(target)
-                self.joints = np.asarray(self.follow(target), dtype=float)
+        try:
+            self._run()
+        except Exception as exc:  # noqa: BLE001 - kept for the thread that waits on this one
+            self.error = exc
+
+    def _run(self) -> None:
+        next_send = time.perf_counter()
+        while not self._done.is_set() and (self.stop_after is None or self.cycles < self.stop_after):
+            measured, planned, running = self.axes.cycle()
+            if self.jitter:
+                _sleep(self._rng.uniform(0.0, self.jitter))
+            motors = self.motors_off_after is None or self.cycles < self.motors_off_after
+            time_ms = round(self.cycles * self.period * 1000)
+            if self._rng.random() >= self.loss:
+                feedback = RobotFeedback(self.cycles, time_ms, measured, planned, motors, running)
+                with contextlib.suppress(OSError):  # nothing listening yet: the PC has not started
+                    self._socket.sendto(encode_robot(feedback), self.pc)
+            self._sent_at.append((time_ms, time.perf_counter()))
+            self.cycles += 1
+            next_send = next_send + self.period if self.realtime else time.perf_counter() + self.period
+            if not self._answers(next_send):
+                self.late += 1
+            if not self.realtime:
+                next_send = time.perf_counter()
+
+    def _answers(self, deadline: float) -> bool:
+        """Take the PC's answers until ``deadline`` (perf_counter; lock-step: until the first); whether one came."""
+        answered = False
+        while (left := deadline - time.perf_counter()) > 0 and not (answered and not self.realtime):
+            self._socket.settimeout(left)
+            try:
+                data = self._socket.recv(MAX_PACKET + 1)
+            except TimeoutError:
+                break
+            except OSError:  # an ICMP error from a PC that went away: nothing was received
+                continue
+            arrived = time.perf_counter()
+            if self._rng.random() < self.loss:
+                self.dropped += 1
+                continue
+            try:
+                sequence, time_ms, target = decode_sensor(data)
+            except EgmError:  # a real controller ignores what it cannot read, and holds
+                continue
+            answered = True
+            self.round_trips.extend(arrived - sent for tm, sent in self._sent_at if tm == time_ms)
+            self.axes.target(target, sequence)
+        return answered
 
     def stop(self) -> None:
         """Stop sending and close the socket."""
@@ -304,3 +408,12 @@ class EgmController(threading.Thread):
         if self.is_alive():
             self.join(2)
         self._socket.close()
+
+
+def _sleep(seconds: float) -> None:
+    """Wait ``seconds``, spinning for the last millisecond (sleep alone overshoots by tens of microseconds)."""
+    deadline = time.perf_counter() + seconds
+    if seconds > 1e-3:
+        time.sleep(seconds - 1e-3)
+    while time.perf_counter() < deadline:
+        pass

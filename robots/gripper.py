@@ -24,19 +24,16 @@ The cell's finger stroke (m, 0 open to the scene's travel closed) maps linearly 
 from __future__ import annotations
 
 import asyncio
+import logging
 import threading
 import time
 from dataclasses import dataclass
 from typing import Protocol
 
+from pivotctl.robots.connections import DEVICE_ID, GRIPPER_PORT, LOCALHOST
 from pivotctl.robots.driver import DriverFault
 
 COMMAND, STATUS, REGISTERS = 1000, 2000, 3
-DEFAULT_PORT = 502
-"""Modbus TCP's port, as a real gripper (or its gateway) serves it."""
-DEVICE_ID = 9
-"""Robotiq's default Modbus device (slave) id."""
-LOCALHOST = "127.0.0.1"
 ACTIVATED = 3
 """gSTA once activation has completed."""
 AT_POSITION = 3
@@ -117,11 +114,13 @@ def to_stroke(position: int, travel: float) -> float:
 class ModbusGripper:
     """The robot's side: activates the gripper, writes its requests and reads its status, over Modbus TCP."""
 
-    def __init__(self, travel: float, host: str = LOCALHOST, port: int = DEFAULT_PORT, device_id: int = DEVICE_ID,
-                 timeout: float = 0.5) -> None:
+    def __init__(self, travel: float, host: str = LOCALHOST, port: int = GRIPPER_PORT, device_id: int = DEVICE_ID,
+                 timeout: float = 0.5, speed: int = 255, force: int = 255) -> None:
         from pymodbus.client import ModbusTcpClient
 
+        logging.getLogger("pymodbus").addHandler(logging.NullHandler())  # its errors reach the caller as GripperError
         self.travel, self.device_id, self.address = travel, device_id, f"{host}:{port}"
+        self.speed, self.force = speed, force
         self._client = ModbusTcpClient(host, port=port, timeout=timeout, retries=0)
 
     def connect(self, activation_timeout: float = 3.0) -> GripperStatus:
@@ -140,9 +139,9 @@ class ModbusGripper:
             time.sleep(0.01)
         return status
 
-    def command(self, stroke: float, speed: int = 255, force: int = 255) -> None:
-        """Request the finger stroke ``stroke`` (m) at ``speed`` and ``force`` (0-255)."""
-        self._write(GripperCommand(position=to_position(stroke, self.travel), speed=speed, force=force))
+    def command(self, stroke: float) -> None:
+        """Request the finger stroke ``stroke`` (m) at the gripper's ``speed`` and ``force`` (0-255)."""
+        self._write(GripperCommand(position=to_position(stroke, self.travel), speed=self.speed, force=self.force))
 
     def status(self) -> GripperStatus:
         """The gripper's status; :class:`GripperError` if it reports a fault."""
@@ -190,7 +189,7 @@ class GripperModel(Protocol):
 class GripperServer:
     """Serves the register map for ``model`` over Modbus TCP on ``host:port``, in a thread of its own."""
 
-    def __init__(self, model: GripperModel, host: str = LOCALHOST, port: int = DEFAULT_PORT) -> None:
+    def __init__(self, model: GripperModel, host: str = LOCALHOST, port: int = GRIPPER_PORT) -> None:
         self.model, self.host, self.port = model, host, port
         self._ready = threading.Event()
         self._loop: asyncio.AbstractEventLoop | None = None

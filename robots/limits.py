@@ -29,6 +29,7 @@ import numpy as np
 
 from pivotctl import caps
 from pivotctl.errors import InputError
+from pivotctl.robots.connections import EGM_PERIOD, TABLES, check_egm_period
 from pivotctl.scene import Scene, read_toml
 
 JOINTS = ("R", "finger")
@@ -85,7 +86,8 @@ def cell_limits(scene: Scene, overrides: dict[str, Any] | None = None, source: s
     overrides = dict(overrides or {})
     unknown = sorted(set(overrides) - {"period", *JOINTS})
     if unknown:
-        raise LimitsError(f"unknown key {unknown[0]!r} in {source} (known: period, {', '.join(JOINTS)})")
+        raise LimitsError(f"unknown key {unknown[0]!r} in {source} (known: period, {', '.join(JOINTS)}, "
+                          f"and a robot file's {', '.join(TABLES)})")
     period = _number(overrides.get("period", DEFAULT_PERIOD), "period", source, bounds=_BOUNDS["period"])
     ranges = {"R": (-math.radians(scene.arm.joint_limit_deg), math.radians(scene.arm.joint_limit_deg)),
               "finger": (0.0, scene.gripper.travel)}
@@ -106,11 +108,28 @@ def cell_limits(scene: Scene, overrides: dict[str, Any] | None = None, source: s
     return RobotLimits(period=period, joints=joints)
 
 
-def load_limits(path: str | Path | None, scene: Scene) -> RobotLimits:
-    """The default limits for ``scene``, with the overrides of the TOML file at ``path`` if one is given."""
+def load_limits(path: str | Path | None, scene: Scene, defaults: dict[str, Any] | None = None) -> RobotLimits:
+    """The limits for ``scene``: the built-in ones, overridden by ``defaults`` (tables as in a limits file),
+    then by the TOML file at ``path`` if one is given (its connection tables are
+    :mod:`pivotctl.robots.connections`')."""
     if path is None:
-        return cell_limits(scene)
-    return cell_limits(scene, read_toml(Path(path), "robot limits file", LimitsError), str(path))
+        return cell_limits(scene, defaults)
+    tables = read_toml(Path(path), "robot limits file", LimitsError)
+    overrides = dict(defaults or {})
+    for key, value in tables.items():
+        if key in TABLES:
+            continue
+        both = isinstance(value, dict) and isinstance(overrides.get(key), dict)
+        overrides[key] = overrides[key] | value if both else value
+    return cell_limits(scene, overrides, str(path))
+
+
+def egm_limits(path: str | Path | None, scene: Scene, defaults: dict[str, Any] | None = None) -> RobotLimits:
+    """The limits of an EGM robot: :func:`load_limits` at EGM's 250 Hz unless the file at ``path`` sets the
+    period, which must be a multiple of EGM's 4 ms (:class:`~pivotctl.robots.connections.ConnectionsError`)."""
+    limits = load_limits(path, scene, (defaults or {}) | {"period": EGM_PERIOD})
+    check_egm_period(limits.period, str(path) if path else "the robot limits")
+    return limits
 
 
 _BOUNDS = {"period": caps.DRIVER_PERIOD_S, "max_velocity": caps.VELOCITY, "max_acceleration": caps.ACCELERATION,

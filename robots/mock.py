@@ -1,7 +1,8 @@
 """A simulated robot behind the driver interface: a backend as plant, and a controller that checks.
 
 The controller behaves as a real one does with streamed setpoints: the first setpoint must continue
-from the setpoint it holds, a jump beyond the maximum velocity times the cycle, a non-finite value
+from the setpoint it holds, a jump beyond the maximum velocity times the time since the held
+setpoint arrived (a cycle, or more after cycles without one), a non-finite value
 or a value beyond the joint limits is a protective stop with its reason, a cycle without a new setpoint
 holds the last one, and after ``watchdog`` such cycles in a row the robot stops. A stopped robot
 holds where it is: the gripper keeps its grip and the arm's servo holds the measured position.
@@ -19,15 +20,26 @@ from collections import deque
 
 import numpy as np
 
+from pivotctl import backends
 from pivotctl.backends.base import Backend, State
 from pivotctl.robots.cell import CellJoints
 from pivotctl.robots.driver import Driver, DriverFault, JointState, ProtectiveStop
 from pivotctl.robots.limits import JOINTS, RobotLimits
+from pivotctl.scene import Scene
 
 HISTORY = 64
 """Cycles of plant states kept for delayed sensors."""
 _TOLERANCE = 1e-6
 """Relative slack on the velocity and position checks, for rounding in the client's arithmetic."""
+
+
+def held_plant(backend: str, scene: Scene, part: str, seed: int, init_noise: float = 0.5) -> Backend:
+    """A ``backend`` plant holding ``part`` with the grip closed, its arm and part angles perturbed by up to
+    ``init_noise`` deg as the env's reset with ``seed`` perturbs them."""
+    plant = backends.make(backend, scene, part=part)
+    arm0, part0 = np.random.default_rng(seed).uniform(-init_noise, init_noise, size=2)
+    plant.reset(arm_angle=float(arm0), part_angle=float(part0), grip=1.0)
+    return plant
 
 
 class MockDriver(Driver):
@@ -85,7 +97,10 @@ class MockDriver(Driver):
                           velocity=np.array([math.radians(state.arm_velocity), self._stroke_velocity]),
                           commanded=commanded.copy())
 
-    def write(self, setpoint: np.ndarray) -> None:
+    def write(self, setpoint: np.ndarray, stream_cycles: int = 1) -> None:
+        """This cycle's setpoint. ``stream_cycles``: the client's cycles since the setpoint held now, when its
+        messages say (EGM's sequence numbers do): a setpoint lost on the way lets the next one move as far
+        as the client's stream moved in the meantime."""
         if not self._connected:
             raise DriverFault("not connected")
         if self.realtime and not self.stopped:
@@ -95,9 +110,9 @@ class MockDriver(Driver):
         if self.stopped:
             raise DriverFault("streaming has ended (stop was called)")
         setpoint = np.asarray(setpoint, dtype=float)
-        reason = self._check(setpoint)
+        reason = self._check(setpoint, stream_cycles)
         if reason is not None:
-            self._protective_stop(reason)
+            self.protective_stop(reason)
         self._pending = setpoint
         self._streaming = True
 
@@ -123,7 +138,7 @@ class MockDriver(Driver):
     def _measured(self) -> np.ndarray:
         return self.joints.from_state(self._states[-1])
 
-    def _check(self, setpoint: np.ndarray) -> str | None:
+    def _check(self, setpoint: np.ndarray, stream_cycles: int = 1) -> str | None:
         """The controller's reason to refuse ``setpoint``, if any."""
         if setpoint.shape != (len(JOINTS),) or not np.isfinite(setpoint).all():
             return f"setpoint {setpoint.tolist()} is not a finite vector of {len(JOINTS)} joint positions"
@@ -134,11 +149,12 @@ class MockDriver(Driver):
                 return f"joint {name} setpoint {setpoint[i]:.6g} is beyond its limits [{lo:.6g}, {hi:.6g}]"
         reference = self._queue[-1] if self._pending is None else self._pending
         jump = np.abs(setpoint - reference)
+        cycles = max(1 + self._missed, stream_cycles)  # since the setpoint held now arrived, or was sent
         for i, name in enumerate(JOINTS):
-            if jump[i] > self._step[i] * (1 + _TOLERANCE):
+            if jump[i] > self._step[i] * cycles * (1 + _TOLERANCE):
                 what = "setpoint jumps" if self._streaming else "first setpoint is"
-                return (f"joint {name} {what} {jump[i]:.6g} from the held setpoint, more than max velocity x cycle "
-                        f"= {self._step[i]:.6g}")
+                return (f"joint {name} {what} {jump[i]:.6g} from the held setpoint, more than max velocity x "
+                        f"{'cycle' if cycles == 1 else f'{cycles} cycles'} = {self._step[i] * cycles:.6g}")
         return None
 
     def _cycle(self) -> None:
@@ -160,7 +176,7 @@ class MockDriver(Driver):
         self.cycles += 1
         if self._streaming and not self.stopped and self._missed >= self.watchdog:
             silence = f"{self._missed} cycles ({self._missed * self.period * 1e3:.0f} ms)"
-            self._protective_stop(f"watchdog: no setpoint for {silence}", raise_=False)
+            self.protective_stop(f"watchdog: no setpoint for {silence}", raise_=False)
 
     def _catch_up(self) -> None:
         """Run every cycle whose boundary has passed on the wall clock."""
@@ -175,7 +191,8 @@ class MockDriver(Driver):
         self._pending = None
         self._queue.extend([here] * self._queue.maxlen)
 
-    def _protective_stop(self, reason: str, raise_: bool = True) -> None:
+    def protective_stop(self, reason: str, raise_: bool = True) -> None:
+        """Stop the robot for ``reason`` and hold (and raise :class:`ProtectiveStop` unless not ``raise_``)."""
         self.fault = f"protective stop: {reason}"
         self.stopped = True
         self._hold_here()

@@ -14,9 +14,10 @@ A reading is 33 bytes, big-endian (``struct`` format ``!4sIdddB``):
     32      uint8    1 while the part is held, 0 once it has dropped
     ======  =======  ===========================================================
 
-The receiver keeps the newest reading in order: a datagram whose sequence number is not ahead of the
-newest (allowing for the wrap) arrived out of order and is dropped and counted, and a reading older
-than ``max_age`` seconds (by the receiver's clock, from its arrival) is stale, a fault.
+The receiver keeps the newest reading. A datagram whose sequence number is not ahead of the newest
+(allowing for the wrap) arrived out of order or twice, and a reading older than ``max_age`` seconds
+(by the receiver's clock, from its arrival) is stale: both are faults, since the angle the policy
+would see is no longer the part's. A reading lost on the way is not: the next one replaces it.
 """
 
 from __future__ import annotations
@@ -26,14 +27,13 @@ import struct
 import time
 from dataclasses import dataclass
 
+from pivotctl.robots.connections import LOCALHOST, PART_PORT
 from pivotctl.robots.driver import DriverFault
 from pivotctl.robots.sensor import PartReading, PartSensor
 from pivotctl.robots.udp import SEQUENCE_MOD, is_ahead, listen
 
 MAGIC = b"PVA1"
 FORMAT = struct.Struct("!4sIdddB")
-DEFAULT_PORT = 6520
-LOCALHOST = "127.0.0.1"
 
 
 class PartStreamError(DriverFault):
@@ -76,13 +76,12 @@ class UdpPartSensor(PartSensor):
     :param max_age: how old the newest reading may be when read, s; older is a fault (the sender stopped).
     """
 
-    def __init__(self, host: str = LOCALHOST, port: int = DEFAULT_PORT, max_age: float = 0.05) -> None:
+    def __init__(self, host: str = LOCALHOST, port: int = PART_PORT, max_age: float = 0.05) -> None:
         self.max_age = max_age
         self._socket = listen(host, port, PartStreamError, "part readings")
         self._socket.setblocking(False)
         self._newest: PartMessage | None = None
         self._arrived = 0.0
-        self.out_of_order = 0
 
     @property
     def address(self) -> tuple[str, int]:
@@ -90,10 +89,11 @@ class UdpPartSensor(PartSensor):
         return self._socket.getsockname()
 
     def read(self) -> PartReading:
-        """The newest reading in order; :class:`PartStreamError` if none is younger than ``max_age``."""
+        """The newest reading; :class:`PartStreamError` if none is younger than ``max_age`` or one came out of order."""
         self._drain()
-        if self._newest is None:
-            raise PartStreamError("no part-angle reading received yet")
+        if self._newest is None and not self.wait(self.max_age):  # the first read waits for the first reading
+            raise PartStreamError(f"no part-angle reading received within {self.max_age * 1000:.0f} ms on "
+                                  f"{self.address[0]}:{self.address[1]}")
         age = time.monotonic() - self._arrived
         if age > self.max_age:
             raise PartStreamError(f"the part-angle stream is stale: the newest reading arrived {age * 1000:.0f} ms "
@@ -109,7 +109,7 @@ class UdpPartSensor(PartSensor):
         return self._newest is not None
 
     def _drain(self) -> None:
-        """Take every datagram waiting, keeping the newest in order."""
+        """Take every datagram waiting, keeping the newest."""
         while True:
             try:
                 data = self._socket.recv(FORMAT.size + 1)
@@ -117,8 +117,8 @@ class UdpPartSensor(PartSensor):
                 return
             message = decode(data)
             if self._newest is not None and not is_ahead(message.sequence, self._newest.sequence):
-                self.out_of_order += 1
-                continue
+                raise PartStreamError(f"part-angle readings out of order: sequence {message.sequence} came after "
+                                      f"{self._newest.sequence}")
             self._newest, self._arrived = message, time.monotonic()
 
     def close(self) -> None:

@@ -28,7 +28,12 @@ from pivotctl.commands.common import (
 from pivotctl.robots import DRIVERS
 
 if TYPE_CHECKING:
-    from pivotctl.deploy import DeployReport, MockSetup
+    from collections.abc import Callable
+
+    from pivotctl.deploy import DeployLoop, DeployReport, MockSetup
+    from pivotctl.policy import LearnedPolicy
+    from pivotctl.recording import RolloutTrace
+    from pivotctl.scene import Scene
 
 
 def deploy(
@@ -40,8 +45,9 @@ def deploy(
     part: Annotated[str | None, typer.Option(help="Catalog part held (default: the policy's).")] = None,
     smoothing: Annotated[str, typer.Option(help="ruckig, or none to stream the policy's setpoints unshaped "
                                                 "(a real controller refuses them).")] = "ruckig",
-    robot: Annotated[Path | None, typer.Option("--robot", help="TOML robot limits (default: those the policy was "
-                                                                "trained with, else the built-in ones).")] = None,
+    robot: Annotated[Path | None, typer.Option("--robot", help="TOML robot file: limits (default: those the policy "
+                                                                "was trained with, else the built-in ones) and, "
+                                                                "for egm, the connections.")] = None,
     plant: Annotated[str, typer.Option(help="Mock: the backend that simulates the robot and part.")] = "mujoco",
     realtime: Annotated[bool, typer.Option(help="Mock: run on the wall clock instead of in lock-step.")] = False,
     latency: Annotated[int, typer.Option(help="Mock: cycles from a setpoint to its effect.")] = 0,
@@ -58,7 +64,10 @@ def deploy(
     """Pivot a part on a robot: the policy in closed loop through a position-streaming driver.
 
     Each control step the policy sees the measured joints and the part sensor; ruckig turns its
-    actions into one limited setpoint per driver cycle. Ends on success (exit 0), timeout, a dropped
+    actions into one limited setpoint per driver cycle. --driver mock simulates the robot in this
+    process; --driver egm streams to an ABB controller over EGM at 250 Hz, the gripper over Modbus
+    TCP and the part angle over UDP, at the robot file's addresses (default: those of "pivotctl
+    emulate egm", running in another terminal). Ends on success (exit 0), timeout, a dropped
     part or a fault (exit 1: a protective stop, a reading that is not finite, a policy or smoother
     that fails; the reason in one line), or Ctrl-C or SIGTERM (exit 130). In every case the robot
     brakes to rest within its limits and the driver stops; the brake takes at most 2 s and ignores
@@ -72,42 +81,39 @@ def deploy(
         pivotctl deploy examples/policy-deploy --target -20 --part 3 --realtime --latency 2 --json
         pivotctl deploy examples/policy-deploy/export --target 25 --record deploy.rrd
         pivotctl deploy runs/a --target 10 --plant pybullet --sensor-noise 0.2 --sensor-delay 5
+        pivotctl deploy examples/policy-deploy/export --driver egm --target 30
+        pivotctl deploy examples/policy-deploy --driver egm --robot examples/robot-egm.toml --target -20
     """
-    from pivotctl.deploy import MockSetup, describe, mock_deploy
-    from pivotctl.policy import check_contract, load_policy
+    from pivotctl.deploy import MockSetup, describe
     from pivotctl.recording import Recording
-    from pivotctl.scene import scene_from_dict
+    from pivotctl.robots.connections import load_connections
 
     check_choice("driver", driver, DRIVERS)
     check_choice("smoothing", smoothing, SMOOTHINGS)
     check_backend(plant, "plant")
     setup = MockSetup(plant=plant, realtime=realtime, latency=latency, joint_noise=joint_noise,
                       sensor_noise=sensor_noise, sensor_delay=sensor_delay, watchdog=watchdog, seed=seed)
-    _check_mock(setup)
+    _check_mock(setup, driver)
     check_named("--part", part)
     if duration is not None and not 0 < duration <= caps.DURATION_MAX_S:
         fail(f"--duration must be positive and at most {caps.DURATION_MAX_S:g} s, got {duration}")
     with bad_input():
-        learned = load_policy(policy)
+        learned, cell, part = _load(policy, target, part, ignore_contract)
         spec = learned.spec
-        warn_contract(check_contract(learned, spec, go_on=ignore_contract))
-        if spec.actuator != "position":
-            fail(f"{learned.path} commands joint torques; a position-streaming robot takes position setpoints")
-        cell = scene_from_dict(spec.scene)
-        part = part or spec.part
-        cell.part(part)
-        lo, hi = spec.target_range
-        if not lo <= target <= hi:
-            fail(f"target {target} deg is outside the policy's target range [{lo}, {hi}] deg")
         check_rrd(record)
         recording = Recording(record, "deploy") if record else None
-        loop, arm = mock_deploy(learned, part, setup, robot, smoothing == "ruckig",
-                                trace=recording.trace("deploy", cell, part) if recording else None)
+        try:
+            loop, close = _open(driver, learned, part, setup, robot, smoothing == "ruckig",
+                                recording.trace("deploy", cell, part) if recording else None)
+        except BaseException:
+            if recording:
+                recording.close()
+            raise
     try:
         try:
             report = loop.run(target, duration or cell.task.max_steps * cell.sim.control_dt)
         finally:
-            arm.close()
+            close()
             if recording:
                 recording.close()
     except Exception as exc:  # the loop reports its own faults; anything else is one line too, never a traceback
@@ -118,7 +124,9 @@ def deploy(
     if record:
         report.notes.append(f"recorded to {record} (open it with: rerun {record})")
     if as_json:
-        typer.echo(jsonout.dumps({"policy": str(learned.path), "part": part, "plant": plant} | report.as_dict()
+        where = {"plant": plant} if driver == "mock" else load_connections(robot).addresses()
+        typer.echo(jsonout.dumps({"policy": str(learned.path), "part": part, "driver": driver} | where
+                                 | report.as_dict()
                                  | ({"recording": str(record)} if record else {})))
     else:
         _print_deploy(report)
@@ -130,9 +138,52 @@ def deploy(
         raise typer.Exit(1)
 
 
-def _check_mock(setup: MockSetup) -> None:
-    """The mock robot's options, within the caps of :mod:`pivotctl.caps`."""
+def _load(policy: Path, target: float, part: str | None, ignore_contract: bool) -> tuple[LearnedPolicy, Scene, str]:
+    """The policy, its cell and the part held, refused in one line unless the policy can pivot it to ``target``."""
+    from pivotctl.policy import check_contract, load_policy
+    from pivotctl.scene import scene_from_dict
+
+    learned = load_policy(policy)
+    spec = learned.spec
+    warn_contract(check_contract(learned, spec, go_on=ignore_contract))
+    if spec.actuator != "position":
+        fail(f"{learned.path} commands joint torques; a position-streaming robot takes position setpoints")
+    cell = scene_from_dict(spec.scene)
+    part = part or spec.part
+    cell.part(part)
+    lo, hi = spec.target_range
+    if not lo <= target <= hi:
+        fail(f"target {target} deg is outside the policy's target range [{lo}, {hi}] deg")
+    return learned, cell, part
+
+
+def _open(driver: str, learned: LearnedPolicy, part: str, setup: MockSetup, robot: Path | None, smoothing: bool,
+          trace: RolloutTrace | None) -> tuple[DeployLoop, Callable[[], None]]:
+    """The deploy loop on ``driver``, and what closes the driver; a port that cannot be bound is one line, exit 1."""
+    from pivotctl.deploy import describe, egm_deploy, mock_deploy
+    from pivotctl.robots.driver import DriverFault
+
+    try:
+        if driver == "egm":
+            return egm_deploy(learned, part, robot, smoothing, trace)
+        loop, arm = mock_deploy(learned, part, setup, robot, smoothing, trace)
+        return loop, arm.close
+    except DriverFault as exc:
+        typer.echo(f"pivotctl: fault: {describe(exc)}", err=True)
+        raise typer.Exit(1) from None
+
+
+def _check_mock(setup: MockSetup, driver: str) -> None:
+    """The mock robot's options, within the caps of :mod:`pivotctl.caps`, and given to the mock only."""
+    from pivotctl.deploy import MockSetup
     from pivotctl.robots.mock import HISTORY
+
+    if driver != "mock":
+        default = MockSetup(seed=setup.seed)
+        for name in ("plant", "realtime", "latency", "joint_noise", "sensor_noise", "sensor_delay", "watchdog"):
+            if getattr(setup, name) != getattr(default, name):
+                fail(f"--{name.replace('_', '-')} is an option of the mock driver; {driver} is a real robot's "
+                     "(pivotctl emulate egm takes the plant's options)")
 
     for name, value in (("--latency", setup.latency), ("--sensor-delay", setup.sensor_delay),
                         ("--joint-noise", setup.joint_noise), ("--sensor-noise", setup.sensor_noise)):

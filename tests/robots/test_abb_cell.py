@@ -63,10 +63,10 @@ def test_a_stream_moves_r_on_its_axis_and_the_finger_through_the_gripper(cell):
         driver.wait()
     state = driver.read()
     assert state.position[0] == pytest.approx(math.radians(8.0), abs=1e-6)
-    assert controller.targets[-1][:5].tolist() == START[:5]  # the other axes held
+    assert controller.axes.targets[-1][:5].tolist() == START[:5]  # the other axes held
     assert state.position[1] == pytest.approx(TRAVEL * 128 / 255)
     assert len(model.commands) == 1  # the one stroke asked for, not one a cycle (and no activation: it was active)
-    assert state.time == pytest.approx(len(controller.targets) * 0.004, abs=0.05)
+    assert state.time == pytest.approx(len(controller.axes.targets) * 0.004, abs=0.05)
 
 
 def test_a_setpoint_that_is_not_finite_is_a_fault(cell):

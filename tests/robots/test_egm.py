@@ -1,7 +1,9 @@
 """ABB EGM messages and the PC's endpoint, over real UDP sockets on 127.0.0.1."""
 
+import dataclasses
 import math
 import socket
+import time
 
 import numpy as np
 import pytest
@@ -52,7 +54,7 @@ def test_a_robot_message_round_trips_with_its_header_joints_and_states():
 
 
 def test_a_sensor_message_carries_its_sequence_and_joint_target():
-    sequence, joints = decode_sensor(encode_sensor(3, 12, [1.5, -2.0, 0.0, 0.0, 45.0, 0.0]))
+    sequence, time_ms, joints = decode_sensor(encode_sensor(3, 12, [1.5, -2.0, 0.0, 0.0, 45.0, 0.0]))
     assert sequence == 3 and joints.tolist() == [1.5, -2.0, 0.0, 0.0, 45.0, 0.0]
     with pytest.raises(EgmError, match="not finite"):
         encode_sensor(4, 16, [0.0, float("nan")])
@@ -91,17 +93,27 @@ def test_the_endpoint_answers_each_message_at_the_address_it_came_from(link):
         received = endpoint.receive(timeout=1.0)
         assert received is not None and received.sequence == 10 + i
         endpoint.send([float(i)] * 6, 4 * i)
-        sequence, joints = decode_sensor(controller.recvfrom(MAX_PACKET)[0])
+        sequence, _, joints = decode_sensor(controller.recvfrom(MAX_PACKET)[0])
         assert sequence == i + 1 and joints.tolist() == [float(i)] * 6
 
 
-def test_a_late_message_is_dropped_and_counted_and_silence_is_none(link):
+@pytest.mark.parametrize("late", [4, 5])
+def test_a_message_out_of_order_or_repeated_is_an_egm_error(link, late):
     endpoint, controller = link
-    for sequence in (5, 4, 6):
+    def send(sequence: int) -> None:
         controller.sendto(encode_robot(RobotFeedback(sequence, 0, FEEDBACK.measured, FEEDBACK.planned, True, True)),
                           endpoint.address)
-    assert [endpoint.receive(1.0).sequence, endpoint.receive(1.0).sequence] == [5, 6]
-    assert endpoint.out_of_order == 1
+        time.sleep(0.01)
+
+    send(5)
+    assert endpoint.receive(1.0).sequence == 5
+    send(late)
+    with pytest.raises(EgmError, match=f"out of order: sequence {late} came after 5"):
+        endpoint.receive(1.0)
+
+
+def test_silence_is_no_message(link):
+    endpoint, _ = link
     assert endpoint.receive(timeout=0.05) is None
 
 
@@ -110,8 +122,18 @@ def test_sequence_numbers_wrap_at_two_to_the_32(link):
     for sequence in (2**32 - 1, 0):
         controller.sendto(encode_robot(RobotFeedback(sequence, 0, FEEDBACK.measured, FEEDBACK.planned, True, True)),
                           endpoint.address)
-    assert [endpoint.receive(1.0).sequence, endpoint.receive(1.0).sequence] == [2**32 - 1, 0]
-    assert endpoint.out_of_order == 0
+    time.sleep(0.01)
+    assert endpoint.receive(1.0).sequence == 0 and endpoint.skipped == 1
+
+
+def test_of_the_messages_queued_up_the_newest_is_taken(link):
+    endpoint, controller = link
+    for sequence in (1, 2, 3):
+        controller.sendto(encode_robot(RobotFeedback(sequence, 4 * sequence, FEEDBACK.measured, FEEDBACK.planned,
+                                                     True, True)), endpoint.address)
+    time.sleep(0.01)
+    assert endpoint.receive(1.0).time_ms == 12 and endpoint.skipped == 2
+    assert endpoint.receive(timeout=0.02) is None
 
 
 def test_a_malformed_datagram_on_the_wire_is_an_egm_error(link):
@@ -146,7 +168,7 @@ def test_the_arm_streams_r_on_its_axis_and_holds_the_others(link):
     try:
         assert arm.connect(timeout=2.0) == pytest.approx(math.radians((30.5 - 10.0) / -1.0))
         stream(arm, 50, math.radians(5.0))
-        assert controller.targets[-1].tolist() == [0.0, 10.0, -5.0, 0.0, 10.0 - 5.0, 12.5]
+        assert controller.axes.targets[-1].tolist() == [0.0, 10.0, -5.0, 0.0, 10.0 - 5.0, 12.5]
         assert arm.measured() == pytest.approx(math.radians(5.0)) and arm.planned() == pytest.approx(math.radians(5.0))
     finally:
         controller.stop()
@@ -186,3 +208,28 @@ def test_silence_at_connect_is_one_fault(link):
     endpoint, _ = link
     with pytest.raises(DriverFault, match="no EGM message from the controller within 0.05 s"):
         EgmArm(endpoint).connect(timeout=0.05)
+
+
+def test_a_datagram_from_another_address_than_the_controllers_is_an_egm_error(link):
+    endpoint, controller = link
+    controller.sendto(encode_robot(FEEDBACK), endpoint.address)
+    assert endpoint.receive(1.0).sequence == FEEDBACK.sequence
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as other:
+        other.bind((LOCALHOST, 0))
+        other.sendto(encode_robot(dataclasses.replace(FEEDBACK, sequence=8)), endpoint.address)
+        with pytest.raises(EgmError, match=f"message from {LOCALHOST}:{other.getsockname()[1]}, not from the controller"):
+            endpoint.receive(1.0)
+
+
+def test_the_arm_refuses_to_stream_unless_the_robot_is_at_the_pivoting_pose(link):
+    endpoint, _ = link
+    controller = Controller(endpoint.address)
+    controller.start()
+    try:
+        pose = list(FEEDBACK.planned)
+        assert EgmArm(endpoint, pose=pose).connect(timeout=2.0) == pytest.approx(math.radians(12.5))
+        pose[1] += 3.0
+        with pytest.raises(DriverFault, match="axis 2 is at 10.00 deg, not the pivoting pose's 13.00 deg"):
+            EgmArm(endpoint, pose=pose).connect(timeout=2.0)
+    finally:
+        controller.stop()

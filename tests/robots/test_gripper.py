@@ -72,7 +72,8 @@ def test_connect_activates_and_a_request_reaches_the_gripper(cell):
     assert [c.activate for c in model.commands[:2]] == [False, True]
     before = len(model.commands)
     assert gripper.connect().activated and len(model.commands) == before  # an active gripper is not activated again
-    gripper.command(TRAVEL / 2, speed=100, force=50)
+    gripper.speed, gripper.force = 100, 50
+    gripper.command(TRAVEL / 2)
     assert model.commands[-1] == GripperCommand(position=128, speed=100, force=50)
     assert gripper.stroke() == pytest.approx(TRAVEL * 128 / 255)
 

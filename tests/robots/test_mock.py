@@ -74,6 +74,20 @@ def test_a_jump_beyond_max_velocity_times_the_cycle_stops_the_robot_which_then_h
         arm.write(arm.read().commanded)
 
 
+@pytest.mark.parametrize("how", ["a cycle missed", "the client's stream moved on"])
+def test_after_a_lost_setpoint_the_next_may_move_as_far_as_the_time_since_the_held_one_allows(how):
+    arm = robot()
+    setpoint = ramp(arm, 20, 0.9 * STEP[0]) + np.array([1.8 * STEP[0], 0.0])  # two cycles' worth
+    if how == "a cycle missed":
+        arm.wait()
+        arm.write(setpoint)
+    else:
+        arm.write(setpoint, stream_cycles=2)
+    with pytest.raises(ProtectiveStop, match=r"more than max velocity x 2 cycles"):
+        arm.wait()
+        arm.write(setpoint + np.array([2.5 * STEP[0], 0.0]), stream_cycles=2)
+
+
 def test_missed_cycles_hold_the_last_setpoint_and_the_watchdog_stops_the_robot():
     arm = robot(watchdog=10)
     ramp(arm, 5, 0.5 * STEP[0])

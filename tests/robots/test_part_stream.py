@@ -63,21 +63,36 @@ def until_read(sensor: UdpPartSensor):
     return sensor.read()
 
 
-def test_the_newest_reading_in_order_is_read_and_late_ones_are_counted(stream):
+def test_the_newest_reading_is_read_and_a_lost_one_is_skipped(stream):
     sensor, send = stream
-    for sequence, angle in ((5, 1.0), (7, 3.0), (6, 2.0)):
+    for sequence, angle in ((5, 1.0), (7, 3.0)):  # 6 lost on the way
         send(PartMessage(sequence, 0.0, angle, 0.0, True))
-    assert until_read(sensor).angle == 3.0 and sensor.out_of_order == 1
-    send(PartMessage(2**32 - 1, 0.0, 4.0, 0.0, True))  # far behind 7 on the wrapped circle: late
+    assert until_read(sensor).angle == 3.0
     send(PartMessage(8, 0.0, 5.0, 0.0, False))
     time.sleep(0.02)
     reading = sensor.read()
-    assert (reading.angle, reading.held) == (5.0, False) and sensor.out_of_order == 2
+    assert (reading.angle, reading.held) == (5.0, False)
+
+
+def test_sequence_numbers_wrap(stream):
+    sensor, send = stream
+    for sequence, angle in ((2**32 - 1, 1.0), (0, 2.0)):
+        send(PartMessage(sequence, 0.0, angle, 0.0, True))
+    assert until_read(sensor).angle == 2.0
+
+
+@pytest.mark.parametrize(("late", "what"), [(6, "out of order"), (7, "repeated"), (2**32 - 1, "far behind, wrapped")])
+def test_a_reading_out_of_order_or_repeated_is_a_fault(stream, late, what):
+    sensor, send = stream
+    for sequence in (5, 7, late):
+        send(PartMessage(sequence, 0.0, 1.0, 0.0, True))
+    with pytest.raises(PartStreamError, match=f"out of order: sequence {late} came after 7"):
+        until_read(sensor)
 
 
 def test_a_stream_that_stops_goes_stale(stream):
     sensor, send = stream
-    with pytest.raises(PartStreamError, match="no part-angle reading received yet"):
+    with pytest.raises(PartStreamError, match="no part-angle reading received within 200 ms"):
         sensor.read()
     send(PartMessage(1, 0.0, 1.0, 0.0, True))
     until_read(sensor)

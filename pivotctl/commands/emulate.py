@@ -1,0 +1,125 @@
+"""``pivotctl emulate egm``: an ABB cell on this machine, to rehearse ``deploy --driver egm`` over real sockets."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated
+
+import typer
+
+from pivotctl import caps, jsonout
+from pivotctl.commands.common import (
+    JsonOption,
+    SceneOption,
+    bad_input,
+    check_backend,
+    check_named,
+    check_range,
+    check_seed,
+    fail,
+)
+
+if TYPE_CHECKING:
+    from pivotctl.robots.emulator import RunReport
+
+emulate_app = typer.Typer(help="Play a robot cell on this machine, to rehearse a deploy over real sockets.",
+                          no_args_is_help=True, rich_markup_mode=None)
+
+
+@emulate_app.command()
+def egm(
+    plant: Annotated[str, typer.Option(help="The backend that simulates the robot and part.")] = "mujoco",
+    part: Annotated[str, typer.Option(help="Catalog part in the gripper.")] = "1",
+    scene: SceneOption = None,
+    robot: Annotated[Path | None, typer.Option("--robot", help="TOML robot file: limits, and the [egm], [gripper] "
+                                                                "and [part_sensor] ports (default: those deploy "
+                                                                "uses without one).")] = None,
+    realtime: Annotated[bool, typer.Option(help="Send every 4 ms on the wall clock, as a real controller does "
+                                                "(default: lock-step, each cycle as soon as deploy answers).")] = False,
+    loss: Annotated[float, typer.Option(help="Share of the datagrams lost each way, 0 to 0.5.")] = 0.0,
+    jitter: Annotated[float, typer.Option(help="Delay each controller message by up to this many ms (below the "
+                                               "cycle).")] = 0.0,
+    runs: Annotated[int, typer.Option(help="Exit after this many runs (0: until Ctrl-C).")] = 0,
+    max_time: Annotated[float, typer.Option(help="Exit after this many seconds (0: no limit).")] = 0.0,
+    seed: Annotated[int, typer.Option(help="Seed of the first run's start perturbation (then +1 per run) and of "
+                                           "the losses.")] = 0,
+    as_json: JsonOption = False,
+) -> None:
+    """Emulate an ABB cell: EGM controller, Modbus TCP gripper and part sensor, on 127.0.0.1.
+
+    One process plays the robot controller (an EGM client sending EgmRobot messages at 250 Hz
+    over a simulated plant, which enforces the robot file's limits), a Robotiq-style gripper
+    (Modbus TCP server) and the part-angle sensor (UDP). Its defaults are deploy's: run
+    "pivotctl deploy POLICY --driver egm" in another terminal. Each run starts with deploy's first
+    target and ends when deploy stops; the cell then holds a fresh part for the next run. A line
+    per run gives its cycles, late cycles, round trip and where the part ended (with --json, one
+    object at exit). Ctrl-C stops it (exit 0).
+
+    Examples:
+
+    \b
+        pivotctl emulate egm
+        pivotctl emulate egm --plant pybullet --part 3 --realtime
+        pivotctl emulate egm --loss 0.05 --jitter 2 --runs 3 --json
+        pivotctl emulate egm --robot examples/robot-egm.toml
+    """
+    import math
+    import time
+
+    from pivotctl.robots.connections import load_connections
+    from pivotctl.robots.driver import DriverFault
+    from pivotctl.robots.emulator import EmulatedCell, check_loopback, serve
+    from pivotctl.robots.limits import egm_limits
+    from pivotctl.scene import load_scene
+
+    check_backend(plant, "plant")
+    check_named("--part", part)
+    check_range("--loss", loss, 0.0, 0.5)
+    check_range("--runs", runs, 0, caps.RUNS_PER_CELL_MAX)
+    check_range("--max-time", max_time, 0.0, caps.EMULATE_MAX_S)
+    check_seed(seed)
+    with bad_input():
+        cell_scene = load_scene(scene)
+        cell_scene.part(part)
+        connections = load_connections(robot)
+        limits = egm_limits(robot, cell_scene)
+        check_loopback(connections)
+    if not 0 <= jitter < limits.period * 1000 or not math.isfinite(jitter):
+        fail(f"--jitter must be at least 0 and below the {limits.period * 1000:g} ms cycle, got {jitter}")
+
+    def report(run: RunReport) -> None:
+        typer.echo(_run_line(run), err=as_json)
+
+    cell = EmulatedCell(cell_scene, part, plant, limits, connections, seed=seed, loss=loss, on_run=report)
+    begin = time.monotonic()
+    addresses = connections.addresses()
+
+    def ready() -> None:
+        typer.echo(f"emulating on 127.0.0.1: an EGM controller at {1 / limits.period:g} Hz "
+                   f"({'real time' if realtime else 'lock-step'}) sending to {addresses['egm']}, a gripper serving "
+                   f"Modbus TCP on {addresses['gripper']}, part {part} ({plant}) streamed to "
+                   f"{addresses['part_sensor']}; Ctrl-C stops", err=as_json)
+
+    interrupted = False
+    try:
+        serve(cell, connections, realtime, jitter / 1000, loss, seed, on_ready=ready,
+              should_stop=lambda: (runs and len(cell.runs) >= runs) or (max_time and time.monotonic() - begin > max_time))
+    except KeyboardInterrupt:
+        interrupted = True
+    except DriverFault as exc:
+        typer.echo(f"pivotctl: error: {' '.join(str(exc).split())}", err=True)
+        raise typer.Exit(1) from None
+    if as_json:
+        typer.echo(jsonout.dumps({"plant": plant, "part": part, "realtime": realtime, "loss": loss, "jitter_ms": jitter,
+                                  "period": limits.period, "interrupted": interrupted,
+                                  "runs": [vars(run) for run in cell.runs]}))
+    else:
+        typer.echo(f"{len(cell.runs)} run(s) served" + ("; interrupted" if interrupted else ""))
+
+
+def _run_line(run: RunReport) -> str:
+    trip = run.round_trip_ms
+    trip_text = f"round trip median {trip['median']:.2f} ms, p99 {trip['p99']:.2f} ms" if trip else "no round trips"
+    where = f"part at {run.part_angle:+.2f} deg, {'held' if run.held else 'dropped'}"
+    end = f"; robot stopped: {run.stop}" if run.stop else ""
+    return f"run {run.run}: {run.cycles} cycles, {run.late_cycles} late; {trip_text}; {where}{end}"

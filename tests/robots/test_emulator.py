@@ -1,0 +1,124 @@
+"""The emulated ABB cell, served in this process and driven through the real driver over loopback sockets.
+
+``tests/pivotctl/test_deploy_egm.py`` runs it in a process of its own under ``pivotctl deploy``.
+"""
+
+import math
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from pivotctl.robots.abb_cell import open_abb_cell
+from pivotctl.robots.connections import connections_from
+from pivotctl.robots.driver import DriverFault
+from pivotctl.robots.emulator import EmulatedCell, EmulatorError, check_loopback, serve
+from pivotctl.robots.limits import egm_limits
+from pivotctl.scene import load_scene
+
+SCENE = load_scene()
+LIMITS = egm_limits(None, SCENE)
+
+
+def free_port(kind: int) -> int:
+    with socket.socket(socket.AF_INET, kind) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def ports(**egm) -> dict:
+    return {"egm": {"port": free_port(socket.SOCK_DGRAM)} | egm, "gripper": {"port": free_port(socket.SOCK_STREAM)},
+            "part_sensor": {"port": free_port(socket.SOCK_DGRAM)}}
+
+
+@pytest.fixture
+def emulated():
+    """Serve an emulated cell in a thread; yield a function that opens the PC's side with its own egm settings."""
+    tables = ports()
+    cell = EmulatedCell(SCENE, "1", "mujoco", LIMITS, connections_from(tables), seed=3)
+    done = threading.Event()
+    server = threading.Thread(target=serve, args=(cell, connections_from(tables), False, 0.0, 0.0, 0, done.is_set))
+    opened = []
+
+    def open_pc(**egm):
+        driver, sensor = open_abb_cell(connections_from(tables | {"egm": tables["egm"] | egm}), LIMITS)
+        opened.append((driver, sensor))
+        if not server.is_alive():
+            server.start()
+            assert until(lambda: cell.controller is not None)  # the gripper is served once the controller exists
+        return driver, sensor
+
+    yield cell, open_pc
+    for driver, sensor in opened:
+        driver.close()
+        sensor.close()
+    done.set()
+    if server.is_alive():
+        server.join(5)
+
+
+def stream(driver, setpoints) -> None:
+    for setpoint in setpoints:
+        driver.write(np.asarray(setpoint))
+        driver.wait()
+
+
+def until(condition, timeout: float = 5.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while not condition() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    return condition()
+
+
+def test_a_run_begins_with_the_first_target_and_ends_when_the_pc_falls_silent(emulated):
+    cell, open_pc = emulated
+    driver, sensor = open_pc()
+    start = driver.connect()
+    assert start.commanded[1] == pytest.approx(LIMITS.joints["finger"].upper)  # the part held, the grip closed
+    ramp = [start.commanded + [math.radians(0.05) * k, 0.0] for k in range(1, 101)]
+    stream(driver, ramp + ramp[-1:] * 50)
+    assert driver.read().position[0] == pytest.approx(ramp[-1][0], abs=math.radians(0.5))
+    assert sensor.read().held
+    assert until(lambda: len(cell.runs) == 1)  # the PC went quiet: the watchdog ends the run
+    run = cell.runs[0]
+    assert (run.run, run.seed, run.stop, run.held) == (1, 3, None, True)
+    assert 145 <= run.cycles <= 151 and run.late_cycles <= 2 and run.round_trip_ms["median"] > 0
+    assert cell._report.seed == 4  # the next run holds a fresh part, perturbed by the next seed
+
+
+def test_a_target_that_moves_a_held_axis_stops_the_robot_and_rapid(emulated):
+    cell, open_pc = emulated
+    driver, _ = open_pc(axis=5)  # the PC streams axis 5 as R; the emulated cell's R is axis 6
+    start = driver.connect()
+    with pytest.raises(DriverFault, match="RAPID program has stopped"):
+        stream(driver, [start.commanded + [math.radians(0.1) * k, 0.0] for k in range(1, 50)])
+    driver.close()
+    assert until(lambda: len(cell.runs) == 1)
+    assert cell.runs[0].stop == "the target moves axis 5, which the cell holds at 90 deg"
+
+
+def test_a_jump_beyond_the_velocity_limit_stops_the_robot(emulated):
+    cell, open_pc = emulated
+    driver, _ = open_pc()
+    start = driver.connect()
+    with pytest.raises(DriverFault, match="RAPID program has stopped"):
+        stream(driver, [start.commanded + [0.1, 0.0]] * 5)  # 0.1 rad in 4 ms: 25 rad/s
+    driver.close()
+    assert until(lambda: len(cell.runs) == 1)
+    assert "joint R first setpoint is 0.1 from the held setpoint" in cell.runs[0].stop
+
+
+def test_opening_the_gripper_drops_the_part(emulated):
+    _, open_pc = emulated
+    driver, sensor = open_pc()
+    start = driver.connect()
+    stream(driver, [[start.commanded[0], max(start.commanded[1] - 1e-4 * k, 0.0)] for k in range(1, 150)])
+    assert driver.read().position[1] < 0.2 * LIMITS.joints["finger"].upper
+    assert until(lambda: not sensor.read().held, timeout=1.0)
+
+
+def test_the_emulator_plays_the_cell_on_loopback_only():
+    with pytest.raises(EmulatorError, match=r"127.0.0.1 only; the robot file's \[gripper\] host is 192.168.125.1"):
+        check_loopback(connections_from({"gripper": {"host": "192.168.125.1"}}))

@@ -9,13 +9,14 @@ control step, ruckig, a gripper request when it changes, the answer), and counts
 which no answer came before the next message. The baseline, measured in the same run against the
 same emulator, is a bare EGM echo: a PC that answers each message at once with the held joints.
 
-    python benchmarks/egm_loopback.py [--policy examples/policy-deploy/export] [--plant mujoco]
+    python benchmarks/egm_loopback.py [--policy examples/policy-deploy/export] [--plant mujoco] [--loss P] [--jitter MS]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import socket
 import subprocess
@@ -65,6 +66,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--policy", default="examples/policy-deploy/export")
     parser.add_argument("--plant", default="mujoco")
+    parser.add_argument("--loss", default="0", help="the emulator's --loss")
+    parser.add_argument("--jitter", default="0", help="the emulator's --jitter, ms")
     args = parser.parse_args()
     folder = Path(tempfile.mkdtemp())
     robot = folder / "robot.toml"
@@ -72,14 +75,16 @@ def main() -> None:
     robot.write_text(f"[egm]\nport = {egm_port}\n[gripper]\nport = {free_port(socket.SOCK_STREAM)}\n"
                      f"[part_sensor]\nport = {free_port(socket.SOCK_DGRAM)}\n")
     emulator = subprocess.Popen([sys.executable, "-m", "pivotctl", "emulate", "egm", "--realtime", "--plant", args.plant,
+                                 "--loss", args.loss, "--jitter", args.jitter,
                                  "--robot", str(robot), "--runs", str(len(TARGETS) + 1), "--max-time", "300", "--json"],
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     lines: list[str] = []
     threading.Thread(target=lambda: lines.extend(line.rstrip() for line in emulator.stderr), daemon=True).start()
     while not any(line.startswith("emulating") for line in lines):
         time.sleep(0.05)
-    print(f"machine: {platform.machine()} {platform.processor() or ''} python {platform.python_version()}, "
-          f"{__import__('os').cpu_count()} cores; emulator and deploy in separate processes, real time at 250 Hz")
+    print(f"machine: {platform.machine()}, python {platform.python_version()}, "
+          f"{os.cpu_count()} cores; emulator and deploy in separate processes, real time at 250 Hz, "
+          f"loss {args.loss}, jitter {args.jitter} ms")
     echo(egm_port, ECHO_CYCLES)
     wait_for_runs(lines, 1)
     outcomes = []

@@ -35,8 +35,10 @@ def main() -> None:
     cases = {"python -c 'import torch'": [sys.executable, "-c", "import torch"], "pivotctl --help": [pivotctl, "--help"]}
     from pivotctl.cli import app  # typer and pivotctl's light modules: the commands it registers
 
-    commands = [c.name or c.callback.__name__ for c in app.registered_commands]
-    cases |= {f"pivotctl {name} --help": [pivotctl, name, "--help"] for name in commands}
+    commands = [[c.name or c.callback.__name__] for c in app.registered_commands] + [
+        [group.name, c.name or c.callback.__name__]
+        for group in app.registered_groups for c in group.typer_instance.registered_commands]
+    cases |= {f"pivotctl {' '.join(words)} --help": [pivotctl, *words, "--help"] for words in commands}
     times: dict[str, list[float]] = {name: [] for name in cases}
     for _ in range(args.repeats):
         for name, argv in cases.items():

@@ -315,6 +315,8 @@ class InstantAxes:
         self.joints = joints
 
 
+LOCKSTEP_WAIT = 5
+"""Cycles a lock-step controller waits for the PC's answer before it goes on without one."""
 ROUND_TRIPS_KEPT = 65_536
 """Round trips a controller keeps (about 4 minutes at 250 Hz); older ones are dropped."""
 
@@ -325,7 +327,9 @@ class EgmController(threading.Thread):
     Each cycle it runs ``axes`` one cycle, sends an ``EgmRobot`` message to the PC at ``pc`` and takes the
     target the PC answers with. In ``realtime`` a message leaves every ``period`` on the wall clock, as a
     real controller's does; otherwise (lock-step) the next cycle starts as soon as the answer has come, or
-    after ``period`` without one, so a simulated robot runs as fast as the PC answers.
+    after :data:`LOCKSTEP_WAIT` cycles without one, so a simulated robot runs as fast as the PC answers
+    and a busy machine does not change its run: a PC whose message was lost answers again after its own
+    wait (1.5 cycles for :class:`EgmArm`).
 
     ``loss`` is the share of the datagrams dropped each way; ``jitter`` delays each message by up to that
     many seconds (less than the period, so the messages stay in order). ``stop_after`` is the messages
@@ -372,7 +376,7 @@ class EgmController(threading.Thread):
                     self._socket.sendto(encode_robot(feedback), self.pc)
             self._sent_at.append((time_ms, time.perf_counter()))
             self.cycles += 1
-            next_send = next_send + self.period if self.realtime else time.perf_counter() + self.period
+            next_send = next_send + self.period if self.realtime else time.perf_counter() + LOCKSTEP_WAIT * self.period
             if not self._answers(next_send):
                 self.late += 1
             if not self.realtime:

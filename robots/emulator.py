@@ -25,7 +25,7 @@ import numpy as np
 
 from pivotctl.errors import InputError
 from pivotctl.robots.cell import CellJoints
-from pivotctl.robots.connections import LOCALHOST, Connections
+from pivotctl.robots.connections import LOCALHOST, TABLES, Connections
 from pivotctl.robots.driver import ProtectiveStop
 from pivotctl.robots.egm import EgmController
 from pivotctl.robots.gripper import (
@@ -104,7 +104,8 @@ class EmulatedCell:
         plant = held_plant(self.plant_name, self.scene, self.part, seed)
         self.robot = MockDriver(plant, self.limits, self.joints, watchdog=END_CYCLES)
         state = self.robot.connect()
-        self._report = RunReport(run=len(self.runs) + 1, seed=seed)
+        self.current = RunReport(run=len(self.runs) + 1, seed=seed)
+        """The run being served (or waiting for the PC's first target)."""
         self._target: float | None = None
         self._sequence_in, self._accepted = 0, None
         """The newest target's sequence number, and that of the last the robot took."""
@@ -133,7 +134,7 @@ class EmulatedCell:
         self._send_part()
         self._status = self._gripper_status()
         if self._streaming:
-            self._report.cycles += 1
+            self.current.cycles += 1
             if robot.stopped and self._silent >= END_CYCLES:  # after a stop, once the PC has seen it and gone quiet
                 self._end_run()
         return self._axes(state.position[0]), self._axes(state.commanded[0]), robot.fault is None
@@ -166,7 +167,7 @@ class EmulatedCell:
         return axes
 
     def _end_run(self) -> None:
-        report, robot = self._report, self.robot
+        report, robot = self.current, self.robot
         fault = robot.fault or ""
         ended_by_silence = "watchdog" in fault  # the PC stopped streaming, as deploy does at its end
         report.cycles -= self._silent
@@ -236,8 +237,8 @@ class EmulatedCell:
 
 def check_loopback(connections: Connections) -> None:
     """The emulator plays the cell on this machine only: every address in ``connections`` must be 127.0.0.1."""
-    for name, address in connections.addresses().items():
-        host = address.rsplit(":", 1)[0]
+    for name in TABLES:
+        host = getattr(connections, name).host
         if host != LOCALHOST:
             raise EmulatorError(f"the emulator runs on 127.0.0.1 only; the robot file's [{name}] host is {host}")
 

@@ -149,7 +149,7 @@ class ModbusGripper:
 
         try:
             answer = self._client.read_holding_registers(STATUS, count=REGISTERS, device_id=self.device_id)
-        except ModbusException as exc:
+        except (ModbusException, OSError) as exc:  # OSError: the connection reset
             raise GripperError(f"the gripper at {self.address} did not answer: {exc}") from None
         if answer.isError() or len(answer.registers) != REGISTERS:
             raise GripperError(f"the gripper at {self.address} refused to report its status: {answer}")
@@ -167,7 +167,7 @@ class ModbusGripper:
 
         try:
             answer = self._client.write_registers(COMMAND, command.to_registers(), device_id=self.device_id)
-        except ModbusException as exc:
+        except (ModbusException, OSError) as exc:  # OSError: the connection reset
             raise GripperError(f"the gripper at {self.address} did not answer: {exc}") from None
         if answer.isError():
             raise GripperError(f"the gripper at {self.address} refused a request: {answer}")

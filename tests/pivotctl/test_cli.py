@@ -12,7 +12,12 @@ from typer.testing import CliRunner
 from pivotctl.cli import app
 
 runner = CliRunner()
-COMMANDS = [c.name or c.callback.__name__ for c in app.registered_commands]
+LEAVES = {(c.name or c.callback.__name__,): c.callback for c in app.registered_commands} | {
+    (group.name, c.name or c.callback.__name__): c.callback
+    for group in app.registered_groups for c in group.typer_instance.registered_commands}
+"""Every command the app registers, as the words that name it (``emulate egm`` in a group), and its function."""
+COMMANDS = list(LEAVES)
+GROUPS = [(group.name,) for group in app.registered_groups]
 HEAVY = ("torch", "stable_baselines3", "mujoco", "pybullet", "rerun", "matplotlib", "gymnasium", "onnxruntime",
          "ruckig", "pivotctl.env", "pivotctl.backends.mujoco")
 REPO = Path(__file__).resolve().parents[2]
@@ -28,21 +33,20 @@ def python(code: str, cwd: Path) -> str:
                           timeout=60).stdout
 
 
-@pytest.mark.parametrize("command", [[]] + [[name] for name in COMMANDS])
+@pytest.mark.parametrize("command", [(), *GROUPS, *COMMANDS])
 def test_every_command_has_help_with_examples(command):
     result = invoke(*command, "--help")
     assert result.exit_code == 0
     assert "Usage" in result.output
-    if command:
-        assert "Examples" in result.output and "pivotctl " + command[0] in result.output
+    if command in LEAVES:
+        assert "Examples" in result.output and "pivotctl " + " ".join(command) in result.output
 
 
-@pytest.mark.parametrize("name", COMMANDS)
-def test_help_shows_flags_without_a_type_and_examples_unwrapped_at_80_columns(name):
-    output = runner.invoke(app, [name, "--help"], env={"COLUMNS": "80"}).output
+@pytest.mark.parametrize("command", COMMANDS)
+def test_help_shows_flags_without_a_type_and_examples_unwrapped_at_80_columns(command):
+    output = runner.invoke(app, [*command, "--help"], env={"COLUMNS": "80"}).output
     assert "<bool>" not in output and "--json <" not in output
-    command = next(c for c in app.registered_commands if (c.name or c.callback.__name__) == name)
-    examples = [line.strip() for line in command.callback.__doc__.split("Examples:")[1].splitlines()
+    examples = [line.strip() for line in LEAVES[command].__doc__.split("Examples:")[1].splitlines()
                 if line.strip().startswith("pivotctl ")]
     assert examples and all(line in output for line in examples)
 
@@ -51,7 +55,7 @@ def test_help_of_every_command_loads_no_simulator_torch_or_rerun(tmp_path):
     code = f"""
 import sys
 from pivotctl.cli import app
-for command in {[[]] + [[name] for name in COMMANDS]!r}:
+for command in {[[]] + [list(c) for c in GROUPS + COMMANDS]!r}:
     try:
         app([*command, "--help"], standalone_mode=False)
     except SystemExit:
@@ -59,7 +63,7 @@ for command in {[[]] + [[name] for name in COMMANDS]!r}:
 print("loaded:", *(name for name in {HEAVY!r} if name in sys.modules))
 """
     printed = python(code, tmp_path)
-    assert printed.count("Usage") == len(COMMANDS) + 1
+    assert printed.count("Usage") == len(COMMANDS) + len(GROUPS) + 1
     assert printed.splitlines()[-1] == "loaded:"
 
 

@@ -101,6 +101,25 @@ def emulate(robot_file):
         emulator.kill()
 
 
+def mid_run(robot_file: Path, act) -> threading.Thread:
+    """A thread that calls ``act`` half a second after deploy (in this process) has bound its EGM port:
+    well into the run, which takes about 1.5 s in real time."""
+    port = tomllib.loads(robot_file.read_text())["egm"]["port"]
+
+    def wait_then_act() -> None:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            if any(c.laddr.port == port for c in psutil.Process().net_connections(kind="udp")):
+                time.sleep(0.5)
+                act()
+                return
+            time.sleep(0.01)
+
+    thread = threading.Thread(target=wait_then_act, daemon=True)
+    thread.start()
+    return thread
+
+
 def mock_deploy(robot: Path, target: float, seed: int, plant: str) -> dict:
     result = runner.invoke(app, ["deploy", EXAMPLE, "--robot", str(robot), "--target", str(target),
                                  "--seed", str(seed), "--plant", plant, "--json"])
@@ -131,15 +150,14 @@ def test_five_percent_loss_and_two_ms_jitter_are_survived(emulate):
     served = emulator.finish()
     for report in reports:
         assert report["exit_code"] == 0 and report["outcome"] == "success", report
-    assert sum(run["answers_dropped"] for run in served["runs"]) > 0  # the link lost answers, and messages:
-    assert sum(run["late_cycles"] for run in served["runs"]) > sum(run["answers_dropped"] for run in served["runs"])
+    assert sum(run["answers_dropped"] for run in served["runs"]) > 0  # the link lost answers, and deploy waited in
+    assert sum(report["timing"]["late_cycles"] for report in reports) > 0  # vain for messages and answered again
     assert all(run["stop"] is None and run["held"] for run in served["runs"])
 
 
 def test_the_emulator_killed_mid_run_is_a_fault_a_stop_and_exit_1_in_one_line(emulate, robot_file):
     emulator = emulate("--realtime")
-    timer = threading.Timer(0.8, emulator.process.kill)
-    timer.start()
+    timer = mid_run(robot_file, emulator.process.kill)
     result = runner.invoke(app, ["deploy", EXAMPLE, "--driver", "egm", "--robot", str(robot_file), "--target", "30",
                                  "--json"])
     timer.join()
@@ -169,8 +187,7 @@ def test_a_malformed_or_out_of_order_datagram_mid_run_is_a_fault(emulate, robot_
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
             sock.sendto(datagram, ("127.0.0.1", target_port))
 
-    timer = threading.Timer(0.8, inject)
-    timer.start()
+    timer = mid_run(robot_file, inject)
     report = emulator.deploy(30.0)
     timer.join()
     assert report["exit_code"] == 1 and report["outcome"] == "fault", report
@@ -232,3 +249,11 @@ def test_deploy_with_no_cell_listening_is_one_line_and_exit_1(robot_file):
     assert result.exit_code == 1 and json.loads(result.stdout)["outcome"] == "fault"
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and "cannot reach the gripper at 127.0.0.1:" in lines[0]
+
+
+def test_ctrl_c_ends_the_emulator_with_the_runs_it_served(emulate):
+    emulator = emulate()
+    assert emulator.deploy(10.0)["outcome"] == "success"
+    emulator.process.send_signal(signal.SIGINT)
+    served = emulator.finish()
+    assert emulator.process.returncode == 0 and served["interrupted"] and len(served["runs"]) == 1

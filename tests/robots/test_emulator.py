@@ -84,8 +84,8 @@ def test_a_run_begins_with_the_first_target_and_ends_when_the_pc_falls_silent(em
     assert until(lambda: len(cell.runs) == 1)  # the PC went quiet: the watchdog ends the run
     run = cell.runs[0]
     assert (run.run, run.seed, run.stop, run.held) == (1, 3, None, True)
-    assert 145 <= run.cycles <= 151 and run.late_cycles <= 2 and run.round_trip_ms["median"] > 0
-    assert cell._report.seed == 4  # the next run holds a fresh part, perturbed by the next seed
+    assert 149 <= run.cycles <= 151 and run.late_cycles <= 1 and run.round_trip_ms["median"] > 0
+    assert until(lambda: cell.current.seed == 4)  # the next run holds a fresh part, perturbed by the next seed
 
 
 def test_a_target_that_moves_a_held_axis_stops_the_robot_and_rapid(emulated):

@@ -172,12 +172,14 @@ def egm_deploy(policy: LearnedPolicy, part: str, robot: Path | None = None, smoo
     the file sets the period. The sockets are bound here (:class:`~pivotctl.robots.driver.DriverFault` if one
     cannot be); the cell connects when the loop runs. Returns the loop and what closes the sockets."""
     from pivotctl.robots.abb_cell import open_abb_cell
-    from pivotctl.robots.connections import load_connections
+    from pivotctl.robots.connections import check_timing, load_connections
 
     spec = policy.spec
     cell = scene_from_dict(spec.scene)
     limits = egm_limits(robot, cell, None if robot else spec.smoothing)
-    driver, sensor = open_abb_cell(load_connections(robot), limits)
+    connections = load_connections(robot)
+    check_timing(connections, limits.period, str(robot) if robot else "the robot file")
+    driver, sensor = open_abb_cell(connections, limits)
 
     def close() -> None:
         driver.close()
@@ -429,7 +431,8 @@ class DeployLoop:
         overruns = int((compute > period_us).sum())
         return {"period_us": period_us, **percentiles(compute, ""), **percentiles(smoothing, "smoother_"),
                 "overruns": overruns, "overrun_share": overruns / max(len(compute), 1),
-                "late_cycles": getattr(self.driver, "late_cycles", 0)}
+                "late_cycles": getattr(self.driver, "late_cycles", 0),
+                "skipped_messages": getattr(self.driver, "skipped_messages", 0)}
 
     def _notes(self) -> list[str]:
         if self.smoother is None:

@@ -3,8 +3,9 @@ as one position-streaming :class:`Driver` (the cycle is the controller's, 4 ms a
 
 The gripper is written only when the requested stroke moves by one of its 256 positions, and before
 the arm's target, so that a cycle's gripper request is in before the controller's next message; it is
-read once per cycle, so that the Modbus round trips stay a fraction of the cycle. The joint state is
-measured once per cycle too, and reads of it within the cycle cost nothing.
+read once per cycle (over loopback a Modbus round trip is a fraction of the 4 ms cycle; a real gripper
+behind a serial gateway takes longer, see the README). The joint state is measured once per cycle
+too, and reads of it within the cycle cost nothing.
 """
 
 from __future__ import annotations
@@ -17,21 +18,29 @@ import numpy as np
 
 from pivotctl.robots.connections import Connections
 from pivotctl.robots.driver import Driver, DriverFault, JointState
-from pivotctl.robots.egm import EgmArm, EgmAxis, EgmEndpoint
-from pivotctl.robots.gripper import ModbusGripper, to_position, to_stroke
+from pivotctl.robots.egm import ControllerStopped, EgmArm, EgmAxis, EgmEndpoint
+from pivotctl.robots.gripper import GripperError, ModbusGripper, to_position, to_stroke
 from pivotctl.robots.limits import RobotLimits
 from pivotctl.robots.part_stream import UdpPartSensor
+from pivotctl.robots.udp import SEQUENCE_MOD
 
 
 class AbbCell(Driver):
-    """Joint R streamed by ``arm`` (EGM) and the finger by ``gripper`` (Modbus TCP) within ``limits``."""
+    """Joint R streamed by ``arm`` (EGM) and the finger by ``gripper`` (Modbus TCP) within ``limits``.
+
+    A fault raises once where it happens, and what still works goes on, so that the loop can brake: a
+    gripper that failed is left holding its last request (the finger reads where it was last measured)
+    while R streams; a malformed datagram costs only its cycle. A controller that stopped
+    (:class:`ControllerStopped`) takes no more targets, so every later write and wait raises that again.
+    """
 
     def __init__(self, limits: RobotLimits, arm: EgmArm, gripper: ModbusGripper, connect_timeout: float = 5.0) -> None:
         self.limits, self.arm, self.gripper, self.connect_timeout = limits, arm, gripper, connect_timeout
         self._requested: int | None = None
         self._t0 = 0
         self._state: JointState | None = None
-        self._fault: DriverFault | None = None
+        self._stopped: ControllerStopped | None = None
+        self._gripper_lost = False
 
     def connect(self) -> JointState:
         status = self.gripper.connect()
@@ -51,42 +60,64 @@ class AbbCell(Driver):
         """Cycles whose controller message did not come in time (each held the last target)."""
         return self.arm.lost
 
+    @property
+    def skipped_messages(self) -> int:
+        """Controller messages skipped because a newer one was waiting: cycles the PC fell behind."""
+        return self.arm.endpoint.skipped
+
     def write(self, setpoint: np.ndarray) -> None:
-        with self._faults():
-            r, finger = (float(v) for v in setpoint)
-            if not (math.isfinite(r) and math.isfinite(finger)):
-                raise DriverFault(f"a setpoint that is not finite: {setpoint.tolist()}")
-            position = to_position(finger, self.gripper.travel)
-            if position != self._requested:
+        r, finger = (float(v) for v in setpoint)
+        if not (math.isfinite(r) and math.isfinite(finger)):
+            raise DriverFault(f"a setpoint that is not finite: {setpoint.tolist()}")
+        position = to_position(finger, self.gripper.travel)
+        if position != self._requested and not self._gripper_lost:
+            with self._gripper():
                 self.gripper.command(finger)
-                self._requested = position
+            self._requested = position
+        with self._controller():
             self.arm.write(r)
 
     def wait(self) -> None:
-        with self._faults():
+        with self._controller():
             self.arm.wait()
-            self._measure(self.gripper.stroke())
+        finger = self.read().position[1]
+        try:
+            if not self._gripper_lost:
+                with self._gripper():
+                    finger = self.gripper.stroke()
+        finally:
+            self._measure(finger)
 
     @contextlib.contextmanager
-    def _faults(self) -> Iterator[None]:
-        """The first fault of the controller or the gripper is the cell's: every later write and wait raises it
-        again, so that braking on a cell that is gone reports the one reason rather than a new one each cycle."""
-        if self._fault is not None:
-            raise self._fault
+    def _controller(self) -> Iterator[None]:
+        """A controller that stopped stays stopped: raise its fault again."""
+        if self._stopped is not None:
+            raise self._stopped
         try:
             yield
-        except DriverFault as exc:
-            self._fault = exc
+        except ControllerStopped as exc:
+            self._stopped = exc
+            raise
+
+    @contextlib.contextmanager
+    def _gripper(self) -> Iterator[None]:
+        """A gripper that failed is not asked again."""
+        try:
+            yield
+        except GripperError:
+            self._gripper_lost = True
             raise
 
     def _measure(self, finger: float) -> None:
         """This cycle's state: the controller's message and the gripper's position, the rates by difference
-        with the previous cycle's (over the controller's clock)."""
-        now = (self.arm.feedback.time_ms - self._t0) / 1000
+        with the previous message's (over the controller's clock, which wraps at 2**32 ms)."""
+        now = (self.arm.feedback.time_ms - self._t0) % SEQUENCE_MOD / 1000
         position = np.array([self.arm.measured(), finger])
         velocity = np.zeros(2)
-        if self._state is not None and now > self._state.time:
-            velocity = (position - self._state.position) / (now - self._state.time)
+        if self._state is not None:
+            velocity = self._state.velocity  # no new message this cycle: the rates stay as they were
+            if now > self._state.time:
+                velocity = (position - self._state.position) / (now - self._state.time)
         commanded = np.array([self.arm.planned(), to_stroke(self._requested or 0, self.gripper.travel)])
         self._state = JointState(time=now, position=position, velocity=velocity, commanded=commanded)
 

@@ -34,7 +34,8 @@ EGM_PERIOD = 0.004
 TABLES = ("egm", "gripper", "part_sensor")
 """The robot file's tables read here (the limits are its other keys)."""
 MAX_AXES = 12
-"""Most robot axes in an EGM message: six or seven, and external axes sent as joints."""
+"""Most joints in an EGM message's joint list: six or seven robot axes (external axes travel in a list of
+their own)."""
 DEFAULT_POSE = (0.0, 0.0, 0.0, 0.0, 90.0, 0.0)
 """The emulated robot's axes (deg) when the robot file names no pose: axis 5 at 90 deg turns the wrist
 down, and axis 6 (joint R by default) swings the part."""
@@ -183,3 +184,14 @@ def check_egm_period(period: float, source: str = "the robot limits") -> None:
     """EGM's cycle is a whole multiple of 4 ms; :class:`ConnectionsError` if ``period`` is not."""
     if abs(period / EGM_PERIOD - round(period / EGM_PERIOD)) > 1e-6 or period < EGM_PERIOD * (1 - 1e-9):
         raise ConnectionsError(f"EGM's cycle is a multiple of 4 ms; period in {source} is {period:g} s")
+
+
+def check_timing(connections: Connections, period: float, source: str = "the robot file") -> None:
+    """The controller's silence and the part readings' age may each span a lost message or two at the
+    cycle ``period``: at least 2.5 cycles, or one lost datagram would stop the run."""
+    shortest = 2.5 * period * 1000
+    for key, value in (("egm.silence_ms", connections.egm.silence_ms),
+                       ("part_sensor.max_age_ms", connections.part_sensor.max_age_ms)):
+        if value < shortest:
+            raise ConnectionsError(f"{key} in {source} must be at least 2.5 cycles ({shortest:g} ms at the "
+                                   f"{period * 1000:g} ms cycle), got {value:g}")

@@ -39,10 +39,17 @@ _MOTORS_ON = egm_pb2.EgmMotorState.MotorStateType.Value("MOTORS_ON")
 _MOTORS_OFF = egm_pb2.EgmMotorState.MotorStateType.Value("MOTORS_OFF")
 _RAPID_RUNNING = egm_pb2.EgmRapidCtrlExecState.RapidCtrlExecStateType.Value("RAPID_RUNNING")
 _RAPID_STOPPED = egm_pb2.EgmRapidCtrlExecState.RapidCtrlExecStateType.Value("RAPID_STOPPED")
+_MCI_RUNNING = egm_pb2.EgmMCIState.MCIStateType.Value("MCI_RUNNING")
+_MCI_STOPPED = egm_pb2.EgmMCIState.MCIStateType.Value("MCI_STOPPED")
 
 
 class EgmError(DriverFault):
     """A datagram that is not the EGM message expected; the message says what is wrong with it."""
+
+
+class ControllerStopped(DriverFault):
+    """The controller stopped sending, its motors are off, RAPID or the EGM motion stopped: nothing more
+    can be streamed to it, not even a brake."""
 
 
 @dataclass(frozen=True)
@@ -58,6 +65,8 @@ class RobotFeedback:
     """Joint angles the controller is moving to (``planned``)."""
     motors_on: bool
     rapid_running: bool
+    egm_running: bool = True
+    """The EGM motion runs (``mciState`` MCI_RUNNING; a message without the field counts as running)."""
 
 
 def encode_robot(feedback: RobotFeedback) -> bytes:
@@ -68,6 +77,7 @@ def encode_robot(feedback: RobotFeedback) -> bytes:
     message.planned.joints.joints.extend(float(a) for a in feedback.planned)
     message.motorState.state = _MOTORS_ON if feedback.motors_on else _MOTORS_OFF
     message.rapidExecState.state = _RAPID_RUNNING if feedback.rapid_running else _RAPID_STOPPED
+    message.mciState.state = _MCI_RUNNING if feedback.egm_running else _MCI_STOPPED
     return message.SerializeToString()
 
 
@@ -84,7 +94,8 @@ def decode_robot(data: bytes) -> RobotFeedback:
         raise EgmError(f"an EGM robot message with {len(measured)} measured joints and {len(planned)} planned")
     return RobotFeedback(sequence=message.header.seqno, time_ms=message.header.tm, measured=measured, planned=planned,
                          motors_on=message.motorState.state == _MOTORS_ON,
-                         rapid_running=message.rapidExecState.state == _RAPID_RUNNING)
+                         rapid_running=message.rapidExecState.state == _RAPID_RUNNING,
+                         egm_running=not message.HasField("mciState") or message.mciState.state == _MCI_RUNNING)
 
 
 def encode_sensor(sequence: int, time_ms: int, joints: Sequence[float]) -> bytes:
@@ -271,14 +282,16 @@ class EgmArm:
         self.lost += 1
         silent = time.monotonic() - self._heard
         if silent > self.silence:
-            raise DriverFault(f"the EGM controller stopped sending: nothing for {silent * 1000:.0f} ms")
+            raise ControllerStopped(f"the EGM controller stopped sending: nothing for {silent * 1000:.0f} ms")
         return self._latest()
 
     def _accept(self, feedback: RobotFeedback) -> None:
         if not feedback.motors_on:
-            raise DriverFault("the robot's motors are off")
+            raise ControllerStopped("the robot's motors are off")
         if not feedback.rapid_running:
-            raise DriverFault("the robot's RAPID program has stopped")
+            raise ControllerStopped("the robot's RAPID program has stopped")
+        if not feedback.egm_running:
+            raise ControllerStopped("the controller's EGM motion has stopped (mciState not MCI_RUNNING)")
         self.feedback, self._heard = feedback, time.monotonic()
 
     def _latest(self) -> RobotFeedback:
@@ -334,8 +347,8 @@ class EgmController(threading.Thread):
     ``loss`` is the share of the datagrams dropped each way; ``jitter`` delays each message by up to that
     many seconds (less than the period, so the messages stay in order). ``stop_after`` is the messages
     before it falls silent, ``motors_off_after`` those before it reports the motors off. It counts the
-    cycles (``cycles``), those no answer came in (``late``), and keeps each answer's round trip, from its
-    message's sending to the answer's arrival (``round_trips``, s).
+    cycles (``cycles``) and the answers its link dropped (``dropped``), and keeps each answer's round trip,
+    from its message's sending to the answer's arrival (``round_trips``, s).
     """
 
     def __init__(self, pc: tuple[str, int], axes: Axes | Sequence[float], period: float = 0.004,
@@ -347,8 +360,9 @@ class EgmController(threading.Thread):
         self.pc, self.period, self.realtime, self.loss, self.jitter = pc, period, realtime, loss, jitter
         self.axes = axes if hasattr(axes, "cycle") else InstantAxes(axes)
         self.stop_after, self.motors_off_after = stop_after, motors_off_after
-        self.cycles = self.late = self.dropped = 0
+        self.cycles = self.dropped = self.trips = 0
         self.round_trips: deque[float] = deque(maxlen=ROUND_TRIPS_KEPT)
+        """The latest round trips, s; ``trips`` counts every one since the start."""
         self._rng = np.random.default_rng(seed)
         self._sent_at: deque[tuple[int, float]] = deque(maxlen=64)
         self.error: Exception | None = None
@@ -369,21 +383,20 @@ class EgmController(threading.Thread):
             if self.jitter:
                 _sleep(self._rng.uniform(0.0, self.jitter))
             motors = self.motors_off_after is None or self.cycles < self.motors_off_after
-            time_ms = round(self.cycles * self.period * 1000)
+            sequence, time_ms = self.cycles % SEQUENCE_MOD, round(self.cycles * self.period * 1000) % SEQUENCE_MOD
             if self._rng.random() >= self.loss:
-                feedback = RobotFeedback(self.cycles, time_ms, measured, planned, motors, running)
-                with contextlib.suppress(OSError):  # nothing listening yet: the PC has not started
+                feedback = RobotFeedback(sequence, time_ms, measured, planned, motors, running)
+                with contextlib.suppress(OSError):  # as a controller does: a send that fails is a lost message
                     self._socket.sendto(encode_robot(feedback), self.pc)
             self._sent_at.append((time_ms, time.perf_counter()))
             self.cycles += 1
             next_send = next_send + self.period if self.realtime else time.perf_counter() + LOCKSTEP_WAIT * self.period
-            if not self._answers(next_send):
-                self.late += 1
+            self._answers(next_send)
             if not self.realtime:
                 next_send = time.perf_counter()
 
-    def _answers(self, deadline: float) -> bool:
-        """Take the PC's answers until ``deadline`` (perf_counter; lock-step: until the first); whether one came."""
+    def _answers(self, deadline: float) -> None:
+        """Take the PC's answers until ``deadline`` (perf_counter; lock-step: until the first)."""
         answered = False
         while (left := deadline - time.perf_counter()) > 0 and not (answered and not self.realtime):
             self._socket.settimeout(left)
@@ -391,7 +404,7 @@ class EgmController(threading.Thread):
                 data = self._socket.recv(MAX_PACKET + 1)
             except TimeoutError:
                 break
-            except OSError:  # an ICMP error from a PC that went away: nothing was received
+            except OSError:  # an error some systems report for a PC that went away: nothing was received
                 continue
             arrived = time.perf_counter()
             if self._rng.random() < self.loss:
@@ -402,9 +415,10 @@ class EgmController(threading.Thread):
             except EgmError:  # a real controller ignores what it cannot read, and holds
                 continue
             answered = True
-            self.round_trips.extend(arrived - sent for tm, sent in self._sent_at if tm == time_ms)
+            trips = [arrived - sent for tm, sent in self._sent_at if tm == time_ms]
+            self.round_trips.extend(trips)
+            self.trips += len(trips)
             self.axes.target(target, sequence)
-        return answered
 
     def stop(self) -> None:
         """Stop sending and close the socket."""

@@ -6,17 +6,20 @@ The plant is a :class:`~pivotctl.robots.mock.MockDriver` run in lock-step with t
 emulated controller enforces the robot file's limits as the mock does: a target beyond the joint
 range or the velocity limit, or one that moves an axis the cell holds, stops the robot, and the
 controller then reports RAPID stopped. The gripper moves its finger towards each request at its
-speed (the finger's velocity limit at speed 255).
+speed (20 to 150 mm/s on a 2F-85 for rSP 0 to 255, scaled to the robot file's finger velocity).
 
 The emulator serves one run after another. A run begins with the first target the PC sends and ends
-when the PC has been silent for :data:`END_CYCLES` cycles (deploy has stopped) or the robot stopped;
-the cell is then reset to a fresh part in the gripper, perturbed by the next seed, for the next run.
+when the PC has been silent for :data:`END_SILENCE_S` (deploy has stopped); the cell is then reset to
+a fresh part in the gripper, perturbed by the next seed, for the next run. A new stream (the PC's
+sequence numbers start again) before that silence ends the run too, and the next run goes on with the
+cell as it is: the new deploy connected to it.
 """
 
 from __future__ import annotations
 
 import math
 import socket
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -40,13 +43,19 @@ from pivotctl.robots.gripper import (
 from pivotctl.robots.limits import RobotLimits
 from pivotctl.robots.mock import MockDriver, held_plant
 from pivotctl.robots.part_stream import PartMessage, encode
-from pivotctl.robots.udp import SEQUENCE_MOD
+from pivotctl.robots.udp import SEQUENCE_MOD, is_ahead
 from pivotctl.scene import Scene
 
-END_CYCLES = 50
-"""Cycles of silence from the PC (200 ms at 250 Hz) that end a run: the controller's watchdog."""
+END_SILENCE_S = 0.5
+"""Silence from the PC that ends a run: deploy has stopped (its longest pause while it runs is its 6 ms
+wait for a lost message; a busy machine can add a few tens of ms)."""
+MAX_STREAM_GAP = 3
+"""The most PC cycles a target may be taken to cover when the targets before it were lost: the velocity
+limit then allows that many cycles' travel. A larger gap in the PC's sequence numbers is not trusted."""
 HELD_AXIS_TOLERANCE_DEG = 1e-3
 """How far the PC may move an axis the cell holds before the controller stops the robot."""
+SLOWEST_SPEED = 20 / 150
+"""A 2F-85's finger speed at rSP 0, as a share of that at 255 (20 and 150 mm/s)."""
 
 
 class EmulatorError(InputError):
@@ -60,25 +69,27 @@ class RunReport:
     run: int
     seed: int
     cycles: int = 0
-    """Cycles from the PC's first target to the run's end (less the silence that ended it)."""
+    """Cycles from the PC's first target to its last."""
     late_cycles: int = 0
     """Of those, the cycles in which no target came from the PC (each held the last one)."""
     answers_dropped: int = 0
     """The PC's answers the emulated link lost (``--loss``)."""
     round_trip_ms: dict[str, float] = field(default_factory=dict)
-    """From each message's sending to its answer's arrival: median, p99 and max, ms."""
+    """From each message's sending to its answer's arrival: median, p99 and max, ms (of at most the
+    last :data:`~pivotctl.robots.egm.ROUND_TRIPS_KEPT`)."""
     part_angle: float = 0.0
     held: bool = True
     stop: str | None = None
     """Why the robot stopped, if it did (a limit the PC broke), else None: the PC ended the stream."""
+    continued: bool = False
+    """Whether the run went on with the last run's cell: its deploy began before that run's silence ended."""
 
 
 class EmulatedCell:
     """The robot axes and the gripper behind the emulated controller, over a plant holding ``part``.
 
-    Implements :class:`~pivotctl.robots.egm.Axes` for the EGM controller and the gripper model for the
-    Modbus server; both are called from the controller's thread or the server's, and share only atomic
-    reads and writes of whole values.
+    Implements :class:`~pivotctl.robots.egm.Axes` for the EGM controller (its thread) and the gripper
+    model for the Modbus server (the server's thread); the gripper's state is shared under a lock.
     """
 
     def __init__(self, scene: Scene, part: str, plant: str, limits: RobotLimits, connections: Connections,
@@ -97,55 +108,71 @@ class EmulatedCell:
         self._part_socket.bind((LOCALHOST, 0))
         self._sequence = 0
         self._seed = seed
+        self._gripper_lock = threading.Lock()
         self._reset(seed)
 
     def _reset(self, seed: int) -> None:
         """A fresh part in the closed gripper, the arm held at its start, perturbed by ``seed``."""
         plant = held_plant(self.plant_name, self.scene, self.part, seed)
-        self.robot = MockDriver(plant, self.limits, self.joints, watchdog=END_CYCLES)
+        self.robot = MockDriver(plant, self.limits, self.joints, watchdog=10**9)  # the run's end is the silence
         state = self.robot.connect()
         self.current = RunReport(run=len(self.runs) + 1, seed=seed)
         """The run being served (or waiting for the PC's first target)."""
         self._target: float | None = None
-        self._sequence_in, self._accepted = 0, None
+        self._sequence_in: int | None = None
+        self._accepted: int | None = None
         """The newest target's sequence number, and that of the last the robot took."""
-        self._streaming, self._silent, self._first_trip, self._dropped0 = False, 0, 0, 0
-        self._finger = float(state.commanded[1])
-        self._command = GripperCommand(position=to_position(self._finger, self.joints.travel))
-        self._activated = True
-        self._status = self._gripper_status()
+        self._streaming, self._heard, self._silent, self._trailing_late = False, 0.0, 0, 0
+        self._trips0 = self._dropped0 = 0
+        with self._gripper_lock:
+            self._finger = float(state.commanded[1])
+            self._command = GripperCommand(position=to_position(self._finger, self.joints.travel))
+            self._activated = True
+            self._status = self._gripper_status()
 
     # the EGM controller's side
     def cycle(self) -> tuple[np.ndarray, np.ndarray, bool]:
         """One cycle: the newest target to the robot, the plant advanced, the part reading sent."""
-        robot = self.robot
+        robot, report = self.robot, self.current
         if self._target is not None and not robot.stopped:
-            self._finger = self._finger_towards_request()
-            sent = 1 if self._accepted is None else (self._sequence_in - self._accepted) % SEQUENCE_MOD
-            self._accepted = self._sequence_in
+            with self._gripper_lock:
+                self._finger = self._finger_towards_request()
+                finger = self._finger
             try:  # a target lost on the way lets the next one move as far as the PC's stream did meanwhile
-                robot.write(np.array([self._target, self._finger]), stream_cycles=max(sent, 1))
+                robot.write(np.array([self._target, finger]), stream_cycles=self._stream_gap())
             except ProtectiveStop:
                 pass  # the robot holds; the messages now report RAPID stopped
-        self._silent = 0 if self._target is not None else self._silent + 1
+            self._accepted = self._sequence_in
+        if self._streaming:
+            report.cycles += 1
+            if self._target is None:
+                self._silent += 1
+                if not robot.stopped:
+                    report.late_cycles += 1
+                    self._trailing_late += 1
+            else:
+                self._silent = self._trailing_late = 0
         self._target = None
         robot.wait()
         state = robot.read()
         self._send_part()
-        self._status = self._gripper_status()
-        if self._streaming:
-            self.current.cycles += 1
-            if robot.stopped and self._silent >= END_CYCLES:  # after a stop, once the PC has seen it and gone quiet
-                self._end_run()
+        with self._gripper_lock:
+            self._status = self._gripper_status()
+        if self._streaming and time.perf_counter() - self._heard >= END_SILENCE_S:
+            self._end_run()
+            robot, state = self.robot, self.robot.read()
         return self._axes(state.position[0]), self._axes(state.commanded[0]), robot.fault is None
 
     def target(self, joints: np.ndarray, sequence: int) -> None:
         """The PC's joint target (deg): R for the robot at the next cycle; a held axis moved stops the robot."""
+        self._heard = time.perf_counter()
         if not self._streaming:
             self._streaming = True
-            trips = self.controller.round_trips if self.controller else ()
-            self._first_trip = len(trips)
+            self._trips0 = self.controller.trips if self.controller else 0
             self._dropped0 = self.controller.dropped if self.controller else 0
+        elif self._sequence_in is not None and not is_ahead(sequence, self._sequence_in):
+            self._new_stream()  # its sequence numbers started again: a new deploy, before the silence ended the run
+        self._sequence_in = sequence
         if len(joints) != len(self.pose):
             self._stop(f"a target of {len(joints)} axes for a robot of {len(self.pose)}")
             return
@@ -155,7 +182,22 @@ class EmulatedCell:
             self._stop(f"the target moves axis {moved[0]}, which the cell holds at {self.pose[moved[0] - 1]:g} deg")
             return
         self._target = math.radians((joints[self.axis] - self.offset) / self.sign)
-        self._sequence_in = sequence
+
+    def _new_stream(self) -> None:
+        """End the run for a new deploy that came before the silence did. It connected to this cell as it is,
+        so the next run goes on with it (the part where this run left it) rather than with a fresh part."""
+        self._end_run(reset=False)
+        self._streaming, self._accepted = True, None
+        self._trips0 = self.controller.trips if self.controller else 0
+        self._dropped0 = self.controller.dropped if self.controller else 0
+        self.current.continued = True
+
+    def _stream_gap(self) -> int:
+        """The PC's cycles since the target the robot took last, when its sequence numbers can be trusted."""
+        if self._accepted is None or self._sequence_in is None:
+            return 1
+        gap = (self._sequence_in - self._accepted) % SEQUENCE_MOD
+        return gap if is_ahead(self._sequence_in, self._accepted) and gap <= MAX_STREAM_GAP else 1
 
     def _stop(self, reason: str) -> None:
         if not self.robot.stopped:
@@ -166,62 +208,72 @@ class EmulatedCell:
         axes[self.axis] = self.sign * math.degrees(r) + self.offset
         return axes
 
-    def _end_run(self) -> None:
+    def _end_run(self, reset: bool = True) -> None:
+        """Close the run (less the silence that ended it), report it, and (``reset``) hold a fresh part for the
+        next."""
         report, robot = self.current, self.robot
-        fault = robot.fault or ""
-        ended_by_silence = "watchdog" in fault  # the PC stopped streaming, as deploy does at its end
         report.cycles -= self._silent
-        report.late_cycles = max(robot.late_cycles - (END_CYCLES if ended_by_silence else 0), 0)
-        report.stop = None if ended_by_silence else fault.removeprefix("protective stop: ")
+        report.late_cycles -= self._trailing_late
+        report.stop = robot.fault.removeprefix("protective stop: ") if robot.fault else None
         state = robot.plant_state()
         report.part_angle, report.held = state.part_angle, state.held
         if self.controller is not None:
-            trips = np.array(list(self.controller.round_trips)[self._first_trip:]) * 1000
+            kept = min(self.controller.trips - self._trips0, len(self.controller.round_trips))
+            trips = np.array(list(self.controller.round_trips)[len(self.controller.round_trips) - kept:]) * 1000
             if len(trips):
                 report.round_trip_ms = {"median": float(np.median(trips)), "p99": float(np.percentile(trips, 99)),
                                         "max": float(trips.max())}
             report.answers_dropped = self.controller.dropped - self._dropped0
         self.runs.append(report)
-        robot.close()
         if self.on_run is not None:
             self.on_run(report)
-        self._reset(self._seed + len(self.runs))
+        if reset:
+            robot.close()
+            self._reset(self._seed + len(self.runs))
+        else:
+            self.current = RunReport(run=len(self.runs) + 1, seed=report.seed)
+            self._silent = self._trailing_late = 0
 
     def _send_part(self) -> None:
         state = self.robot.plant_state()
-        self._sequence += 1
+        self._sequence = (self._sequence + 1) % SEQUENCE_MOD
         if self._rng.random() < self.loss:
             return
         message = PartMessage(self._sequence, time.monotonic(), state.part_angle, state.part_velocity, state.held)
         try:
             self._part_socket.sendto(encode(message), self.part_address)
-        except OSError:  # nothing listening: the PC has not started
+        except OSError:  # as a sensor does: a send that fails is a lost reading
             pass
 
     # the gripper's side
     def on_command(self, command: GripperCommand) -> None:
         """A request over Modbus: rACT cleared resets the gripper; set again, it activates, ending open."""
-        if not command.activate:
-            self._activated = False
-        elif not self._activated:
-            self._activated = True
-            self._command = GripperCommand(position=0)
-            return
-        if command.go:
-            self._command = command
+        with self._gripper_lock:
+            if not command.activate:
+                self._activated = False
+            elif not self._activated:
+                self._activated = True
+                self._command = GripperCommand(position=0)
+                return
+            if command.go:
+                self._command = command
 
     def status(self) -> GripperStatus:
-        return self._status
+        with self._gripper_lock:
+            return self._status
 
     def _finger_towards_request(self) -> float:
-        """The finger's setpoint moved towards the request by the gripper's speed for one cycle."""
+        """The finger's setpoint moved towards the request by the gripper's speed for one cycle (lock held)."""
         if not self._activated:
             return self._finger
-        wanted = to_stroke(self._command.position, self.joints.travel)
-        step = self.limits.joints["finger"].max_velocity * self._command.speed / 255 * self.limits.period
+        command = self._command
+        wanted = to_stroke(command.position, self.joints.travel)
+        share = SLOWEST_SPEED + (1 - SLOWEST_SPEED) * command.speed / 255
+        step = self.limits.joints["finger"].max_velocity * share * self.limits.period
         return float(np.clip(wanted, self._finger - step, self._finger + step))
 
     def _gripper_status(self) -> GripperStatus:
+        """What the gripper reports now (lock held)."""
         measured = to_position(float(self.robot.read().position[1]), self.joints.travel)
         requested = self._command.position
         moving = abs(to_stroke(requested, self.joints.travel) - self._finger) > 1e-9
@@ -249,18 +301,20 @@ def serve(cell: EmulatedCell, connections: Connections, realtime: bool, jitter: 
     is called once all three are up."""
     check_loopback(connections)
     server = GripperServer(cell, LOCALHOST, connections.gripper.port).start()
-    egm = connections.egm
-    controller = EgmController((egm.host, egm.port), cell, period=cell.limits.period, realtime=realtime, loss=loss,
-                               jitter=jitter, seed=seed)
-    cell.controller = controller
-    controller.start()
-    if on_ready is not None:
-        on_ready()
+    controller = None
     try:
+        egm = connections.egm
+        controller = EgmController((egm.host, egm.port), cell, period=cell.limits.period, realtime=realtime,
+                                   loss=loss, jitter=jitter, seed=seed)
+        cell.controller = controller
+        controller.start()
+        if on_ready is not None:
+            on_ready()
         while controller.is_alive() and not should_stop():
             controller.join(0.05)
     finally:
-        controller.stop()
+        if controller is not None:
+            controller.stop()
         server.stop()
         cell.close()
     if controller.error is not None:

@@ -40,6 +40,10 @@ AT_POSITION = 3
 """gOBJ once the fingers stopped at the requested position."""
 
 
+# pymodbus logs its errors to stderr when nothing handles them; here they reach the caller as a GripperError.
+logging.getLogger("pymodbus").addHandler(logging.NullHandler())
+
+
 class GripperError(DriverFault):
     """The gripper cannot be reached, answered with an error, or reports a fault."""
 
@@ -118,7 +122,6 @@ class ModbusGripper:
                  timeout: float = 0.5, speed: int = 255, force: int = 255) -> None:
         from pymodbus.client import ModbusTcpClient
 
-        logging.getLogger("pymodbus").addHandler(logging.NullHandler())  # its errors reach the caller as GripperError
         self.travel, self.device_id, self.address = travel, device_id, f"{host}:{port}"
         self.speed, self.force = speed, force
         self._client = ModbusTcpClient(host, port=port, timeout=timeout, retries=0)

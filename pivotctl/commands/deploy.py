@@ -55,7 +55,7 @@ def deploy(
     sensor_noise: Annotated[float, typer.Option(help="Mock: noise of the part sensor (std, deg).")] = 0.0,
     sensor_delay: Annotated[int, typer.Option(help="Mock: cycles by which the part sensor lags.")] = 0,
     watchdog: Annotated[int, typer.Option(help="Mock: cycles without a setpoint before a protective stop.")] = 50,
-    seed: Annotated[int, typer.Option(help="Seed of the start perturbation and the noise.")] = 0,
+    seed: Annotated[int, typer.Option(help="Mock: seed of the start perturbation and the noise.")] = 0,
     ignore_contract: Annotated[bool, typer.Option(help="Go on when the run file's env does not match the policy's "
                                                        "contract.")] = False,
     record: RecordOption = None,
@@ -70,9 +70,10 @@ def deploy(
     emulate egm", running in another terminal). Ends on success (exit 0), timeout, a dropped
     part or a fault (exit 1: a protective stop, a reading that is not finite, a policy or smoother
     that fails; the reason in one line), or Ctrl-C or SIGTERM (exit 130). In every case the robot
-    brakes to rest within its limits and the driver stops; the brake takes at most 2 s and ignores
-    further Ctrl-C. A run file whose env no longer matches the policy's contract (observation,
-    actuator, control step) is refused unless --ignore-contract is given.
+    brakes to rest within its limits and the driver stops (a controller that has itself stopped
+    takes no brake: it holds the robot); the brake takes at most 2 s and ignores further Ctrl-C.
+    A run file whose env no longer matches the policy's contract (observation, actuator, control
+    step) is refused unless --ignore-contract is given.
 
     Examples:
 
@@ -130,8 +131,8 @@ def deploy(
                                  | ({"recording": str(record)} if record else {})))
     else:
         _print_deploy(report)
-    for line in report.faults:
-        typer.echo(f"pivotctl: fault: {line}", err=True)
+    if report.faults:  # one line: the first fault, then what failed after it while braking
+        typer.echo(f"pivotctl: fault: {'; then '.join(report.faults)}", err=True)
     if report.outcome == "interrupted":
         raise typer.Exit(130)
     if report.outcome != "success":
@@ -179,8 +180,9 @@ def _check_mock(setup: MockSetup, driver: str) -> None:
     from pivotctl.robots.mock import HISTORY
 
     if driver != "mock":
-        default = MockSetup(seed=setup.seed)
-        for name in ("plant", "realtime", "latency", "joint_noise", "sensor_noise", "sensor_delay", "watchdog"):
+        default = MockSetup()
+        for name in ("plant", "realtime", "latency", "joint_noise", "sensor_noise", "sensor_delay", "watchdog",
+                     "seed"):
             if getattr(setup, name) != getattr(default, name):
                 fail(f"--{name.replace('_', '-')} is an option of the mock driver; {driver} is a real robot's "
                      "(pivotctl emulate egm takes the plant's options)")

@@ -28,8 +28,12 @@ emulate_app = typer.Typer(help="Play a robot cell on this machine, to rehearse a
 
 @emulate_app.command()
 def egm(
+    policy: Annotated[Path | None, typer.Option("--policy", help="Emulate the cell this policy was trained on: its "
+                                                                 "scene, part and robot limits, as deploy takes "
+                                                                 "them (default: the built-in cell).")] = None,
     plant: Annotated[str, typer.Option(help="The backend that simulates the robot and part.")] = "mujoco",
-    part: Annotated[str, typer.Option(help="Catalog part in the gripper.")] = "1",
+    part: Annotated[str | None, typer.Option(help="Catalog part in the gripper (default: the policy's, else "
+                                                  "1).")] = None,
     scene: SceneOption = None,
     robot: Annotated[Path | None, typer.Option("--robot", help="TOML robot file: limits, and the [egm], [gripper] "
                                                                 "and [part_sensor] ports (default: those deploy "
@@ -51,9 +55,10 @@ def egm(
     over a simulated plant, which enforces the robot file's limits), a Robotiq-style gripper
     (Modbus TCP server) and the part-angle sensor (UDP). Its defaults are deploy's: run
     "pivotctl deploy POLICY --driver egm" in another terminal. Each run starts with deploy's first
-    target and ends when deploy stops; the cell then holds a fresh part for the next run. A line
-    per run gives its cycles, late cycles, round trip and where the part ended (with --json, one
-    object at exit). Ctrl-C stops it (exit 0).
+    target and ends when deploy has been silent for 0.5 s; the cell then holds a fresh part for the
+    next run. A line per run gives its cycles, late cycles, round trip and where the part ended
+    (with --json, one object at exit). Give both commands the same --robot file, and --policy the
+    policy deploy runs, so that both sides agree on the cell. Ctrl-C stops it (exit 0).
 
     Examples:
 
@@ -61,7 +66,7 @@ def egm(
         pivotctl emulate egm
         pivotctl emulate egm --plant pybullet --part 3 --realtime
         pivotctl emulate egm --loss 0.05 --jitter 2 --runs 3 --json
-        pivotctl emulate egm --robot examples/robot-egm.toml
+        pivotctl emulate egm --robot examples/robot-egm.toml --policy examples/policy-deploy/export
     """
     import math
     import time
@@ -74,15 +79,25 @@ def egm(
 
     check_backend(plant, "plant")
     check_named("--part", part)
+    if policy is not None and scene is not None:
+        fail("--policy brings its own cell; give --scene without it")
     check_range("--loss", loss, 0.0, 0.5)
     check_range("--runs", runs, 0, caps.RUNS_PER_CELL_MAX)
     check_range("--max-time", max_time, 0.0, caps.EMULATE_MAX_S)
     check_seed(seed)
     with bad_input():
-        cell_scene = load_scene(scene)
+        trained = None
+        if policy is not None:
+            from pivotctl.policy import load_policy
+            from pivotctl.scene import scene_from_dict
+
+            spec = load_policy(policy).spec
+            cell_scene, part, trained = scene_from_dict(spec.scene), part or spec.part, spec.smoothing
+        else:
+            cell_scene, part = load_scene(scene), part or "1"
         cell_scene.part(part)
         connections = load_connections(robot)
-        limits = egm_limits(robot, cell_scene)
+        limits = egm_limits(robot, cell_scene, None if robot else trained)
         check_loopback(connections)
     if not 0 <= jitter < limits.period * 1000 or not math.isfinite(jitter):
         fail(f"--jitter must be at least 0 and below the {limits.period * 1000:g} ms cycle, got {jitter}")
@@ -106,8 +121,11 @@ def egm(
               should_stop=lambda: (runs and len(cell.runs) >= runs) or (max_time and time.monotonic() - begin > max_time))
     except KeyboardInterrupt:
         interrupted = True
-    except DriverFault as exc:
-        typer.echo(f"pivotctl: error: {' '.join(str(exc).split())}", err=True)
+    except Exception as exc:  # a port in use, or the plant failing in the controller's thread: one line
+        from pivotctl.deploy import describe
+
+        message = " ".join(str(exc).split()) if isinstance(exc, DriverFault) else f"emulator: {describe(exc)}"
+        typer.echo(f"pivotctl: error: {message}", err=True)
         raise typer.Exit(1) from None
     if as_json:
         typer.echo(jsonout.dumps({"plant": plant, "part": part, "realtime": realtime, "loss": loss, "jitter_ms": jitter,
@@ -122,4 +140,5 @@ def _run_line(run: RunReport) -> str:
     trip_text = f"round trip median {trip['median']:.2f} ms, p99 {trip['p99']:.2f} ms" if trip else "no round trips"
     where = f"part at {run.part_angle:+.2f} deg, {'held' if run.held else 'dropped'}"
     end = f"; robot stopped: {run.stop}" if run.stop else ""
-    return f"run {run.run}: {run.cycles} cycles, {run.late_cycles} late; {trip_text}; {where}{end}"
+    went_on = f" (went on with run {run.run - 1}'s cell: its deploy came before the run had ended)" if run.continued else ""
+    return f"run {run.run}{went_on}: {run.cycles} cycles, {run.late_cycles} late; {trip_text}; {where}{end}"

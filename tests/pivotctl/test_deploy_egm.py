@@ -162,8 +162,10 @@ def test_the_emulator_killed_mid_run_is_a_fault_a_stop_and_exit_1_in_one_line(em
                                  "--json"])
     timer.join()
     report = json.loads(result.stdout)
-    assert result.exit_code == 1 and report["outcome"] == "fault" and len(report["faults"]) == 1
-    assert "did not answer" in report["faults"][0] or "stopped sending" in report["faults"][0]
+    assert result.exit_code == 1 and report["outcome"] == "fault"
+    # the first of the cell's links to notice; braking on R then meets the silent controller, if not first
+    assert re.search("did not answer|stopped sending", report["faults"][0])
+    assert all(re.search("did not answer|stopped sending", fault) for fault in report["faults"])
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("pivotctl: fault: driver: ") and "Traceback" not in result.stderr
 
@@ -191,12 +193,14 @@ def test_a_malformed_or_out_of_order_datagram_mid_run_is_a_fault(emulate, robot_
     report = emulator.deploy(30.0)
     timer.join()
     assert report["exit_code"] == 1 and report["outcome"] == "fault", report
-    assert fault in report["faults"][0] and len(report["faults"]) == 1
+    assert fault in report["faults"][0] and len(report["faults"]) == 1  # and the brake then went as it should:
+    assert "robot stopped" not in emulator.lines[-1]  # within the limits, as the emulated controller checks
+    assert report["setpoints"]["R"]["max_velocity"] <= report["setpoints"]["R"]["limit_velocity"] * (1 + 1e-6)
     assert len(report["stderr"].strip().splitlines()) == 1
 
 
 def test_nothing_listens_on_or_sends_to_any_address_but_loopback(emulate, robot_file):
-    emulator = emulate("--realtime", "--runs", "1")
+    emulator = emulate("--realtime", "--runs", "1", "--policy", EXAMPLE)
     deploy = subprocess.Popen([sys.executable, "-m", "pivotctl", "deploy", EXAMPLE, "--driver", "egm", "--robot",
                                str(robot_file), "--target", "-15", "--json"], stdout=subprocess.PIPE, text=True)
     seen: dict[str, set] = {"emulator": set(), "deploy": set()}
@@ -222,6 +226,8 @@ def test_nothing_listens_on_or_sends_to_any_address_but_loopback(emulate, robot_
     (["emulate", "egm", "--part", "9"], "unknown part '9'"),
     (["deploy", EXAMPLE, "--driver", "egm", "--latency", "2"], "--latency is an option of the mock driver"),
     (["deploy", EXAMPLE, "--driver", "egm", "--plant", "pybullet"], "--plant is an option of the mock driver"),
+    (["deploy", EXAMPLE, "--driver", "egm", "--seed", "5"], "--seed is an option of the mock driver"),
+    (["emulate", "egm", "--policy", EXAMPLE, "--scene", "cell.toml"], "--policy brings its own cell"),
 ])
 def test_bad_emulator_and_egm_options_are_one_line_and_exit_2(args, message):
     result = runner.invoke(app, args)

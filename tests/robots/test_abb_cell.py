@@ -8,7 +8,7 @@ import pytest
 
 from pivotctl.robots.abb_cell import AbbCell
 from pivotctl.robots.driver import DriverFault
-from pivotctl.robots.egm import LOCALHOST, EgmArm, EgmController, EgmEndpoint
+from pivotctl.robots.egm import LOCALHOST, ControllerStopped, EgmArm, EgmController, EgmEndpoint
 from pivotctl.robots.gripper import GripperCommand, GripperServer, GripperStatus, ModbusGripper
 from pivotctl.robots.limits import cell_limits
 from pivotctl.scene import load_scene
@@ -76,10 +76,30 @@ def test_a_setpoint_that_is_not_finite_is_a_fault(cell):
         driver.write(np.array([math.nan, 0.0]))
 
 
-def test_a_gripper_fault_stops_the_stream(cell):
-    driver, _, model = cell
+def test_a_gripper_fault_is_raised_once_and_r_streams_on_so_that_the_loop_can_brake(cell):
+    driver, controller, model = cell
     start = driver.connect()
     model.fault = 0x0A
     driver.write(start.commanded)
     with pytest.raises(DriverFault, match="fault 0x0a"):
         driver.wait()
+    asked = len(model.commands)
+    for i in range(1, 30):  # R ramps on; the finger's requests no longer go to the failed gripper
+        driver.write(start.commanded + [math.radians(0.1) * i, -TRAVEL / 100 * i])
+        driver.wait()
+    assert driver.read().position[0] == pytest.approx(start.commanded[0] + math.radians(2.9), abs=1e-6)
+    assert len(model.commands) == asked and driver.read().position[1] == pytest.approx(start.position[1])
+
+
+def test_a_controller_that_stopped_stays_stopped(cell):
+    driver, controller, _ = cell
+    start = driver.connect()
+    controller.stop()
+    with pytest.raises(ControllerStopped, match="stopped sending") as first:
+        for _ in range(100):
+            driver.write(start.commanded)
+            driver.wait()
+    for call in (lambda: driver.write(start.commanded), driver.wait):
+        with pytest.raises(ControllerStopped) as again:
+            call()
+        assert again.value is first.value

@@ -9,6 +9,7 @@ from pivotctl.robots.connections import (
     DEFAULT_POSE,
     Connections,
     ConnectionsError,
+    check_timing,
     connections_from,
     load_connections,
 )
@@ -95,3 +96,13 @@ def test_the_documented_example_file_spells_out_the_defaults():
     assert load_connections(path) == Connections()
     assert egm_limits(path, SCENE) == egm_limits(None, SCENE)
     assert set(tomllib.loads(path.read_text())) == {"period", "egm", "gripper", "part_sensor"}
+
+
+@pytest.mark.parametrize(("tables", "message"), [
+    ({"egm": {"silence_ms": 9}}, "egm.silence_ms .* at least 2.5 cycles \\(10 ms at the 4 ms cycle\\), got 9"),
+    ({"part_sensor": {"max_age_ms": 5}}, "part_sensor.max_age_ms .* at least 2.5 cycles"),
+])
+def test_the_silence_and_the_readings_age_must_span_a_lost_datagram(tables, message):
+    check_timing(connections_from({}), 0.004)
+    with pytest.raises(ConnectionsError, match=message):
+        check_timing(connections_from(tables), 0.004)

@@ -14,6 +14,7 @@ from pivotctl.robots.driver import DriverFault
 from pivotctl.robots.egm import (
     LOCALHOST,
     MAX_PACKET,
+    ControllerStopped,
     EgmArm,
     EgmAxis,
     EgmController,
@@ -233,3 +234,12 @@ def test_the_arm_refuses_to_stream_unless_the_robot_is_at_the_pivoting_pose(link
             EgmArm(endpoint, pose=pose).connect(timeout=2.0)
     finally:
         controller.stop()
+
+
+def test_a_controller_whose_egm_motion_stopped_is_a_fault(link):
+    endpoint, controller = link
+    ended = dataclasses.replace(FEEDBACK, egm_running=False)
+    assert decode_robot(encode_robot(ended)).egm_running is False
+    controller.sendto(encode_robot(ended), endpoint.address)
+    with pytest.raises(ControllerStopped, match="EGM motion has stopped"):
+        EgmArm(endpoint).connect(timeout=1.0)

@@ -122,3 +122,48 @@ def test_opening_the_gripper_drops_the_part(emulated):
 def test_the_emulator_plays_the_cell_on_loopback_only():
     with pytest.raises(EmulatorError, match=r"127.0.0.1 only; the robot file's \[gripper\] host is 192.168.125.1"):
         check_loopback(connections_from({"gripper": {"host": "192.168.125.1"}}))
+
+
+@pytest.fixture
+def cell():
+    """An emulated cell driven by hand: its cycles and the PC's targets called directly, no controller."""
+    emulated = EmulatedCell(SCENE, "1", "mujoco", LIMITS, connections_from(ports()), seed=0)
+    yield emulated
+    emulated.close()
+
+
+def ramp(cell: EmulatedCell, steps: int, per_step_deg: float, first_sequence: int = 1) -> float:
+    """Targets of R moving ``per_step_deg`` a cycle from where the robot holds it; the last R, deg."""
+    measured, planned, _ = cell.cycle()
+    r = planned[5]
+    for k in range(steps):
+        r += per_step_deg
+        cell.target(np.concatenate([planned[:5], [r]]), first_sequence + k)
+        cell.cycle()
+    return r
+
+
+STEP_DEG = math.degrees(LIMITS.joints["R"].max_velocity * LIMITS.period)
+
+
+def test_a_target_after_a_lost_one_may_move_as_far_as_the_pcs_stream_did(cell):
+    r = ramp(cell, 20, 0.9 * STEP_DEG)
+    _, planned, _ = cell.cycle()  # sequence 21 lost on the way: a cycle without a target
+    cell.target(np.concatenate([planned[:5], [r + 2 * 0.9 * STEP_DEG]]), 22)
+    assert cell.cycle()[2] and cell.robot.fault is None
+
+
+def test_a_leap_in_the_pcs_sequence_numbers_does_not_widen_the_velocity_limit(cell):
+    r = ramp(cell, 20, 0.5 * STEP_DEG)
+    cell.target(np.concatenate([cell.pose[:5], [r + 20.0]]), 1000)
+    assert not cell.cycle()[2]  # RAPID stopped
+    assert "joint R setpoint jumps" in cell.robot.fault
+
+
+def test_a_new_stream_before_the_silence_ends_the_run_and_goes_on_with_the_same_cell(cell):
+    r = ramp(cell, 20, 0.5 * STEP_DEG)
+    plant = cell.robot
+    ramp(cell, 10, -0.5 * STEP_DEG)  # the next deploy: its sequence numbers start at 1 again
+    assert [run.cycles for run in cell.runs] == [20] and cell.current.continued
+    assert cell.robot is plant and cell.robot.fault is None
+    assert cell.robot.read().commanded[0] == pytest.approx(math.radians(r - 5 * STEP_DEG))

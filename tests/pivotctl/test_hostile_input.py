@@ -337,6 +337,48 @@ for name in ("period 1e-300", "jerk 1e300", "malformed", "lower -1e300"):
             files={"robot.toml": ROBOTS[name]}, id=f"{command[0]} robot {name}")
 add("deploy", "pol", "--robot", "robot.toml", policy=SMOOTHED, files={"robot.toml": None}, id="deploy robot a folder")
 
+# --- the ABB cell: robot file connections, emulate egm, deploy --driver egm -----------------------------------
+CONNECTIONS = {
+    "egm host a name": '[egm]\nhost = "robot.local"\n', "egm host a number": "[egm]\nhost = 127\n",
+    "egm port 0": "[egm]\nport = 0\n", "egm port 70000": "[egm]\nport = 70000\n",
+    "egm port a float": "[egm]\nport = 6510.5\n", "egm port a bool": "[egm]\nport = true\n",
+    f"egm port {len(BIG)} digits": f"[egm]\nport = {BIG}\n", "egm axis 13": "[egm]\naxis = 13\n",
+    "egm sign 0.5": "[egm]\nsign = 0.5\n", "egm offset nan": "[egm]\noffset_deg = nan\n",
+    "egm pose too short": "[egm]\npose_deg = [0, 0, 0]\n", "egm pose empty": "[egm]\npose_deg = []\n",
+    "egm pose 13 axes": f"[egm]\npose_deg = [{', '.join(['0'] * 13)}]\n",
+    "egm pose a string": '[egm]\npose_deg = [0, 0, 0, 0, 0, "x"]\n', "egm silence 1 ms": "[egm]\nsilence_ms = 1\n",
+    "egm connect 1e9 s": "[egm]\nconnect_timeout_s = 1e9\n", "egm unknown key": "[egm]\naxes = 6\n",
+    "egm a number": "egm = 6510\n", "gripper speed 256": "[gripper]\nspeed = 256\n",
+    "gripper device 300": "[gripper]\ndevice_id = 300\n", "gripper timeout 0": "[gripper]\ntimeout_ms = 0\n",
+    "part sensor age 0": "[part_sensor]\nmax_age_ms = 0\n", "an unknown table": "[camera]\nport = 1\n",
+    "period 2 ms": "period = 0.002\n", "binary": "\x00\xff", "malformed": "[egm\n",
+}
+for name, text in CONNECTIONS.items():
+    add("emulate", "egm", "--robot", "robot.toml", files={"robot.toml": text}, id=f"emulate robot {name}")
+    add("deploy", "pol", "--driver", "egm", "--robot", "robot.toml", policy=f"{SMOOTHED}/export",
+        files={"robot.toml": text}, id=f"deploy egm robot {name}")
+add("emulate", "egm", "--robot", "robot.toml", files={"robot.toml": '[gripper]\nhost = "10.0.0.5"\n'},
+    id="emulate a host off this machine")
+add("deploy", "pol", "--driver", "egm", "--robot", "robot.toml", policy=f"{SMOOTHED}/export",
+    files={"robot.toml": "[egm]\nsilence_ms = 9\n"}, id="deploy egm silence shorter than 2.5 cycles")
+add("emulate", "egm", "--robot", "robot.toml", files={"robot.toml": None}, id="emulate robot a folder")
+add("emulate", "egm", "--robot", "missing.toml", id="emulate robot missing")
+for option, value in (("--loss", "0.9"), ("--loss", "nan"), ("--loss", "-1"), ("--jitter", "4"), ("--jitter", "nan"),
+                      ("--jitter", "-1"), ("--runs", "-1"), ("--runs", BIG), ("--max-time", "1e9"),
+                      ("--max-time", "nan"), ("--seed", "-1"), ("--plant", "gazebo"), ("--part", "9"), ("--part", " "),
+                      ("--policy", "missing"), ("--scene", "missing.toml")):
+    add("emulate", "egm", option, value, id=f"emulate {option} {value[:12]}")
+add("emulate", "egm", "--policy", "pol", "--scene", "cell.toml", policy=f"{SMOOTHED}/export", files={"cell.toml": ""},
+    id="emulate --policy with --scene")
+add("emulate", "egm", "--policy", "pol", policy=SMOOTHED, files={"pol/policy.zip": b"PK\x03\x04broken"},
+    id="emulate --policy corrupt")
+add("emulate", "nosuch", id="emulate an unknown cell")
+for option, value in (("--latency", "2"), ("--plant", "pybullet"), ("--sensor-noise", "0.1"), ("--sensor-delay", "1"),
+                      ("--joint-noise", "0.1"), ("--watchdog", "10"), ("--seed", "5"), ("--realtime", None)):
+    add("deploy", "pol", "--driver", "egm", option, *([value] if value else []), policy=f"{SMOOTHED}/export",
+        id=f"deploy egm with the mock's {option}")
+add("deploy", "pol", "--driver", "rtde", policy=f"{SMOOTHED}/export", id="deploy an unknown driver")
+
 
 # --- run.json -----------------------------------------------------------------------------------------------
 def setter(*keys: str, value: object) -> Callable[[dict], None]:
@@ -479,7 +521,7 @@ def test_hostile_input_is_refused_in_one_line_and_leaves_nothing_behind(case: Ca
 def test_the_corpus_is_large_and_covers_every_command() -> None:
     commands = {case.values[0].args[0] for case in CASES}
     assert len(CASES) >= 120
-    assert {"info", "rollout", "train", "tune", "plot", "parity", "eval", "deploy", "export"} <= commands
+    assert {"info", "rollout", "train", "tune", "plot", "parity", "eval", "deploy", "export", "emulate"} <= commands
 
 
 def test_every_unsigned_scene_number_has_a_range() -> None:

@@ -106,7 +106,7 @@ class EmulatedCell:
         self._rng = np.random.default_rng(seed)
         self._part_socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._part_socket.bind((LOCALHOST, 0))
-        self._sequence = 0
+        self._part_sequence = 0
         self._seed = seed
         self._gripper_lock = threading.Lock()
         self._reset(seed)
@@ -128,7 +128,7 @@ class EmulatedCell:
             self._finger = float(state.commanded[1])
             self._command = GripperCommand(position=to_position(self._finger, self.joints.travel))
             self._activated = True
-            self._status = self._gripper_status()
+            self._status = self._gripper_status(float(state.position[1]))
 
     # the EGM controller's side
     def cycle(self) -> tuple[np.ndarray, np.ndarray, bool]:
@@ -157,7 +157,7 @@ class EmulatedCell:
         state = robot.read()
         self._send_part()
         with self._gripper_lock:
-            self._status = self._gripper_status()
+            self._status = self._gripper_status(float(state.position[1]))
         if self._streaming and time.perf_counter() - self._heard >= END_SILENCE_S:
             self._end_run()
             robot, state = self.robot, self.robot.read()
@@ -167,9 +167,7 @@ class EmulatedCell:
         """The PC's joint target (deg): R for the robot at the next cycle; a held axis moved stops the robot."""
         self._heard = time.perf_counter()
         if not self._streaming:
-            self._streaming = True
-            self._trips0 = self.controller.trips if self.controller else 0
-            self._dropped0 = self.controller.dropped if self.controller else 0
+            self._begin_run()
         elif self._sequence_in is not None and not is_ahead(sequence, self._sequence_in):
             self._new_stream()  # its sequence numbers started again: a new deploy, before the silence ended the run
         self._sequence_in = sequence
@@ -187,10 +185,15 @@ class EmulatedCell:
         """End the run for a new deploy that came before the silence did. It connected to this cell as it is,
         so the next run goes on with it (the part where this run left it) rather than with a fresh part."""
         self._end_run(reset=False)
-        self._streaming, self._accepted = True, None
+        self._accepted = None
+        self._begin_run()
+        self.current.continued = True
+
+    def _begin_run(self) -> None:
+        """The PC's first target: the run starts, its round trips and lost answers counted from here."""
+        self._streaming = True
         self._trips0 = self.controller.trips if self.controller else 0
         self._dropped0 = self.controller.dropped if self.controller else 0
-        self.current.continued = True
 
     def _stream_gap(self) -> int:
         """The PC's cycles since the target the robot took last, when its sequence numbers can be trusted."""
@@ -236,10 +239,10 @@ class EmulatedCell:
 
     def _send_part(self) -> None:
         state = self.robot.plant_state()
-        self._sequence = (self._sequence + 1) % SEQUENCE_MOD
+        self._part_sequence = (self._part_sequence + 1) % SEQUENCE_MOD
         if self._rng.random() < self.loss:
             return
-        message = PartMessage(self._sequence, time.monotonic(), state.part_angle, state.part_velocity, state.held)
+        message = PartMessage(self._part_sequence, time.monotonic(), state.part_angle, state.part_velocity, state.held)
         try:
             self._part_socket.sendto(encode(message), self.part_address)
         except OSError:  # as a sensor does: a send that fails is a lost reading
@@ -272,9 +275,9 @@ class EmulatedCell:
         step = self.limits.joints["finger"].max_velocity * share * self.limits.period
         return float(np.clip(wanted, self._finger - step, self._finger + step))
 
-    def _gripper_status(self) -> GripperStatus:
-        """What the gripper reports now (lock held)."""
-        measured = to_position(float(self.robot.read().position[1]), self.joints.travel)
+    def _gripper_status(self, stroke: float) -> GripperStatus:
+        """What the gripper reports with its finger measured at ``stroke`` (m; lock held)."""
+        measured = to_position(stroke, self.joints.travel)
         requested = self._command.position
         moving = abs(to_stroke(requested, self.joints.travel) - self._finger) > 1e-9
         at = abs(measured - requested) <= 2

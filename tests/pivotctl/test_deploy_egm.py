@@ -25,19 +25,11 @@ runner = CliRunner()
 EXAMPLE = str(Path(__file__).parents[2] / "examples" / "policy-deploy" / "export")
 
 
-def free_port(kind: int) -> int:
-    with socket.socket(socket.AF_INET, kind) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
 @pytest.fixture
-def robot_file(tmp_path) -> Path:
+def robot_file(tmp_path, cell_ports) -> Path:
     """A robot file at EGM's 250 Hz with free loopback ports, for the emulator and deploy alike."""
     path = tmp_path / "robot.toml"
-    path.write_text(f"period = 0.004\n[egm]\nport = {free_port(socket.SOCK_DGRAM)}\n"
-                    f"[gripper]\nport = {free_port(socket.SOCK_STREAM)}\n"
-                    f"[part_sensor]\nport = {free_port(socket.SOCK_DGRAM)}\n")
+    path.write_text("period = 0.004\n" + "".join(f"[{name}]\nport = {table['port']}\n" for name, table in cell_ports.items()))
     return path
 
 

@@ -4,7 +4,6 @@
 """
 
 import math
-import socket
 import threading
 import time
 
@@ -22,21 +21,10 @@ SCENE = load_scene()
 LIMITS = egm_limits(None, SCENE)
 
 
-def free_port(kind: int) -> int:
-    with socket.socket(socket.AF_INET, kind) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
-def ports(**egm) -> dict:
-    return {"egm": {"port": free_port(socket.SOCK_DGRAM)} | egm, "gripper": {"port": free_port(socket.SOCK_STREAM)},
-            "part_sensor": {"port": free_port(socket.SOCK_DGRAM)}}
-
-
 @pytest.fixture
-def emulated():
+def emulated(cell_ports):
     """Serve an emulated cell in a thread; yield a function that opens the PC's side with its own egm settings."""
-    tables = ports()
+    tables = cell_ports
     cell = EmulatedCell(SCENE, "1", "mujoco", LIMITS, connections_from(tables), seed=3)
     done = threading.Event()
     server = threading.Thread(target=serve, args=(cell, connections_from(tables), False, 0.0, 0.0, 0, done.is_set))
@@ -125,9 +113,9 @@ def test_the_emulator_plays_the_cell_on_loopback_only():
 
 
 @pytest.fixture
-def cell():
+def cell(cell_ports):
     """An emulated cell driven by hand: its cycles and the PC's targets called directly, no controller."""
-    emulated = EmulatedCell(SCENE, "1", "mujoco", LIMITS, connections_from(ports()), seed=0)
+    emulated = EmulatedCell(SCENE, "1", "mujoco", LIMITS, connections_from(cell_ports), seed=0)
     yield emulated
     emulated.close()
 

@@ -209,6 +209,8 @@ def _print_deploy(report: DeployReport) -> None:
     when = "-" if report.time_to_success is None else f"{report.time_to_success:.2f} s"
     say(f"{report.outcome}: target {report.target:+.1f} deg, final error {error}, time to success {when}, "
         f"{report.cycles} cycles")
+    if not report.cycles:  # a fault before the first setpoint (nothing to reach, say): no table of zeros
+        return
     table = Table("joint", "max velocity", "max acceleration", "max jerk", title="streamed setpoints against the limits")
     for name, s in report.setpoints.items():
         peaks = (f"{s['max_' + k]:.4g} / {s['limit_' + k]:.4g}" for k in ("velocity", "acceleration", "jerk"))

@@ -247,6 +247,8 @@ def test_deploy_with_no_cell_listening_is_one_line_and_exit_1(robot_file):
     assert result.exit_code == 1 and json.loads(result.stdout)["outcome"] == "fault"
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and "cannot reach the gripper at 127.0.0.1:" in lines[0]
+    shown = runner.invoke(app, ["deploy", EXAMPLE, "--driver", "egm", "--robot", str(robot_file)]).stdout
+    assert shown.startswith("fault: ") and "0 cycles" in shown and "streamed setpoints" not in shown
 
 
 def test_ctrl_c_ends_the_emulator_with_the_runs_it_served(emulate):

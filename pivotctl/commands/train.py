@@ -104,6 +104,8 @@ def train(
                 fail(f"--resume continues the run as it was made; drop {', '.join('--' + n.replace('_', '-') for n in fixed)}")
             spec, preset, config, seed = resume_settings(resume)
             config = dataclasses.replace(config, **{k: v for k, v in overrides.items() if v is not None})
+            _check_intervals(config)
+            runs.check_writable(resume)
             job = SeedRun(spec, preset, config, seed, resume, tuple(_command_line(ctx, explicit_only=True)),
                           stop_at_success)
             _train_one(job, resume=True, as_json=as_json)

@@ -96,6 +96,13 @@ def test_resume_refuses_options_that_the_run_fixes(run_dir):
     assert result.exit_code == 2 and "drop --actuator" in result.stderr
 
 
+def test_resume_refuses_more_evaluations_than_the_cap_before_it_trains(run_dir):
+    before = runs.read_run_file(run_dir)["steps_done"]
+    result = runner.invoke(app, ["train", "--resume", str(run_dir), "--steps", str(before + 100_000), "--eval-every", "1"])
+    assert result.exit_code == 2 and "--eval-every 1 makes more than 1000" in result.stderr
+    assert runs.read_run_file(run_dir)["steps_done"] == before
+
+
 def test_an_error_during_training_checkpoints_and_reports_one_line(tmp_path, monkeypatch):
     from pivotctl.env import PivotEnv
 

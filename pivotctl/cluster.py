@@ -83,7 +83,7 @@ def stop() -> None:
 
 
 @contextlib.contextmanager
-def session(address: str | None = None, num_cpus: int | None = None) -> Iterator[None]:
+def session(address: str | None = None) -> Iterator[None]:
     """Ray for one command: connected to ``address``, or a local Ray started for it and stopped after.
     A process already connected (a test's cluster) keeps its connection.
 
@@ -94,23 +94,16 @@ def session(address: str | None = None, num_cpus: int | None = None) -> Iterator
         if is_connected():
             yield
             return
-        start(num_cpus, address)
+        start(address=address)
         try:
             yield
         finally:
             stop()
 
 
-def cpus() -> int:
-    """The CPUs of the connected Ray cluster, all nodes together."""
-    import ray
-
-    return int(ray.cluster_resources().get("CPU", 0))
-
-
-def run_all(function: Callable[[T], R], items: Sequence[T], on_result: Callable[[int, R], None] | None = None,
-            num_cpus: float = 1.0) -> list[R]:
-    """``function`` on each of ``items`` as Ray tasks of ``num_cpus`` each; results in the order of ``items``.
+def run_all(function: Callable[[T], R], items: Sequence[T],
+            on_result: Callable[[int, R], None] | None = None) -> list[R]:
+    """``function`` on each of ``items`` as Ray tasks of one CPU each; results in the order of ``items``.
 
     ``on_result(i, result)`` is called here as each task finishes. A task whose worker died is run
     again (:data:`TASK_RETRIES`); an error raised by ``function`` itself is raised here, the other
@@ -118,7 +111,7 @@ def run_all(function: Callable[[T], R], items: Sequence[T], on_result: Callable[
     """
     import ray
 
-    task = ray.remote(num_cpus=num_cpus, max_retries=TASK_RETRIES, retry_exceptions=False)(function)
+    task = ray.remote(num_cpus=1, max_retries=TASK_RETRIES, retry_exceptions=False)(function)
     index = {task.remote(item): i for i, item in enumerate(items)}
     pending, results = list(index), {}
     try:

@@ -5,6 +5,8 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
+from pivotctl import caps
+
 
 @dataclass(frozen=True)
 class TrainConfig:
@@ -127,3 +129,12 @@ def preset(name: str, **overrides) -> TrainConfig:
     if name not in PRESETS:
         raise KeyError(f"unknown preset {name!r}; choose from {', '.join(PRESETS)}")
     return dataclasses.replace(PRESETS[name], **{k: v for k, v in overrides.items() if v is not None})
+
+
+def too_many_intervals(config: TrainConfig) -> tuple[str, int] | None:
+    """The first of ``eval_every`` and ``checkpoint_every`` that makes more than :data:`caps.INTERVALS_MAX`
+    evaluations or checkpoints in ``config``'s run, and its value; None if neither does."""
+    for name, every in (("eval_every", config.eval_every), ("checkpoint_every", config.checkpoint_every)):
+        if config.total_steps / every > caps.INTERVALS_MAX:
+            return name, every
+    return None

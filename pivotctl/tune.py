@@ -42,7 +42,7 @@ from typing import TYPE_CHECKING, Any
 
 from pivotctl import caps, jsonout
 from pivotctl.errors import InputError
-from pivotctl.presets import PRESETS, TrainConfig
+from pivotctl.presets import PRESETS, TrainConfig, too_many_intervals
 from pivotctl.presets import preset as make_preset
 
 if TYPE_CHECKING:
@@ -350,9 +350,9 @@ KINDS: dict[type, tuple[str, str, typing.Callable[[Any], bool]]] = {
 def _check_trial(config: TrainConfig, env: dict[str, Any], path: Path) -> None:
     """What a trial's whole config must satisfy: as many evaluations and checkpoints as ``pivotctl train``
     allows, and demonstrations only with the scripted teacher's position actuator."""
-    for name, every in (("eval_every", config.eval_every), ("checkpoint_every", config.checkpoint_every)):
-        if config.total_steps / every > caps.INTERVALS_MAX:
-            raise TuneConfigError(f"{name} {every} makes more than {caps.INTERVALS_MAX} of them in {config.total_steps} steps")
+    if (excess := too_many_intervals(config)) is not None:
+        name, every = excess
+        raise TuneConfigError(f"{name} {every} makes more than {caps.INTERVALS_MAX} of them in {config.total_steps} steps")
     if config.demos and env["actuator"] != "position":
         raise TuneConfigError(f"{path}: demos = {config.demos} (the preset's or the file's) need the scripted teacher, "
                               "which sets positions: give [env] actuator = \"position\", or demos = 0, or a preset "

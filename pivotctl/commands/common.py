@@ -45,6 +45,11 @@ def say(text: str) -> None:
     console.print(text, soft_wrap=True, markup=False, highlight=False)
 
 
+def percent(value: float | None) -> str:
+    """A rate for a table: whole percent, or "-" where there is none."""
+    return "-" if value is None else f"{value:.0%}"
+
+
 def fail(message: str) -> NoReturn:
     """Report bad input in one line (a message's line breaks folded) and exit with code 2."""
     typer.echo(f"pivotctl: error: {' '.join(message.split())}", err=True)

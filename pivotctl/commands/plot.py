@@ -43,7 +43,7 @@ def plot(
         pivotctl plot evals/paper evals/randomized --part all --out fig4_compared.png
     """
     from pivotctl import runs
-    from pivotctl.plots import reward_curves
+    from pivotctl.plots import ERROR_FIGURE, reward_curves
 
     if label and len(label) != len(sources):
         fail(f"give one --label per source ({len(sources)}), got {len(label)}")
@@ -53,7 +53,7 @@ def plot(
     if out is None:
         if len(sources) > 1:
             fail("give --out FILE.png for a plot of several sources")
-        out = sources[0] / ("error_vs_target.png" if all(evaluations) else "reward_curves.png")
+        out = sources[0] / (ERROR_FIGURE if all(evaluations) else "reward_curves.png")
     if out.suffix.lower() != ".png":
         fail(f"--out must name a .png file, got {out}")
     with bad_input():

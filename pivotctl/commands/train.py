@@ -20,11 +20,12 @@ from pivotctl.commands.common import (
     check_range,
     check_seed,
     fail,
+    percent,
     say,
     smoothing_limits,
     split,
 )
-from pivotctl.presets import PRESETS, TrainConfig
+from pivotctl.presets import PRESETS, TrainConfig, too_many_intervals
 from pivotctl.presets import preset as make_preset
 
 if TYPE_CHECKING:
@@ -176,7 +177,7 @@ def _train_seeds(jobs: list[SeedRun], executor: str, address: str | None, out: P
         results[i] = result
         if not as_json:
             say(f"seed {jobs[i].seed}: {result.status} at {result.steps_done:,} steps, best success "
-                f"{_rate(result.best_success_rate)} -> {result.run_dir}")
+                f"{percent(result.best_success_rate)} -> {result.run_dir}")
 
     if not as_json:
         where = "as Ray tasks; a line as each ends" if executor == "ray" else "one after another"
@@ -213,10 +214,6 @@ def _report_seeds(report: dict, out: Path | None, as_json: bool) -> None:
         if report[key]:
             say(f"{name} evaluation over {len(report['seeds'])} seeds: success {report[key]['mean']:.1%} "
                 f"(std {report[key]['std']:.1%})")
-
-
-def _rate(value: float | None) -> str:
-    return "-" if value is None else f"{value:.0%}"
 
 
 def _check_seeds(ctx: typer.Context, seeds: str | None, resume: Path | None, executor: str,
@@ -261,9 +258,9 @@ def _check_numbers(steps: int | None, envs: int | None, eval_every: int | None, 
 
 def _check_intervals(config: TrainConfig) -> None:
     """At most :data:`caps.INTERVALS_MAX` periodic evaluations and checkpoints in a run."""
-    for name, every in (("--eval-every", config.eval_every), ("--checkpoint-every", config.checkpoint_every)):
-        if config.total_steps / every > caps.INTERVALS_MAX:
-            fail(f"{name} {every} makes more than {caps.INTERVALS_MAX} of them in {config.total_steps} steps")
+    if (excess := too_many_intervals(config)) is not None:
+        name, every = excess
+        fail(f"--{name.replace('_', '-')} {every} makes more than {caps.INTERVALS_MAX} of them in {config.total_steps} steps")
 
 
 def _new_spec(scene: Path | None, part: str, backend: str, actuator: str, observation: str, smoothing: str,

@@ -9,7 +9,7 @@ import typer
 from rich.table import Table
 
 from pivotctl import jsonout
-from pivotctl.commands.common import JsonOption, bad_input, check_creatable, check_named, console, say
+from pivotctl.commands.common import JsonOption, bad_input, check_creatable, check_named, console, percent, say
 
 
 def tune(
@@ -79,21 +79,18 @@ def _exit(summary: dict[str, Any], config: Path, out: Path) -> None:
 
 def _print_summary(summary: dict[str, Any]) -> None:
     """Per trial, per configuration, then the best configuration and where the summary went."""
-    def share(value: float | None) -> str:
-        return "-" if value is None else f"{value:.0%}"
-
     trials = Table("trial", "status", "best", "last", "steps", caption=f"run folders in {summary['experiment']}/trials")
     for t in summary["trials"]:
-        trials.add_row(t["name"], t["status"], share(t["best_success"]), share(t["last_success"]), f"{t['steps']:,}")
+        trials.add_row(t["name"], t["status"], percent(t["best_success"]), percent(t["last_success"]), f"{t['steps']:,}")
     console.print(trials)
     configs = Table("configuration", "seeds", "success mean", "std", caption="each trial's best periodic evaluation")
     for g in summary["configs"]:
-        configs.add_row(_spelt(g["config"]), ", ".join(map(str, g["seeds"])), share(g["success_mean"]),
-                        share(g["success_std"]))
+        configs.add_row(_spelt(g["config"]), ", ".join(map(str, g["seeds"])), percent(g["success_mean"]),
+                        percent(g["success_std"]))
     console.print(configs)
     best = summary["best_config"]
     if best is not None:
-        say(f"best configuration: {_spelt(best['config'])}, success {share(best['success_mean'])} over "
+        say(f"best configuration: {_spelt(best['config'])}, success {percent(best['success_mean'])} over "
             f"{best['evaluated']} seed{'s' * (best['evaluated'] != 1)}; best trial: {summary['best_trial']}")
     say(f"summary: {summary['experiment']}/summary.json")
 

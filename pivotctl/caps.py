@@ -48,6 +48,10 @@ robot position limits                    +-2 pi rad (R), +-2 m (finger)  robots.
 scene and robot TOML files               1 MiB, regular files only       scene.read_toml
 robot file [egm], [gripper],             ports 1-65535, times and ids    robots.connections
 [part_sensor]                            as stated there
+tune: trials in one experiment           1 000                           tune
+tune: n_epochs, demo_epochs, demo_anchor 1 000                           tune
+tune: demos                              100 000 episodes                tune
+tune: ASHA's reduction_factor            16                              tune
 emulate egm --runs                       10 000 runs                     cli
 emulate egm --max-time                   1 day                           cli
 =======================================  ==============================  ==================
@@ -192,3 +196,17 @@ NETWORK_LAYERS_MAX, NETWORK_WIDTH_MAX = 8, 4096
 
 EMULATE_MAX_S = 86_400.0
 """Longest ``pivotctl emulate egm --max-time``: a day of rehearsal; without it, the emulator runs until Ctrl-C."""
+
+TRIALS_MAX = 1_000
+"""Trials in one tune experiment (the product of the search lists): each is a training run and a folder;
+a grid past this is a slip (a list pasted twice), or a search that wants a smarter algorithm than a grid."""
+
+EPOCHS_MAX = 1_000
+"""A tune file's ``n_epochs`` and ``demo_epochs`` (passes over a rollout, over the demonstrations), and
+``demo_anchor`` (imitation steps per update): the presets use 2-100."""
+
+DEMOS_MAX = 100_000
+"""A tune file's scripted demonstration episodes (``demos``): the presets use 180-2000, and each costs an episode."""
+
+REDUCTION_FACTOR_MAX = 16
+"""ASHA's reduction factor in a tune file: a milestone keeps the best 1/factor of the trials; the usual is 2-4."""

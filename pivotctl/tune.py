@@ -48,16 +48,6 @@ from pivotctl.presets import preset as make_preset
 if TYPE_CHECKING:
     from pivotctl.evaluation import Summary
 
-TRIALS_MAX = 1_000
-"""Trials in one experiment (the product of the search lists): each is a training run and a folder;
-a grid past this is a slip (a list pasted twice), or a search that wants a smarter algorithm than a grid."""
-EPOCHS_MAX = 1_000
-"""``n_epochs`` and ``demo_epochs`` (passes over a rollout, over the demonstrations), and ``demo_anchor``
-(imitation steps per update): the presets use 2-100."""
-DEMOS_MAX = 100_000
-"""Scripted demonstration episodes (``demos``): the presets use 180-2000, and each costs an episode."""
-REDUCTION_FACTOR_MAX = 16
-"""ASHA's reduction factor: a milestone keeps the best 1/factor of the trials; the usual is 2-4."""
 TRIAL_RETRIES = 1
 """Starts of a failed trial (its worker died, or training raised) beyond the first, each continuing
 its run folder from its last checkpoint; ``--resume`` starts any that failed again."""
@@ -78,10 +68,10 @@ SETTINGS = tuple(name for name in _HINTS if name != "total_steps")
 """The TrainConfig fields a tune file may fix or search (``total_steps`` is the file's ``steps``)."""
 RANGES: dict[str, tuple[float, float]] = {
     "n_envs": (1, caps.ENVS_MAX), "rollout_steps": (1, caps.TRAIN_STEPS_MAX), "batch_size": (1, caps.TRAIN_STEPS_MAX),
-    "n_epochs": (1, EPOCHS_MAX), "learning_rate": (0, 1), "gamma": (0, 1), "gae_lambda": (0, 1), "clip_range": (0, 10),
+    "n_epochs": (1, caps.EPOCHS_MAX), "learning_rate": (0, 1), "gamma": (0, 1), "gae_lambda": (0, 1), "clip_range": (0, 10),
     "ent_coef": (0, 10), "vf_coef": (0, 10), "max_grad_norm": (0, 1e3), "target_kl": (0, 10),
-    "net_arch": (1, caps.NETWORK_WIDTH_MAX), "log_std_init": (-20, 2), "demos": (0, DEMOS_MAX),
-    "demo_epochs": (1, EPOCHS_MAX), "demo_noise": (0, 1), "demo_anchor": (0, EPOCHS_MAX),
+    "net_arch": (1, caps.NETWORK_WIDTH_MAX), "log_std_init": (-20, 2), "demos": (0, caps.DEMOS_MAX),
+    "demo_epochs": (1, caps.EPOCHS_MAX), "demo_noise": (0, 1), "demo_anchor": (0, caps.EPOCHS_MAX),
     "eval_every": (1, caps.TRAIN_STEPS_MAX), "eval_runs": (1, caps.RUNS_PER_CELL_MAX),
     "checkpoint_every": (1, caps.TRAIN_STEPS_MAX),
 }
@@ -183,8 +173,8 @@ def load_experiment(path: Path) -> Experiment:
     if both:
         raise TuneConfigError(f"{', '.join(both)} in both [train] and [search] of {path}; give each in one of them")
     trials = math.prod(len(values) for values in search.values())
-    if trials > TRIALS_MAX:
-        raise TuneConfigError(f"[search] in {path} makes {trials:,} trials; at most {TRIALS_MAX:,}")
+    if trials > caps.TRIALS_MAX:
+        raise TuneConfigError(f"[search] in {path} makes {trials:,} trials; at most {caps.TRIALS_MAX:,}")
     draft = Experiment(base, steps, env, fixed, search, 1, steps, 2)
     configs = [draft.train_config(trial.values) for trial in draft.trials()]
     for config in configs:
@@ -194,7 +184,7 @@ def load_experiment(path: Path) -> Experiment:
     max_t = _number("[scheduler] max_t", scheduler.get("max_t", steps), int, 1, steps)
     grace = _number("[scheduler] grace_period", scheduler.get("grace_period", min(max(c.eval_every for c in configs), max_t)),
                     int, 1, max_t)
-    factor = _number("[scheduler] reduction_factor", scheduler.get("reduction_factor", 2), int, 2, REDUCTION_FACTOR_MAX)
+    factor = _number("[scheduler] reduction_factor", scheduler.get("reduction_factor", 2), int, 2, caps.REDUCTION_FACTOR_MAX)
     return dataclasses.replace(draft, grace_period=grace, max_t=max_t, reduction_factor=factor)
 
 

@@ -18,11 +18,11 @@ import torch
 from stable_baselines3 import PPO
 
 from pivotctl.runs import EnvSpec
-from pivotctl.scripted import ScriptedController
+from pivotctl.scripted import ScriptedController, Tuning
 
 
 def collect(spec: EnvSpec, episodes: int, seed: int, noise: tuple[float, float] = (0.0, 0.0),
-            backends: Sequence[str] | None = None,
+            backends: Sequence[str] | None = None, tuning: Tuning | None = None, successes_only: bool = False,
             on_episode: Callable[[], None] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Observations and scripted actions from ``episodes`` episodes at targets drawn across the range.
 
@@ -33,7 +33,9 @@ def collect(spec: EnvSpec, episodes: int, seed: int, noise: tuple[float, float] 
     With ``noise`` (standard deviations per action), the env is driven by the scripted action plus
     noise while the clean action is recorded (DART): the demonstrations then also show how to
     recover from the small mistakes an imitating policy makes. ``on_episode`` is called after each
-    episode (a progress bar).
+    episode (a progress bar). With ``successes_only``, the episodes in which the teacher itself fails
+    (it drops the part, or time runs out) are left out: a part stuck at the joint limit until the
+    episode's 4000 steps run out would otherwise fill much of the data with one state.
     """
     names = tuple(backends or (spec.backend,))
     envs = [dataclasses.replace(spec, backend=name).make(randomize=True) for name in names]
@@ -43,16 +45,19 @@ def collect(spec: EnvSpec, episodes: int, seed: int, noise: tuple[float, float] 
         for i in range(episodes):
             env = envs[i % len(envs)]
             obs, _ = env.reset(seed=seed + i)
-            controller = ScriptedController.for_env(env)
+            controller = ScriptedController.for_env(env, tuning=tuning)
             controller.reset(env.target)
-            done = False
+            done, seen, taken = False, [], []
             while not done:
                 action = controller.act(obs)
-                observations.append(obs)
-                actions.append(action)
+                seen.append(obs)
+                taken.append(action)
                 executed = np.clip(action + rng.normal(0.0, noise), -1.0, 1.0)
-                obs, _, terminated, truncated, _ = env.step(executed)
+                obs, _, terminated, truncated, info = env.step(executed)
                 done = terminated or truncated
+            if info["success"] or not successes_only:
+                observations += seen
+                actions += taken
             if on_episode is not None:
                 on_episode()
     finally:

@@ -45,6 +45,11 @@ class TrainConfig:
     """Passes over the demonstrations when cloning them before PPO starts."""
     demo_noise: tuple[float, float] = (0.1, 0.03)
     """Standard deviation of the noise on the executed demonstration actions (arm, grip)."""
+    demo_tuning: str | None = None
+    """The scripted teacher's tuning by name (:data:`pivotctl.scripted.TUNINGS`); None: the one for the
+    env's setpoint stream (``smoothed`` through ruckig, ``jumping`` otherwise)."""
+    demo_successes_only: bool = False
+    """Clone only the demonstrations in which the teacher succeeds."""
     demo_anchor: int = 0
     """Imitation minibatch steps on the demonstrations after each PPO update (0: none). Without them
     PPO lost a 97% cloned randomized policy within 100 000 steps (to 70%) even at a learning rate of
@@ -88,6 +93,9 @@ PRESETS: dict[str, TrainConfig] = {
                               eval_every=50_000, eval_runs=4, eval_parts=("1", "2", "3")),
     "deploy": TrainConfig(demos=2000, demo_noise=(0.1, 0.01), demo_anchor=20, log_std_init=(-3.0, -4.5),
                           total_steps=50_000, eval_every=25_000, eval_runs=4, eval_parts=("1", "2", "3")),
+    "deploy-tilted": TrainConfig(demos=2000, demo_noise=(0.1, 0.01), demo_anchor=20, demo_tuning="tilted",
+                                 demo_successes_only=True, log_std_init=(-3.0, -4.5), total_steps=50_000,
+                                 eval_every=25_000, eval_runs=4, eval_parts=("1", "2", "3")),
     "smoke": TrainConfig(
         n_envs=2, rollout_steps=512, batch_size=256, n_epochs=2, total_steps=2048, eval_every=1024, eval_runs=1,
         checkpoint_every=1024,
@@ -117,7 +125,14 @@ fine off-grid targets in PyBullet after 50 000 steps, 88.7% after 300 000, while
 evaluation stayed at 100%). The grip's demonstration noise is 0.01 rather than 0.03: part 2, the
 lightest, drops in PyBullet once its grip is 0.02 looser than the teacher's, and with noise of 0.03 on
 the grip the clone of seed 0 dropped it at +1 to +5 deg (95.8% of the fine off-grid targets; 99.7%
-with 0.01). ``smoke``: a few thousand
+with 0.01). ``deploy-tilted``: the same recipe with the
+:data:`~pivotctl.scripted.TILTED` teacher, which knows the part but believes the nominal friction,
+as the policy must, and grips and tilts so as to hold parts below it; only the episodes it succeeds
+in are cloned (it times out at the joint limit in about one randomized cell in twelve, and those
+4000-step episodes were a fifth of the data). Seed 0 meets the first goal of issue 13 and holds 99.2% /
+96.7% (MuJoCo / PyBullet) of the parts at a sliding friction of 0.6, where ``deploy`` drops them (74.4% /
+46.4%); seed 1 drops parts at small targets (83.6% of the first goal's runs), so the recipe is not yet
+reliable across seeds (README, "A deployable learned policy"). ``smoke``: a few thousand
 steps with tiny rollouts, to check the whole pipeline in seconds."""
 
 EVAL_TARGETS: tuple[float, ...] = (-40.0, -30.0, -20.0, -10.0, 0.0, 10.0, 20.0, 30.0, 40.0)

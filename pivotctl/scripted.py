@@ -2,7 +2,9 @@
 
 It loosens the grip to a few times the force at which the part would slide out, swings the arm so
 that gravity turns the part towards the target (the part hangs at ``-arm angle`` relative to the
-gripper), clamps as the part passes through the success zone, and holds.
+gripper), clamps as the part passes through the success zone, and holds. With :data:`TILTED` it first
+tilts the arm with the grip closed for a far target, so that the part falls towards hanging with
+momentum once released.
 """
 
 from __future__ import annotations
@@ -33,6 +35,14 @@ class Tuning:
     fine_margin: float
     """The margin within ``fine_error`` deg of the target, where the part barely swings."""
     fine_error: float = 2.0
+    tilt_from: float | None = None
+    """From this target magnitude on (deg), tilt the arm with the grip closed first, then release at
+    ``release_margin``; None: never."""
+    release_margin: float = 3.0
+    """The loose grip's margin after a tilt."""
+    clamp_lead: float | None = None
+    """Clamp once the error predicted this far ahead (s) from the part's speed is in the clamping zone,
+    or the part crossed the target between two steps; None: once the error itself is in it."""
 
 
 JUMPING = Tuning(margin=5.0, integral=0.2, fine_margin=2.0)
@@ -48,6 +58,24 @@ SMOOTHED = Tuning(margin=2.0, integral=0.02, fine_margin=2.0)
 """Ruckig-smoothed setpoints, which turn the part gently: at margin 3 or more the friction left stops
 part 3 short at +-40 deg, where the arm is at its joint limit, and a push growing at 0.2 overshoots
 and drops a third of the parts."""
+TILTED = Tuning(margin=2.5, integral=0.04, fine_margin=2.5, tilt_from=25.0, release_margin=3.0, clamp_lead=0.03)
+"""Ruckig-smoothed setpoints, and a grip that holds below the friction it believes. The margins of
+:data:`SMOOTHED`, set for the true friction, drop parts 2 and 4 in PyBullet at a sliding friction of
+0.6 when the controller believes the nominal 0.85; 2.5 holds them, and a push growing at 0.04 rather
+than 0.02 keeps the pivot as fast as SMOOTHED's. At +-25..40 deg the arm is at or near its joint limit:
+the part can only turn the last degrees towards hanging by gravity, against the torsional friction of
+a grip that must also hold it, and stops short. Tilted with the grip closed and then released, the
+part falls with momentum instead, and is clamped as it passes (30 ms ahead of its speed, since the
+fingers take some to close). Measured 2026-12-16 (``benchmarks/teachers.py``) through ruckig
+believing the nominal friction, 18 off-grid targets across -39..39 deg x 3 runs: parts 1-3 100% on
+both simulators, in 1.81 / 1.76 s (median, MuJoCo / PyBullet) against SMOOTHED's 1.68 / 1.73 s; at a
+sliding friction of 0.6, parts 1-4 100% on both, where SMOOTHED believing the nominal friction drops
+15% / 50% of them and SMOOTHED given the true friction stops short at +-39 deg in PyBullet (93.1%)."""
+TUNINGS = {"jumping": JUMPING, "smoothed": SMOOTHED, "tilted": TILTED}
+"""The tunings by name (a training preset's ``demo_tuning``)."""
+TILT_FRACTION, TILT_SPEED = 0.8, 120.0
+"""The tilt ends once the arm has come this fraction of the way and slowed below this speed (deg/s):
+under load the arm servo settles a few degrees short of its setpoint, so it never gets all the way."""
 
 
 def loose_grip(scene: Scene, part: Part, margin: float = JUMPING.margin) -> float:
@@ -67,7 +95,8 @@ class ScriptedController:
 
     :param scene: the cell the controller is tuned for.
     :param part: the part held: a catalog name, or the part itself (as drawn for a randomized episode).
-    :param tuning: the grip margin and the growth of the push (:data:`JUMPING` or :data:`SMOOTHED`).
+    :param tuning: the grip margin and the growth of the push (:data:`JUMPING`, :data:`SMOOTHED` or
+        :data:`TILTED`).
     :param gain: extra arm setpoint per degree of remaining error, which pushes the part past the
         friction that would stop it short of hanging straight. Near the target that is too little
         to break static friction, so a push summed from the error while loose adds to it.
@@ -76,19 +105,26 @@ class ScriptedController:
     def __init__(self, scene: Scene, part: str | Part = "1", tuning: Tuning = JUMPING, gain: float = 0.3) -> None:
         self.limit = scene.arm.joint_limit_deg
         held = scene.part(part) if isinstance(part, str) else part
-        self.grip_loose = loose_grip(scene, held, tuning.margin)
-        self.grip_fine, self.fine_error = loose_grip(scene, held, tuning.fine_margin), tuning.fine_error
+        self.tuning = tuning
+        self.grip_swing = loose_grip(scene, held, tuning.margin)
+        self.grip_release = loose_grip(scene, held, tuning.release_margin)
+        self.grip_fine = loose_grip(scene, held, tuning.fine_margin)
+        self.fine_error = tuning.fine_error
         self.gain, self.integral = gain, tuning.integral
+        self.grip_loose = self.grip_swing
         self.target = 0.0
         self.push = 0.0
         self.clamped_at: float | None = None
+        self.tilting = False
+        self.last_error: float | None = None
 
     @classmethod
-    def for_env(cls, env: PivotEnv, believed: Scene | None = None) -> ScriptedController:
-        """The controller for ``env``, tuned for how its setpoints move and for the cell it believes:
+    def for_env(cls, env: PivotEnv, believed: Scene | None = None, tuning: Tuning | None = None) -> ScriptedController:
+        """The controller for ``env``, tuned for how its setpoints move (or with ``tuning``) and for the cell it believes:
         ``believed`` and its part of the name ``env`` holds, or by default ``env``'s own cell and the
-        part it holds this episode (an oracle: it knows the true mass and friction)."""
-        tuning = SMOOTHED if env.smoother is not None else JUMPING
+        part it holds this episode (an oracle: it knows the true mass and friction; in a randomized
+        env, the part drawn, but the nominal friction and gains)."""
+        tuning = tuning or (SMOOTHED if env.smoother is not None else JUMPING)
         if believed is None:
             return cls(env.scene, env.part, tuning)
         return cls(believed, env.part_name, tuning)
@@ -98,6 +134,9 @@ class ScriptedController:
         self.target = target
         self.push = 0.0
         self.clamped_at = None
+        self.tilting = self.tuning.tilt_from is not None and abs(target) >= self.tuning.tilt_from
+        self.grip_loose = self.grip_release if self.tilting else self.grip_swing
+        self.last_error = None
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         """The next action ``[arm, grip]`` in the env's normalized action space."""
@@ -105,7 +144,13 @@ class ScriptedController:
         if "arm_angle" not in f:
             raise ValueError("the scripted controller needs the 'full' observation (with the arm angle)")
         error, band = f["error"], rules.success_band(self.target)
-        if self.clamped_at is None and abs(error) <= 0.5 * band:
+        if self.tilting:
+            goal = float(np.clip(-self.target, -self.limit, self.limit))
+            if abs(f["arm_angle"]) < TILT_FRACTION * abs(goal) or abs(f["arm_velocity"]) >= TILT_SPEED:
+                self.last_error = error
+                return np.array([goal / self.limit, 1.0], dtype=np.float32)
+            self.tilting = False
+        if self.clamped_at is None and self._in_clamping_zone(f, band):
             self.clamped_at = f["arm_angle"]
         elif self.clamped_at is not None and abs(error) > band:
             self.clamped_at = None
@@ -115,4 +160,14 @@ class ScriptedController:
             self.push = float(np.clip(self.push + self.integral * error, -self.limit, self.limit))
             arm = float(np.clip(-self.target + self.gain * error + self.push, -self.limit, self.limit))
             grip = self.grip_fine if abs(error) < self.fine_error else self.grip_loose
+        self.last_error = error
         return np.array([arm / self.limit, 2.0 * grip - 1.0], dtype=np.float32)
+
+    def _in_clamping_zone(self, f: dict[str, float], band: float) -> bool:
+        """Whether to clamp now: the error within half the success band, or with a clamp lead, the
+        error predicted that far ahead, or the target crossed since the last step."""
+        error, lead = f["error"], self.tuning.clamp_lead
+        if abs(error) <= 0.5 * band or lead is None:
+            return abs(error) <= 0.5 * band
+        crossed = self.last_error is not None and np.sign(error) != np.sign(self.last_error)
+        return abs(error + f["part_velocity"] * lead) <= 0.5 * band or bool(crossed)

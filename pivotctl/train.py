@@ -44,6 +44,7 @@ from pivotctl.evaluation import Summary
 from pivotctl.plots import reward_curves
 from pivotctl.presets import EVAL_TARGETS, TrainConfig
 from pivotctl.runs import EnvSpec, RunError
+from pivotctl.scripted import TUNINGS
 
 
 @dataclass(frozen=True)
@@ -119,6 +120,8 @@ def resume_settings(run_dir: Path) -> tuple[EnvSpec, str, TrainConfig, int]:
         tuples = {key: tuple(saved[key]) for key in ("net_arch", "log_std_init", "demo_noise", "eval_parts", "train_backends")
                   if saved.get(key) is not None}
         config = TrainConfig(**(saved | tuples))
+        if config.demo_tuning is not None and config.demo_tuning not in TUNINGS:
+            raise ValueError(f"its teacher's tuning {config.demo_tuning!r} is none of {', '.join(TUNINGS)}")
         return runs.env_spec(run), run["preset"], config, int(run["seed"])
     except (KeyError, TypeError, ValueError) as exc:
         raise RunError(f"{run_dir}/{runs.RUN_FILE} does not describe a training run: {exc}") from None
@@ -223,12 +226,15 @@ def _train(spec: EnvSpec, preset: str, config: TrainConfig, seed: int, run_dir: 
     if config.demos and (not resume or config.demo_anchor):  # a resumed anchor collects the same episodes again
         with phase(console, "demonstrations", config.demos) as advance:
             observations, actions = demos.collect(spec, config.demos, seed=50_000 + seed, noise=config.demo_noise,
-                                                  backends=config.train_backends, on_episode=advance)
+                                                  backends=config.train_backends, on_episode=advance,
+                                                  tuning=None if config.demo_tuning is None else TUNINGS[config.demo_tuning],
+                                                  successes_only=config.demo_successes_only)
         imitation = demos.Imitation(model, observations, actions, seed=seed)
         if not resume:
             with phase(console, "imitation epochs", config.demo_epochs) as advance:
                 loss = imitation.fit(epochs=config.demo_epochs, on_epoch=advance)
-            console.print(f"imitated {config.demos} scripted episodes ({len(actions):,} steps, loss {loss:.4f})")
+            kept = " (those the teacher succeeds in)" if config.demo_successes_only else ""
+            console.print(f"imitated {config.demos} scripted episodes{kept} ({len(actions):,} steps, loss {loss:.4f})")
     rollout = config.n_steps * config.n_envs
     remaining = max(config.total_steps - model.num_timesteps, 0)
     planned = model.num_timesteps + math.ceil(remaining / rollout) * rollout

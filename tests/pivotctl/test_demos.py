@@ -8,10 +8,11 @@ import torch
 
 from pivotctl import runs
 from pivotctl.demos import Imitation, collect
-from pivotctl.presets import preset
+from pivotctl.presets import PRESETS, preset
 from pivotctl.robots.limits import cell_limits
 from pivotctl.scene import load_scene, scene_to_dict
-from pivotctl.train import _new_model, _vec_env, train
+from pivotctl.scripted import TILTED, TUNINGS
+from pivotctl.train import _new_model, _vec_env, resume_settings, train
 
 SCENE = load_scene()
 SMOOTHED = runs.EnvSpec(scene=scene_to_dict(SCENE), smoothing=cell_limits(SCENE).to_dict())
@@ -38,6 +39,23 @@ def test_demonstrations_take_the_backends_in_turn_as_the_training_envs_do():
     assert not np.array_equal(mujoco[:len(pybullet)], pybullet[:len(mujoco)])  # the simulators differ
 
 
+def test_the_teacher_tuning_is_the_one_asked_for():
+    _, smoothed = collect(SMOOTHED, 1, seed=2)
+    _, tilted = collect(SMOOTHED, 1, seed=2, tuning=TILTED)
+    assert not np.array_equal(smoothed[:20], tilted[:20])
+
+
+def test_demonstrations_can_leave_out_the_episodes_the_teacher_fails():
+    """In 130 control steps no pivot also holds the zone for its 120: every episode times out."""
+    scene = dataclasses.replace(SCENE, task=dataclasses.replace(SCENE.task, max_steps=130))
+    short = dataclasses.replace(SMOOTHED, scene=scene_to_dict(scene))
+    _, every = collect(short, 2, seed=0)
+    _, successes = collect(short, 2, seed=0, successes_only=True)
+    assert len(every) == 260 and len(successes) == 0
+    _, kept = collect(SMOOTHED, 2, seed=0, successes_only=True)
+    assert len(kept) == len(collect(SMOOTHED, 2, seed=0)[1])  # the nominal teacher succeeds in both
+
+
 def test_cloning_fits_the_policy_mean_to_the_demonstrations(tmp_path):
     torch.manual_seed(0)
     observations, actions = collect(SMOOTHED, 3, seed=1)
@@ -60,6 +78,21 @@ def test_a_run_with_demonstrations_is_evaluated_before_its_first_step(tmp_path):
     steps = [row.split(",")[0] for row in (tmp_path / "run" / runs.EVALUATIONS).read_text().splitlines()[1:]]
     assert steps[0] == "0" and len(steps) >= 2
     assert json.loads((tmp_path / "run" / runs.RUN_FILE).read_text())["config"]["demos"] == 2
+
+
+def test_a_run_records_its_teacher_and_resumes_with_it(tmp_path):
+    smoothing = cell_limits(SCENE).to_dict()
+    config = dataclasses.replace(preset("smoke"), demos=2, eval_runs=1, demo_tuning="tilted", demo_successes_only=True)
+    spec = runs.EnvSpec(scene=scene_to_dict(SCENE), smoothing=smoothing)
+    train(spec, "smoke", config, seed=0, run_dir=tmp_path / "run")
+    saved = json.loads((tmp_path / "run" / runs.RUN_FILE).read_text())["config"]
+    assert saved["demo_tuning"] == "tilted" and saved["demo_successes_only"] is True
+    assert resume_settings(tmp_path / "run")[2] == config
+
+
+def test_every_preset_names_a_teacher_tuning_that_exists():
+    assert {p.demo_tuning for p in PRESETS.values()} <= {None, *TUNINGS}
+    assert PRESETS["deploy-tilted"] == dataclasses.replace(PRESETS["deploy"], demo_tuning="tilted", demo_successes_only=True)
 
 
 def test_imitation_steps_between_updates_pull_the_policy_back_to_the_demonstrations(tmp_path):

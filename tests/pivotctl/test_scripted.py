@@ -8,7 +8,7 @@ from pivotctl.env import PivotEnv
 from pivotctl.robots.limits import cell_limits
 from pivotctl.rollout import rollout
 from pivotctl.scene import load_scene
-from pivotctl.scripted import JUMPING, SMOOTHED, ScriptedController, Tuning, loose_grip
+from pivotctl.scripted import JUMPING, SMOOTHED, TILTED, TUNINGS, ScriptedController, Tuning, loose_grip
 
 TARGETS = [-40.0, -31.0, -20.0, -12.0, -5.0, 0.0, 3.0, 9.0, 18.0, 27.0, 35.0, 40.0]
 
@@ -91,3 +91,58 @@ def test_believing_the_nominal_cell_drops_parts_the_oracle_pivots():
                 rollout(env, ScriptedController.for_env(env), t, seed=1)) for t in (-29.0, 21.0, 35.0)]
     assert all(oracle.success for _, oracle in results)
     assert sum(believing.dropped for believing, _ in results) >= 2
+
+
+def low_friction():
+    """The held-out friction: 0.6 sliding, below every cell training draws (0.68-1.02)."""
+    scene = load_scene()
+    return dataclasses.replace(scene, contact=dataclasses.replace(scene.contact, sliding=0.6))
+
+
+def test_the_tilted_tuning_tilts_far_targets_with_the_grip_closed_and_then_releases():
+    scene = load_scene()
+    env = PivotEnv(part="1", smoothing=cell_limits(scene))
+    controller = ScriptedController.for_env(env, tuning=TILTED)
+    obs, _ = env.reset(seed=0, options={"target": 33.0})
+    controller.reset(33.0)
+    actions = []
+    for _ in range(80):
+        actions.append(controller.act(obs))
+        obs, *_ = env.step(actions[-1])
+    tilt = [a for a in actions if a[1] == 1.0 and a[0] == pytest.approx(-33.0 / scene.arm.joint_limit_deg)]
+    assert len(tilt) >= 10 and all(a[1] == 1.0 for a in actions[:len(tilt)])
+    assert actions[len(tilt)][1] == pytest.approx(2 * loose_grip(scene, scene.part("1"), TILTED.release_margin) - 1)
+    near = ScriptedController.for_env(env, tuning=TILTED)
+    obs, _ = env.reset(seed=0, options={"target": 15.0})
+    near.reset(15.0)
+    assert near.act(obs)[1] == pytest.approx(2 * loose_grip(scene, scene.part("1"), TILTED.margin) - 1)
+
+
+def test_believing_the_nominal_friction_the_tilted_tuning_pivots_where_smoothed_stops_short():
+    """At +-39 deg the arm is at its joint limit; on friction 0.6 the smoothed grip, even set for the
+    true friction, leaves PyBullet's part 2 short of the zone, while the tilted part falls into it."""
+    real = low_friction()
+    env = PivotEnv(scene=real, part="2", backend="pybullet", smoothing=cell_limits(real))
+    for target in (-39.0, 39.0):
+        tilted = rollout(env, ScriptedController.for_env(env, believed=load_scene(), tuning=TILTED), target, seed=1000)
+        oracle = rollout(env, ScriptedController.for_env(env), target, seed=1000)
+        assert tilted.success and not tilted.dropped
+        assert not oracle.success and not oracle.dropped
+    env.close()
+
+
+@pytest.mark.parametrize(("backend", "part", "target"), [("mujoco", "1", 39.0), ("mujoco", "2", -33.0),
+                                                         ("pybullet", "2", 0.0), ("pybullet", "2", 9.0)])
+def test_the_tilted_tuning_holds_the_low_friction_part_that_the_smoothed_one_believing_nominal_drops(backend, part, target):
+    real = low_friction()
+    env = PivotEnv(scene=real, part=part, backend=backend, smoothing=cell_limits(real))
+    tilted = rollout(env, ScriptedController.for_env(env, believed=load_scene(), tuning=TILTED), target, seed=3)
+    smoothed = rollout(env, ScriptedController.for_env(env, believed=load_scene()), target, seed=3)
+    env.close()
+    assert tilted.success and not tilted.dropped
+    assert smoothed.dropped
+
+
+def test_the_tunings_have_names():
+    assert TUNINGS == {"jumping": JUMPING, "smoothed": SMOOTHED, "tilted": TILTED}
+    assert TILTED.tilt_from is not None and JUMPING.tilt_from is None and SMOOTHED.clamp_lead is None

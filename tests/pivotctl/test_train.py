@@ -103,6 +103,15 @@ def test_resume_refuses_more_evaluations_than_the_cap_before_it_trains(run_dir):
     assert runs.read_run_file(run_dir)["steps_done"] == before
 
 
+def test_resume_refuses_a_run_file_whose_teacher_is_unknown(copied):
+    run = runs.read_run_file(copied)
+    run["config"]["demo_tuning"] = "clairvoyant"
+    (copied / runs.RUN_FILE).write_text(json.dumps(run))
+    result = runner.invoke(app, ["train", "--resume", str(copied), "--steps", str(run["steps_done"] + 1024)])
+    assert result.exit_code == 2 and "teacher's tuning 'clairvoyant' is none of jumping, smoothed, tilted" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
+
+
 def test_an_error_during_training_checkpoints_and_reports_one_line(tmp_path, monkeypatch):
     from pivotctl.env import PivotEnv
 

@@ -93,9 +93,9 @@ PRESETS: dict[str, TrainConfig] = {
                               eval_every=50_000, eval_runs=4, eval_parts=("1", "2", "3")),
     "deploy": TrainConfig(demos=2000, demo_noise=(0.1, 0.01), demo_anchor=20, log_std_init=(-3.0, -4.5),
                           total_steps=50_000, eval_every=25_000, eval_runs=4, eval_parts=("1", "2", "3")),
-    "deploy-tilted": TrainConfig(demos=2000, demo_noise=(0.1, 0.01), demo_anchor=20, demo_tuning="tilted",
-                                 demo_successes_only=True, log_std_init=(-3.0, -4.5), total_steps=50_000,
-                                 eval_every=25_000, eval_runs=4, eval_parts=("1", "2", "3")),
+    "deploy-tilted": TrainConfig(demos=4000, demo_epochs=200, demo_noise=(0.1, 0.01), demo_anchor=20,
+                                 demo_tuning="tilted", demo_successes_only=True, log_std_init=(-3.0, -4.5),
+                                 total_steps=50_000, eval_every=25_000, eval_runs=4, eval_parts=("1", "2", "3")),
     "smoke": TrainConfig(
         n_envs=2, rollout_steps=512, batch_size=256, n_epochs=2, total_steps=2048, eval_every=1024, eval_runs=1,
         checkpoint_every=1024,
@@ -129,10 +129,11 @@ with 0.01). ``deploy-tilted``: the same recipe with the
 :data:`~pivotctl.scripted.TILTED` teacher, which knows the part but believes the nominal friction,
 as the policy must, and grips and tilts so as to hold parts below it; only the episodes it succeeds
 in are cloned (it times out at the joint limit in about one randomized cell in twelve, and those
-4000-step episodes were a fifth of the data). Seed 0 meets the first goal of issue 13 and holds 99.2% /
-96.7% (MuJoCo / PyBullet) of the parts at a sliding friction of 0.6, where ``deploy`` drops them (74.4% /
-46.4%); seed 1 drops parts at small targets (83.6% of the first goal's runs), so the recipe is not yet
-reliable across seeds (README, "A deployable learned policy"). ``smoke``: a few thousand
+4000-step episodes were a fifth of the data). It clones 4000 demonstrations in 200 epochs (with 2000
+in 100, seed 1 reached 83.6% on issue 13's first goal). Seeds 0 and 1 meet that goal (99.4%, 99.2%) and seed
+2 does not (95.9%: it drops part 2 at small targets); seed 0 holds 99.2% / 95.6% (MuJoCo / PyBullet) of
+the parts at a sliding friction of 0.6, where ``deploy`` drops them (74.4% / 46.4%). Not yet reliable
+enough across seeds to make the example (README, "A deployable learned policy"). ``smoke``: a few thousand
 steps with tiny rollouts, to check the whole pipeline in seconds."""
 
 EVAL_TARGETS: tuple[float, ...] = (-40.0, -30.0, -20.0, -10.0, 0.0, 10.0, 20.0, 30.0, 40.0)

@@ -92,7 +92,9 @@ def test_a_run_records_its_teacher_and_resumes_with_it(tmp_path):
 
 def test_every_preset_names_a_teacher_tuning_that_exists():
     assert {p.demo_tuning for p in PRESETS.values()} <= {None, *TUNINGS}
-    assert PRESETS["deploy-tilted"] == dataclasses.replace(PRESETS["deploy"], demo_tuning="tilted", demo_successes_only=True)
+    tilted = dataclasses.replace(PRESETS["deploy"], demo_tuning="tilted", demo_successes_only=True, demos=4000,
+                                 demo_epochs=200)
+    assert PRESETS["deploy-tilted"] == tilted
 
 
 def test_imitation_steps_between_updates_pull_the_policy_back_to_the_demonstrations(tmp_path):

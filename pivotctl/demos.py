@@ -17,6 +17,8 @@ import numpy as np
 import torch
 from stable_baselines3 import PPO
 
+from pivotctl import rules
+from pivotctl.rules import ObservationMode
 from pivotctl.runs import EnvSpec
 from pivotctl.scripted import ScriptedController, Tuning
 
@@ -66,28 +68,70 @@ def collect(spec: EnvSpec, episodes: int, seed: int, noise: tuple[float, float] 
     return np.array(observations), np.array(actions)
 
 
+def command_noise(mode: ObservationMode, std: tuple[float, float]) -> np.ndarray | None:
+    """Noise per element of ``mode``'s observation: ``std`` (arm, grip) on the action last sent, 0 elsewhere;
+    None if ``mode`` has no such elements or ``std`` is zero.
+
+    The teacher's grip stays constant for many steps at a time, so in its demonstrations the grip last
+    sent predicts the next one almost exactly, and a clone learns to copy it: where its output then
+    differs a little from its input, the difference feeds back, and the grip jumped between open and
+    half closed every few steps from the first step of an episode (drops at targets of +-1..3 deg).
+    The teacher itself never reads that input, so noise on it leaves its labels right.
+    """
+    names = [field["name"] for field in rules.observation_layout(mode)]
+    if "grip_command" not in names or not any(std):
+        return None
+    noise = np.zeros(len(names), dtype=np.float32)
+    noise[names.index("arm_command")], noise[names.index("grip_command")] = std
+    return noise
+
+
 class Imitation:
     """Regression of a PPO policy's mean action onto demonstrated actions (mean squared error).
 
     :meth:`fit` clones the demonstrations before PPO starts; :meth:`steps` takes a few minibatch steps
     between PPO updates, which keeps PPO from drifting away from what it imitated (the demonstration
     term of DAPG, Rajeswaran et al. 2018, applied as separate steps).
+
+    With ``grip_expectile`` above 0.5 the grip's squared error is expectile regression (Newey and
+    Powell 1987): a clone looser than the teacher costs ``grip_expectile / (1 - grip_expectile)`` times
+    what an equally tighter one does, so that where it cannot follow the teacher (the step from a loose
+    grip to the clamp) it errs on the side that slows the part rather than the one that drops it.
+    At 0.5 the loss is the plain mean squared error.
+
+    ``observation_noise`` (a standard deviation per observation element) is added to each minibatch's
+    observations, not to the actions they are labelled with: on the action last sent it breaks the
+    shortcut of copying it (:func:`command_noise`).
     """
 
     def __init__(self, model: PPO, observations: np.ndarray, actions: np.ndarray, learning_rate: float = 1e-3,
-                 seed: int = 0) -> None:
+                 seed: int = 0, grip_expectile: float = 0.5, observation_noise: np.ndarray | None = None) -> None:
+        if not 0.0 < grip_expectile < 1.0:
+            raise ValueError(f"the grip's expectile must lie strictly between 0 and 1, not {grip_expectile}")
         self.policy = model.policy
         self.observations = torch.as_tensor(observations, dtype=torch.float32)
         self.actions = torch.as_tensor(np.clip(actions, -1.0, 1.0), dtype=torch.float32)
+        self.grip_expectile = grip_expectile
+        self.observation_noise = None if observation_noise is None else torch.as_tensor(observation_noise,
+                                                                                         dtype=torch.float32)
         parameters = [*self.policy.mlp_extractor.policy_net.parameters(), *self.policy.action_net.parameters()]
         self.optimizer = torch.optim.Adam(parameters, lr=learning_rate)
         self.generator = torch.Generator().manual_seed(seed)
 
+    def loss(self, predicted: torch.Tensor, wanted: torch.Tensor) -> torch.Tensor:
+        """Mean squared error of ``[arm, grip]`` actions, the grip's weighted by the side it errs on."""
+        residual = wanted - predicted
+        weight = torch.ones_like(residual)
+        looser = residual[:, 1] > 0  # the grip action grows as the fingers close
+        weight[:, 1] = torch.where(looser, 2.0 * self.grip_expectile, 2.0 * (1.0 - self.grip_expectile))
+        return (weight * residual ** 2).mean()
+
     def _step(self, batch: torch.Tensor) -> float:
-        policy = self.policy
-        latent = policy.mlp_extractor.forward_actor(policy.extract_features(self.observations[batch],
-                                                                            policy.pi_features_extractor))
-        loss = torch.nn.functional.mse_loss(policy.action_net(latent), self.actions[batch])
+        policy, observations = self.policy, self.observations[batch]
+        if self.observation_noise is not None:
+            observations = observations + torch.randn(observations.shape, generator=self.generator) * self.observation_noise
+        latent = policy.mlp_extractor.forward_actor(policy.extract_features(observations, policy.pi_features_extractor))
+        loss = self.loss(policy.action_net(latent), self.actions[batch])
         self.optimizer.zero_grad()
         loss.backward()
         self.optimizer.step()

@@ -50,6 +50,13 @@ class TrainConfig:
     env's setpoint stream (``smoothed`` through ruckig, ``jumping`` otherwise)."""
     demo_successes_only: bool = False
     """Clone only the demonstrations in which the teacher succeeds."""
+    demo_command_noise: tuple[float, float] = (0.0, 0.0)
+    """Standard deviation of the noise on the observed action last sent (arm, grip) when cloning, with the
+    labels left clean (:func:`pivotctl.demos.command_noise`); only the ``command`` and ``integral``
+    observations have that input."""
+    demo_grip_expectile: float = 0.5
+    """Expectile of the grip in the cloning loss, in (0, 1): above 0.5 a grip looser than the teacher's
+    costs more than one as much tighter (:class:`pivotctl.demos.Imitation`); 0.5: mean squared error."""
     demo_anchor: int = 0
     """Imitation minibatch steps on the demonstrations after each PPO update (0: none). Without them
     PPO lost a 97% cloned randomized policy within 100 000 steps (to 70%) even at a learning rate of
@@ -91,11 +98,10 @@ PRESETS: dict[str, TrainConfig] = {
     "smoothed": TrainConfig(demos=180, log_std_init=(-1.5, -3.0)),
     "randomized": TrainConfig(demos=600, demo_anchor=20, log_std_init=(-3.0, -4.5), total_steps=300_000,
                               eval_every=50_000, eval_runs=4, eval_parts=("1", "2", "3")),
-    "deploy": TrainConfig(demos=2000, demo_noise=(0.1, 0.01), demo_anchor=20, log_std_init=(-3.0, -4.5),
+    "deploy": TrainConfig(demos=4000, demo_epochs=200, demo_noise=(0.1, 0.01), demo_anchor=20, demo_tuning="tilted",
+                          demo_successes_only=True, demo_command_noise=(0.0, 0.2), demo_grip_expectile=0.75,
+                          log_std_init=(-3.0, -4.5),
                           total_steps=50_000, eval_every=25_000, eval_runs=4, eval_parts=("1", "2", "3")),
-    "deploy-tilted": TrainConfig(demos=4000, demo_epochs=200, demo_noise=(0.1, 0.01), demo_anchor=20,
-                                 demo_tuning="tilted", demo_successes_only=True, log_std_init=(-3.0, -4.5),
-                                 total_steps=50_000, eval_every=25_000, eval_runs=4, eval_parts=("1", "2", "3")),
     "smoke": TrainConfig(
         n_envs=2, rollout_steps=512, batch_size=256, n_epochs=2, total_steps=2048, eval_every=1024, eval_runs=1,
         checkpoint_every=1024,
@@ -117,23 +123,19 @@ and ``--observation part``: the policy imitates 600 noisy scripted episodes in r
 PPO explores little (arm 0.05, grip 0.011: with more, nearly every training episode dropped the
 part) and imitation steps between its updates hold it near the demonstrations; evaluated on parts
 1-3. ``deploy``: for ``--observation integral --smoothing ruckig --backend mujoco,pybullet``, the policy
-trained as it is deployed: it distils the scripted teacher (which knows the part each randomized
-cell holds) from 2000 demonstrations on both simulators, then PPO fine-tunes it for 50 000 steps with
-imitation steps between updates. Given the error's integral, the clone alone pivots every part to every
-target of the periodic evaluation; longer PPO cost PyBullet's light part 2 its grip (seed 2: 98.0% of
-fine off-grid targets in PyBullet after 50 000 steps, 88.7% after 300 000, while MuJoCo's periodic
-evaluation stayed at 100%). The grip's demonstration noise is 0.01 rather than 0.03: part 2, the
-lightest, drops in PyBullet once its grip is 0.02 looser than the teacher's, and with noise of 0.03 on
-the grip the clone of seed 0 dropped it at +1 to +5 deg (95.8% of the fine off-grid targets; 99.7%
-with 0.01). ``deploy-tilted``: the same recipe with the
-:data:`~pivotctl.scripted.TILTED` teacher, which knows the part but believes the nominal friction,
-as the policy must, and grips and tilts so as to hold parts below it; only the episodes it succeeds
-in are cloned (it times out at the joint limit in about one randomized cell in twelve, and those
-4000-step episodes were a fifth of the data). It clones 4000 demonstrations in 200 epochs (with 2000
-in 100, seed 1 reached 83.6% on issue 13's first goal). Seeds 0 and 1 meet that goal (99.4%, 99.2%) and seed
-2 does not (95.9%: it drops part 2 at small targets); seed 0 holds 99.2% / 95.6% (MuJoCo / PyBullet) of
-the parts at a sliding friction of 0.6, where ``deploy`` drops them (74.4% / 46.4%). Not yet reliable
-enough across seeds to make the example (README, "A deployable learned policy"). ``smoke``: a few thousand
+trained as it is deployed: it distils the :data:`~pivotctl.scripted.TILTED` teacher, which knows the
+part each randomized cell holds but believes the nominal friction, as the policy must, and grips and
+tilts so as to hold parts below it. It clones the 4000 demonstrations (half on each simulator) that
+the teacher succeeds in (it times out at the joint limit in about one randomized cell in twelve, and
+those 4000-step episodes were a fifth of the data) in 200 epochs, then PPO fine-tunes it for 50 000
+steps with imitation steps between updates. Two changes to the cloning made it hold across seeds
+(with the plain squared error one seed in three dropped part 2, the lightest, at small targets):
+noise of 0.2 on the observed grip last sent, since a clone that copies it feeds its own error back
+(:func:`~pivotctl.demos.command_noise`), and the grip's error as an expectile of 0.75, since a grip
+a little too loose drops the part and one a little too firm only slows it. The grip's demonstration
+noise is 0.01: part 2 drops in PyBullet once its grip is 0.02 looser than the teacher's. Longer PPO
+cost PyBullet's light part 2 its grip (an earlier recipe: 98.0% of fine off-grid targets after
+50 000 steps, 88.7% after 300 000). Measured in the README, "A deployable learned policy". ``smoke``: a few thousand
 steps with tiny rollouts, to check the whole pipeline in seconds."""
 
 EVAL_TARGETS: tuple[float, ...] = (-40.0, -30.0, -20.0, -10.0, 0.0, 10.0, 20.0, 30.0, 40.0)

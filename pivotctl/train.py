@@ -117,11 +117,13 @@ def resume_settings(run_dir: Path) -> tuple[EnvSpec, str, TrainConfig, int]:
         raise RunError(f"{run_dir} has no checkpoint to resume from{hint}")
     try:
         saved = run["config"]
-        tuples = {key: tuple(saved[key]) for key in ("net_arch", "log_std_init", "demo_noise", "eval_parts", "train_backends")
-                  if saved.get(key) is not None}
+        listed = ("net_arch", "log_std_init", "demo_noise", "demo_command_noise", "eval_parts", "train_backends")
+        tuples = {key: tuple(saved[key]) for key in listed if saved.get(key) is not None}
         config = TrainConfig(**(saved | tuples))
         if config.demo_tuning is not None and config.demo_tuning not in TUNINGS:
             raise ValueError(f"its teacher's tuning {config.demo_tuning!r} is none of {', '.join(TUNINGS)}")
+        if not 0.0 < config.demo_grip_expectile < 1.0:
+            raise ValueError(f"its grip expectile {config.demo_grip_expectile!r} is not strictly between 0 and 1")
         return runs.env_spec(run), run["preset"], config, int(run["seed"])
     except (KeyError, TypeError, ValueError) as exc:
         raise RunError(f"{run_dir}/{runs.RUN_FILE} does not describe a training run: {exc}") from None
@@ -229,7 +231,8 @@ def _train(spec: EnvSpec, preset: str, config: TrainConfig, seed: int, run_dir: 
                                                   backends=config.train_backends, on_episode=advance,
                                                   tuning=None if config.demo_tuning is None else TUNINGS[config.demo_tuning],
                                                   successes_only=config.demo_successes_only)
-        imitation = demos.Imitation(model, observations, actions, seed=seed)
+        imitation = demos.Imitation(model, observations, actions, seed=seed, grip_expectile=config.demo_grip_expectile,
+                                    observation_noise=demos.command_noise(spec.observation, config.demo_command_noise))
         if not resume:
             with phase(console, "imitation epochs", config.demo_epochs) as advance:
                 loss = imitation.fit(epochs=config.demo_epochs, on_epoch=advance)

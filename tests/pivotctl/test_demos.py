@@ -4,12 +4,14 @@ import dataclasses
 import json
 
 import numpy as np
+import pytest
 import torch
 
 from pivotctl import runs
-from pivotctl.demos import Imitation, collect
+from pivotctl.demos import Imitation, collect, command_noise
 from pivotctl.presets import PRESETS, preset
 from pivotctl.robots.limits import cell_limits
+from pivotctl.rules import observation_layout
 from pivotctl.scene import load_scene, scene_to_dict
 from pivotctl.scripted import TILTED, TUNINGS
 from pivotctl.train import _new_model, _vec_env, resume_settings, train
@@ -92,9 +94,49 @@ def test_a_run_records_its_teacher_and_resumes_with_it(tmp_path):
 
 def test_every_preset_names_a_teacher_tuning_that_exists():
     assert {p.demo_tuning for p in PRESETS.values()} <= {None, *TUNINGS}
-    tilted = dataclasses.replace(PRESETS["deploy"], demo_tuning="tilted", demo_successes_only=True, demos=4000,
-                                 demo_epochs=200)
-    assert PRESETS["deploy-tilted"] == tilted
+    assert PRESETS["deploy"].demo_tuning == "tilted" and PRESETS["deploy"].demo_successes_only
+
+
+def _imitation(tmp_path, grip_expectile: float = 0.5, observations=None, actions=None, noise=None) -> Imitation:
+    config = preset("smoke")
+    model = _new_model(_vec_env(SMOOTHED, config, 0), config, 0, tmp_path)
+    if observations is None:
+        observations, actions = np.zeros((1, 8)), np.zeros((1, 2))
+    return Imitation(model, observations, actions, seed=0, grip_expectile=grip_expectile, observation_noise=noise)
+
+
+def test_the_grip_expectile_makes_a_looser_grip_cost_more_than_an_equally_tighter_one(tmp_path):
+    imitation = _imitation(tmp_path, grip_expectile=0.9)
+    wanted = torch.tensor([[0.0, 0.5]])
+    looser, tighter = imitation.loss(torch.tensor([[0.0, 0.4]]), wanted), imitation.loss(torch.tensor([[0.0, 0.6]]), wanted)
+    assert float(looser / tighter) == pytest.approx(9.0)
+    arm_low, arm_high = imitation.loss(torch.tensor([[-0.1, 0.5]]), wanted), imitation.loss(torch.tensor([[0.1, 0.5]]), wanted)
+    assert float(arm_low) == pytest.approx(float(arm_high))  # the arm's error stays symmetric
+
+
+def test_at_an_expectile_of_one_half_the_loss_is_the_mean_squared_error(tmp_path):
+    imitation = _imitation(tmp_path)
+    predicted, wanted = torch.tensor([[0.2, -0.3], [0.5, 0.9]]), torch.tensor([[0.1, 0.4], [-0.2, 1.0]])
+    assert float(imitation.loss(predicted, wanted)) == pytest.approx(float(torch.nn.functional.mse_loss(predicted, wanted)))
+
+
+@pytest.mark.parametrize("expectile", [0.0, 1.0, -0.2])
+def test_an_expectile_outside_the_open_unit_interval_is_refused(tmp_path, expectile):
+    with pytest.raises(ValueError, match="strictly between 0 and 1"):
+        _imitation(tmp_path, grip_expectile=expectile)
+
+
+def test_a_clone_fitted_with_a_high_grip_expectile_grips_tighter_than_the_teacher_where_it_misses(tmp_path):
+    observations, actions = collect(SMOOTHED, 2, seed=1)
+
+    def grip_bias(expectile: float) -> float:
+        torch.manual_seed(0)
+        imitation = _imitation(tmp_path, expectile, observations, actions)
+        imitation.fit(epochs=30, batch_size=64)
+        predicted, _ = imitation.policy.predict(observations, deterministic=True)
+        return float(np.mean(predicted[:, 1] - actions[:, 1]))
+
+    assert grip_bias(0.9) > grip_bias(0.5) + 0.05
 
 
 def test_imitation_steps_between_updates_pull_the_policy_back_to_the_demonstrations(tmp_path):
@@ -118,3 +160,33 @@ def test_a_run_with_an_imitation_anchor_resumes(tmp_path):
     longer = dataclasses.replace(config, total_steps=config.total_steps + 1024)
     resumed = train(spec, "smoke", longer, seed=0, run_dir=tmp_path / "run", resume=True)
     assert first.status == resumed.status == "finished" and resumed.steps_done > first.steps_done
+
+
+def test_command_noise_falls_on_the_action_last_sent_and_nowhere_else():
+    names = [field["name"] for field in observation_layout("integral")]
+    noise = command_noise("integral", (0.05, 0.2))
+    assert noise[names.index("arm_command")] == pytest.approx(0.05)
+    assert noise[names.index("grip_command")] == pytest.approx(0.2)
+    assert np.count_nonzero(noise) == 2
+    assert command_noise("full", (0.05, 0.2)) is None  # no such input
+    assert command_noise("integral", (0.0, 0.0)) is None
+
+
+def test_noise_on_an_input_that_copies_the_label_teaches_the_clone_not_to_copy_it(tmp_path):
+    rng = np.random.default_rng(0)
+    observations = rng.uniform(-1.0, 1.0, (4000, 8)).astype(np.float32)
+    observations[:, 7] = observations[:, 0]  # a last-sent action that equals the next one, as a held grip does
+    actions = np.stack([np.zeros(4000), 0.8 * observations[:, 0]], axis=1).astype(np.float32)
+
+    def gain(noise: np.ndarray | None) -> float:
+        torch.manual_seed(0)
+        imitation = _imitation(tmp_path, 0.5, observations, actions, noise)
+        imitation.fit(epochs=20, batch_size=256)
+        policy, probe = imitation.policy, torch.zeros((1, 8), requires_grad=True)
+        latent = policy.mlp_extractor.forward_actor(policy.extract_features(probe, policy.pi_features_extractor))
+        grip = policy.action_net(latent)
+        return float(torch.autograd.grad(grip[0, 1], probe)[0][0, 7])
+
+    noise = np.zeros(8, dtype=np.float32)
+    noise[7] = 0.3
+    assert abs(gain(noise)) < abs(gain(None)) / 3

@@ -112,6 +112,16 @@ def test_resume_refuses_a_run_file_whose_teacher_is_unknown(copied):
     assert len(result.stderr.strip().splitlines()) == 1
 
 
+@pytest.mark.parametrize("expectile", [0.0, 1.5])
+def test_resume_refuses_a_run_file_whose_grip_expectile_is_out_of_range(copied, expectile):
+    run = runs.read_run_file(copied)
+    run["config"]["demo_grip_expectile"] = expectile
+    (copied / runs.RUN_FILE).write_text(json.dumps(run))
+    result = runner.invoke(app, ["train", "--resume", str(copied), "--steps", str(run["steps_done"] + 1024)])
+    assert result.exit_code == 2 and f"grip expectile {expectile} is not strictly between 0 and 1" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
+
+
 def test_an_error_during_training_checkpoints_and_reports_one_line(tmp_path, monkeypatch):
     from pivotctl.env import PivotEnv
 

@@ -124,6 +124,9 @@ def resume_settings(run_dir: Path) -> tuple[EnvSpec, str, TrainConfig, int]:
             raise ValueError(f"its teacher's tuning {config.demo_tuning!r} is none of {', '.join(TUNINGS)}")
         if not 0.0 < config.demo_grip_expectile < 1.0:
             raise ValueError(f"its grip expectile {config.demo_grip_expectile!r} is not strictly between 0 and 1")
+        noise = config.demo_command_noise
+        if len(noise) != 2 or not all(isinstance(v, int | float) and math.isfinite(v) and v >= 0 for v in noise):
+            raise ValueError(f"its command noise {list(noise)!r} is not two standard deviations (arm, grip)")
         return runs.env_spec(run), run["preset"], config, int(run["seed"])
     except (KeyError, TypeError, ValueError) as exc:
         raise RunError(f"{run_dir}/{runs.RUN_FILE} does not describe a training run: {exc}") from None

@@ -122,6 +122,16 @@ def test_resume_refuses_a_run_file_whose_grip_expectile_is_out_of_range(copied, 
     assert len(result.stderr.strip().splitlines()) == 1
 
 
+@pytest.mark.parametrize("noise", [[0.1], [0.0, -0.2], ["a", "b"], [0.0, float("inf")]])
+def test_resume_refuses_a_run_file_whose_command_noise_is_not_two_deviations(copied, noise):
+    run = runs.read_run_file(copied)
+    run["config"]["demo_command_noise"] = noise
+    (copied / runs.RUN_FILE).write_text(json.dumps(run))
+    result = runner.invoke(app, ["train", "--resume", str(copied), "--steps", str(run["steps_done"] + 1024)])
+    assert result.exit_code == 2 and "is not two standard deviations (arm, grip)" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
+
+
 def test_an_error_during_training_checkpoints_and_reports_one_line(tmp_path, monkeypatch):
     from pivotctl.env import PivotEnv
 

@@ -44,6 +44,7 @@ from pivotctl import caps, jsonout
 from pivotctl.errors import InputError
 from pivotctl.presets import PRESETS, TrainConfig, too_many_intervals
 from pivotctl.presets import preset as make_preset
+from pivotctl.scripted import TUNINGS
 
 if TYPE_CHECKING:
     from pivotctl.evaluation import Summary
@@ -73,10 +74,11 @@ RANGES: dict[str, tuple[float, float]] = {
     "net_arch": (1, caps.NETWORK_WIDTH_MAX), "log_std_init": (-20, 2), "demos": (0, caps.DEMOS_MAX),
     "demo_epochs": (1, caps.EPOCHS_MAX), "demo_noise": (0, 1), "demo_anchor": (0, caps.EPOCHS_MAX),
     "eval_every": (1, caps.TRAIN_STEPS_MAX), "eval_runs": (1, caps.RUNS_PER_CELL_MAX),
-    "checkpoint_every": (1, caps.TRAIN_STEPS_MAX),
+    "checkpoint_every": (1, caps.TRAIN_STEPS_MAX), "demo_command_noise": (0, 1), "demo_grip_expectile": (0.01, 0.99),
 }
-"""Inclusive range of each numeric setting (of each item, for a list); the counts are capped as ``pivotctl train``'s."""
-CHOICES = {"lr_schedule": ("constant", "linear")}
+"""Inclusive range of each numeric setting (of each item, for a list); the counts are capped as ``pivotctl train``'s.
+The grip's expectile must lie strictly between 0 and 1 (:class:`pivotctl.demos.Imitation`)."""
+CHOICES = {"lr_schedule": ("constant", "linear"), "demo_tuning": tuple(TUNINGS)}
 
 
 Outcome = tuple[bool, str | None]

@@ -485,6 +485,10 @@ for name, text in (("malformed TOML", "preset = \n"), ("unknown key", TUNE + "no
                    ("demonstrations with torque",
                     TUNE.replace("[search]", '[env]\nactuator = "torque"\n[train]\ndemos = 20\n[search]')),
                    ("steps beyond the cap", TUNE.replace("1024", "1_000_000_000")),
+                   ("an unknown teacher", TUNE + 'demo_tuning = ["clairvoyant"]\n'),
+                   ("a grip expectile of 1", TUNE + "demo_grip_expectile = [0.5, 1.0]\n"),
+                   ("a negative command noise",
+                    TUNE.replace("[search]", "[train]\ndemo_command_noise = [0.0, -0.2]\n[search]")),
                    ("binary", "\x00\xff")):
     add("tune", "tune.toml", "--out", "exp", files={"tune.toml": text}, id=f"tune file: {name}")
 add("tune", "missing.toml", id="tune file missing")

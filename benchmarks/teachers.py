@@ -24,13 +24,15 @@ import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 
+from deploy_policy import TARGETS as DEPLOY_TARGETS  # benchmarks/ is on the path
+
 from pivotctl.env import PivotEnv
 from pivotctl.robots.limits import cell_limits
 from pivotctl.rollout import rollout
 from pivotctl.scene import load_scene
 from pivotctl.scripted import SMOOTHED, TILTED, ScriptedController
 
-TARGETS = (-39, -33, -27, -21, -15, -9, -5, -3, -1, 1, 3, 5, 9, 15, 21, 27, 33, 39)
+TARGETS = tuple(float(t) for t in DEPLOY_TARGETS.split(","))
 """The off-grid targets of `benchmarks/deploy_policy.py`."""
 CELLS = {"nominal": (None, ("1", "2", "3")), "friction 0.6": ("examples/held_out.toml", ("1", "2", "3", "4"))}
 NOMINAL = "examples/part4.toml"

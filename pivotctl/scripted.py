@@ -167,7 +167,8 @@ class ScriptedController:
         """Whether to clamp now: the error within half the success band, or with a clamp lead, the
         error predicted that far ahead, or the target crossed since the last step."""
         error, lead = f["error"], self.tuning.clamp_lead
-        if abs(error) <= 0.5 * band or lead is None:
-            return abs(error) <= 0.5 * band
+        in_zone = abs(error) <= 0.5 * band
+        if in_zone or lead is None:
+            return in_zone
         crossed = self.last_error is not None and np.sign(error) != np.sign(self.last_error)
         return abs(error + f["part_velocity"] * lead) <= 0.5 * band or bool(crossed)

@@ -193,7 +193,11 @@ def test_sigint_while_collecting_demonstrations_says_nothing_was_kept(tmp_path):
     time.sleep(1.0)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130, err
+    # 130, or killed by SIGINT, which a shell also reports as 130: under ``python -m`` (as here, not the
+    # console script), an interrupt raised inside a string that Python exec()s (a dataclass's generated
+    # __init__ in a lazy torch import, say) makes CPython end the process by SIGINT at exit even though
+    # pivotctl handled it (seen once in about ten runs under load; reproduced with a three-line module).
+    assert proc.returncode in (130, -signal.SIGINT), err
     said = f"pivotctl: interrupted before training began; nothing was kept ({out} holds no run)"
     assert err.strip().splitlines()[-1] == said
     assert "Traceback" not in err and not out.exists()

@@ -10,8 +10,11 @@ ruckig smoothing (as a robot receives setpoints), on both simulators, parts 1-3,
   friction), the fair baseline;
 - the scripted controller given the true cell (the oracle).
 
-Prints success per controller, cell and backend, the learned policy's lead over the scripted
-controller that believes the nominal cell, and a markdown table; draws the paper's Fig. 4 for the
+Prints success per controller, cell and backend; the learned policy's lead over the scripted
+controller that believes the nominal cell over all cells, over those whose nominal grip is too loose
+(:func:`load_factor` above 1) and the others, and on each simulator over the cells where that belief
+costs the scripted controller (:data:`COSTS`), with the smallest lead among them; and a markdown
+table; draws the paper's Fig. 4 for the
 mismatched cells (``--plot``, default ``model_mismatch.png`` in the results folder): a panel per cell
 and simulator, four to a row (each cell's MuJoCo and PyBullet panels side by side), each controller's
 final error against target (mean and standard deviation over the runs and parts, pooled from the
@@ -48,9 +51,34 @@ CELLS: dict[str, dict[str, float]] = {
     "parts x1.3 wide": {"width": 1.3},
     "gains x0.75": {"arm_kp": 0.75, "gripper_kp": 0.75},
     "heavy on low friction": {"mass": 1.3, "sliding": 0.75},
+    "friction x0.6": {"sliding": 0.6, "torsional": 0.6},
+    "friction x1.5": {"sliding": 1.5, "torsional": 1.5},
+    "parts x1.7 mass": {"mass": 1.7},
+    "parts x0.5 mass": {"mass": 0.5},
+    "parts x0.7 wide": {"width": 0.7},
+    "finger gain x0.6": {"gripper_kp": 0.6},
+    "finger gain x1.5": {"gripper_kp": 1.5},
+    "arm gain x0.6": {"arm_kp": 0.6},
+    "arm gain x1.5": {"arm_kp": 1.5},
+    "light on high friction": {"mass": 0.7, "sliding": 1.4},
 }
 """Factors on the nominal cell (training ranges: mass 0.4-1.6, width 0.8-1.9, sliding 0.8-1.2,
-torsional 0.5-2, gains 0.8-1.2)."""
+torsional 0.5-2, gains 0.8-1.2). The first seven are the benchmark's first version (mildly off); the
+other ten take each quantity further, in both directions, beyond the training ranges."""
+
+
+def load_factor(factors: dict[str, float]) -> float:
+    """How much firmer a grip the cell needs than the nominal one: the slide-out force grows with the
+    mass over the sliding friction, and the finger servo's force with its gain
+    (:func:`pivotctl.scripted.loose_grip`). Above 1, a grip set for the nominal cell is too loose."""
+    return factors.get("mass", 1.0) / (factors.get("sliding", 1.0) * factors.get("gripper_kp", 1.0))
+
+
+COSTS = 0.10
+"""Believing the nominal cell costs the scripted controller, in a cell on one simulator, where it succeeds
+this much less often there than the oracle. In those cells the model is wrong in a way that matters; in
+the others (a grip set too firm, an arm gain or width it does not use) its push and its margin absorb the
+error, and any lead there says more about which cells were drawn than about the policy."""
 BACKEND_NAMES = {"mujoco": "MuJoCo", "pybullet": "PyBullet"}
 """One per controller, apart from the drop marker's red and the success zone's green."""
 DODGE = 1.0
@@ -111,8 +139,8 @@ def main() -> None:
         "scripted believing nominal": ["--controller", "scripted", "--controller-scene", str(nominal)],
         "scripted oracle": ["--controller", "scripted"],
     }
-    table = ["| cell | " + " | ".join(f"{c} MuJoCo | {c} PyBullet" for c in controllers) + " |",
-             "| --- |" + " --- | --- |" * len(controllers)]
+    table = ["| cell | load | " + " | ".join(f"{c} MuJoCo | {c} PyBullet" for c in controllers) + " |",
+             "| --- | --- |" + " --- | --- |" * len(controllers)]
     totals: dict[str, dict[str, list[float]]] = {c: {"mujoco": [], "pybullet": []} for c in controllers}
     reports: dict[str, dict[str, dict]] = {}
     for name in chosen:
@@ -132,13 +160,26 @@ def main() -> None:
                   + "; per part " + ", ".join(f"{p} {v:.0%}" for p, v in report["summary"]["per_part"].items())
                   + f" ({time.perf_counter() - start:.0f} s)")
             row += [f"{per_backend['mujoco']:.1%}", f"{per_backend['pybullet']:.1%}"]
-        table.append(f"| {name} | " + " | ".join(row) + " |")
+        table.append(f"| {name} | {load_factor(CELLS[name]):.2f} | " + " | ".join(row) + " |")
     print("overall (mean over cells):")
     for label, by_backend in totals.items():
         print(f"  {label}: " + ", ".join(f"{b} {sum(v) / len(v):.1%}" for b, v in by_backend.items()))
-    learned, believing = totals["learned (told nominal)"], totals["scripted believing nominal"]
-    print("learned lead over scripted believing nominal: " + ", ".join(
-        f"{b} {100 * (sum(learned[b]) - sum(believing[b])) / len(learned[b]):+.1f} pp" for b in learned))
+    learned, believing, oracle = (totals[label] for label in controllers)
+    subsets = [("all cells", lambda f: True), ("the cells where the nominal grip is too loose", lambda f: load_factor(f) > 1),
+               ("the others", lambda f: load_factor(f) <= 1)]
+    for title, keep in subsets:
+        picked = [i for i, name in enumerate(chosen) if keep(CELLS[name])]
+        if picked:
+            print(f"learned lead over scripted believing nominal, {title} ({len(picked)}): " + ", ".join(
+                f"{b} {100 * sum(learned[b][i] - believing[b][i] for i in picked) / len(picked):+.1f} pp" for b in learned))
+    for backend in learned:
+        leads = {chosen[i]: 100 * (learned[backend][i] - believing[backend][i]) for i in range(len(chosen))
+                 if oracle[backend][i] - believing[backend][i] >= COSTS}
+        if leads:
+            worst = min(leads, key=leads.__getitem__)
+            print(f"learned lead over scripted believing nominal where that belief costs it at least {COSTS:.0%} of the "
+                  f"oracle's success, {backend} ({len(leads)} cells: {', '.join(leads)}): "
+                  f"{sum(leads.values()) / len(leads):+.1f} pp, the smallest {leads[worst]:+.1f} pp ({worst})")
     print("\n".join(table))
     print(f"results in {work}")
     out = args.plot or work / "model_mismatch.png"

@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import math
+import reprlib
 import shutil
 import time
 from collections.abc import Callable, Iterator
@@ -28,7 +29,7 @@ from stable_baselines3.common.callbacks import CallbackList
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
-from pivotctl import demos, runs, sb3zip
+from pivotctl import demos, runs, sb3zip, settings
 from pivotctl.callbacks import (
     Checkpoint,
     DemoAnchor,
@@ -117,16 +118,10 @@ def resume_settings(run_dir: Path) -> tuple[EnvSpec, str, TrainConfig, int]:
         raise RunError(f"{run_dir} has no checkpoint to resume from{hint}")
     try:
         saved = run["config"]
-        listed = ("net_arch", "log_std_init", "demo_noise", "demo_command_noise", "eval_parts", "train_backends")
-        tuples = {key: tuple(saved[key]) for key in listed if saved.get(key) is not None}
-        config = TrainConfig(**(saved | tuples))
-        if config.demo_tuning is not None and config.demo_tuning not in TUNINGS:
-            raise ValueError(f"its teacher's tuning {config.demo_tuning!r} is none of {', '.join(TUNINGS)}")
-        if not 0.0 < config.demo_grip_expectile < 1.0:
-            raise ValueError(f"its grip expectile {config.demo_grip_expectile!r} is not strictly between 0 and 1")
-        noise = config.demo_command_noise
-        if len(noise) != 2 or not all(isinstance(v, int | float) and math.isfinite(v) and v >= 0 for v in noise):
-            raise ValueError(f"its command noise {list(noise)!r} is not two standard deviations (arm, grip)")
+        if not isinstance(saved, dict):
+            raise TypeError(f"its config is not a table of settings, got {reprlib.repr(saved)}")
+        checked = {key: settings.check(f"config.{key}", key, value) for key, value in saved.items()}
+        config = TrainConfig(**{key: tuple(v) if isinstance(v, list) else v for key, v in checked.items()})
         return runs.env_spec(run), run["preset"], config, int(run["seed"])
     except (KeyError, TypeError, ValueError) as exc:
         raise RunError(f"{run_dir}/{runs.RUN_FILE} does not describe a training run: {exc}") from None

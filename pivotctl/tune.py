@@ -33,18 +33,15 @@ import reprlib
 import shutil
 import statistics
 import threading
-import types
-import typing
 from collections.abc import Collection, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from pivotctl import caps, jsonout
+from pivotctl import caps, jsonout, settings
 from pivotctl.errors import InputError
 from pivotctl.presets import PRESETS, TrainConfig, too_many_intervals
 from pivotctl.presets import preset as make_preset
-from pivotctl.scripted import TUNINGS
 
 if TYPE_CHECKING:
     from pivotctl.evaluation import Summary
@@ -64,21 +61,8 @@ ENV_KEYS = ("part", "backend", "actuator", "observation", "smoothing", "robot", 
 SCHEDULER_KEYS = ("grace_period", "max_t", "reduction_factor")
 SEED = "seed"
 
-_HINTS = typing.get_type_hints(TrainConfig)
-SETTINGS = tuple(name for name in _HINTS if name != "total_steps")
+SETTINGS = tuple(name for name in settings.HINTS if name != "total_steps")
 """The TrainConfig fields a tune file may fix or search (``total_steps`` is the file's ``steps``)."""
-RANGES: dict[str, tuple[float, float]] = {
-    "n_envs": (1, caps.ENVS_MAX), "rollout_steps": (1, caps.TRAIN_STEPS_MAX), "batch_size": (1, caps.TRAIN_STEPS_MAX),
-    "n_epochs": (1, caps.EPOCHS_MAX), "learning_rate": (0, 1), "gamma": (0, 1), "gae_lambda": (0, 1), "clip_range": (0, 10),
-    "ent_coef": (0, 10), "vf_coef": (0, 10), "max_grad_norm": (0, 1e3), "target_kl": (0, 10),
-    "net_arch": (1, caps.NETWORK_WIDTH_MAX), "log_std_init": (-20, 2), "demos": (0, caps.DEMOS_MAX),
-    "demo_epochs": (1, caps.EPOCHS_MAX), "demo_noise": (0, 1), "demo_anchor": (0, caps.EPOCHS_MAX),
-    "eval_every": (1, caps.TRAIN_STEPS_MAX), "eval_runs": (1, caps.RUNS_PER_CELL_MAX),
-    "checkpoint_every": (1, caps.TRAIN_STEPS_MAX), "demo_command_noise": (0, 1), "demo_grip_expectile": (0.01, 0.99),
-}
-"""Inclusive range of each numeric setting (of each item, for a list); the counts are capped as ``pivotctl train``'s.
-The grip's expectile must lie strictly between 0 and 1 (:class:`pivotctl.demos.Imitation`)."""
-CHOICES = {"lr_schedule": ("constant", "linear"), "demo_tuning": tuple(TUNINGS)}
 
 
 Outcome = tuple[bool, str | None]
@@ -284,21 +268,12 @@ def _known_setting(name: str, table: str) -> str:
 
 def _setting(where: str, name: str, value: Any, parts: Collection[str]) -> Any:
     """``value`` for the TrainConfig field ``name``: of the field's type, in its range, a known choice or part."""
-    checked = _typed(where, value, _HINTS[name])
-    listed = isinstance(checked, list)
-    items = checked if listed else [checked]
-    if name in RANGES:
-        low, high = RANGES[name]
-        for i, item in enumerate(items):
-            if not low <= item <= high:
-                at = f"{where}[{i}]" if listed else where
-                raise TuneConfigError(f"{at} must be between {low:g} and {high:g}, got {item}")
-    if name == "net_arch" and len(items) > caps.NETWORK_LAYERS_MAX:
-        raise TuneConfigError(f"{where} has {len(items)} layers; at most {caps.NETWORK_LAYERS_MAX}")
-    if name in CHOICES and checked not in CHOICES[name]:
-        raise TuneConfigError(f"unknown {where} {checked!r}; choose from {', '.join(CHOICES[name])}")
+    try:
+        checked = settings.check(where, name, value)
+    except settings.SettingError as exc:
+        raise TuneConfigError(str(exc)) from None
     if name in ("eval_parts", "train_backends"):
-        _check_names(where, name, items, parts)
+        _check_names(where, name, checked, parts)
     return checked
 
 
@@ -310,33 +285,6 @@ def _check_names(where: str, name: str, items: list[str], parts: Collection[str]
     for item in items:
         if item not in known:
             raise TuneConfigError(f"{where} names {kind} {item!r}; choose from {', '.join(known)}")
-
-
-def _typed(where: str, value: Any, hint: Any) -> Any:
-    """``value`` checked against the type ``hint`` of a TrainConfig field: a float may be written as a whole
-    number, a tuple as a TOML list; ``X | None`` takes an X (TOML has no null). Lists come back as lists."""
-    origin, args = typing.get_origin(hint), typing.get_args(hint)
-    if origin in (types.UnionType, typing.Union):
-        return _typed(where, value, next(arg for arg in args if arg is not type(None)))
-    if origin is tuple:
-        any_length = len(args) == 2 and args[1] is Ellipsis
-        if not isinstance(value, list) or not value or not (any_length or len(value) == len(args)):
-            size = "a list of" if any_length else f"a list of {len(args)}"
-            raise TuneConfigError(f"{where} must be {size} {KINDS[args[0]][1]}, got {reprlib.repr(value)}")
-        return [_typed(f"{where}[{i}]", item, args[0] if any_length else args[i]) for i, item in enumerate(value)]
-    kind, _, fits = KINDS[hint]
-    if not fits(value):
-        raise TuneConfigError(f"{where} must be {kind}, got {reprlib.repr(value)}")
-    return float(value) if hint is float else value
-
-
-KINDS: dict[type, tuple[str, str, typing.Callable[[Any], bool]]] = {
-    bool: ("true or false", "booleans", lambda v: type(v) is bool),
-    int: ("a whole number", "whole numbers", lambda v: type(v) is int),
-    float: ("a number", "numbers", lambda v: type(v) is int or (type(v) is float and math.isfinite(v))),
-    str: ("a string", "strings", lambda v: isinstance(v, str)),
-}
-"""How a message names one value and several of each type a TrainConfig field has, and the TOML values that are one."""
 
 
 def _check_trial(config: TrainConfig, env: dict[str, Any], path: Path) -> None:

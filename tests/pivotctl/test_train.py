@@ -103,33 +103,29 @@ def test_resume_refuses_more_evaluations_than_the_cap_before_it_trains(run_dir):
     assert runs.read_run_file(run_dir)["steps_done"] == before
 
 
-def test_resume_refuses_a_run_file_whose_teacher_is_unknown(copied):
+@pytest.mark.parametrize(("key", "value", "message"), [
+    ("demo_tuning", "clairvoyant", "unknown config.demo_tuning 'clairvoyant'; choose from jumping, smoothed, tilted"),
+    ("demo_grip_expectile", 0.0, "config.demo_grip_expectile must be between 0.01 and 0.99, got 0.0"),
+    ("demo_grip_expectile", 1.5, "config.demo_grip_expectile must be between 0.01 and 0.99, got 1.5"),
+    ("demo_command_noise", [0.1], "config.demo_command_noise must be a list of 2 numbers, got [0.1]"),
+    ("demo_command_noise", [0.0, -0.2], "config.demo_command_noise[1] must be between 0 and 1, got -0.2"),
+    ("demo_command_noise", ["a", "b"], "config.demo_command_noise[0] must be a number, got 'a'"),
+    ("demo_command_noise", [0.0, float("inf")], "config.demo_command_noise[1] must be a number, got inf"),
+    ("n_envs", 10**9, "config.n_envs must be between 1 and 256, got 1000000000"),
+    ("n_envs", "32", "config.n_envs must be a whole number, got '32'"),
+    ("demos", -1, "config.demos must be between 0 and 100000, got -1"),
+    ("net_arch", [64] * 9, "config.net_arch has 9 layers; at most 8"),
+    ("learning_rate", None, "config.learning_rate must be a number, got None"),
+    ("clairvoyance", 1, "unknown training setting config.clairvoyance"),
+])
+def test_resume_refuses_a_run_file_whose_setting_a_tune_file_could_not_give(copied, key, value, message):
     run = runs.read_run_file(copied)
-    run["config"]["demo_tuning"] = "clairvoyant"
+    run["config"][key] = value
     (copied / runs.RUN_FILE).write_text(json.dumps(run))
     result = runner.invoke(app, ["train", "--resume", str(copied), "--steps", str(run["steps_done"] + 1024)])
-    assert result.exit_code == 2 and "teacher's tuning 'clairvoyant' is none of jumping, smoothed, tilted" in result.stderr
+    assert result.exit_code == 2 and message in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1
-
-
-@pytest.mark.parametrize("expectile", [0.0, 1.5])
-def test_resume_refuses_a_run_file_whose_grip_expectile_is_out_of_range(copied, expectile):
-    run = runs.read_run_file(copied)
-    run["config"]["demo_grip_expectile"] = expectile
-    (copied / runs.RUN_FILE).write_text(json.dumps(run))
-    result = runner.invoke(app, ["train", "--resume", str(copied), "--steps", str(run["steps_done"] + 1024)])
-    assert result.exit_code == 2 and f"grip expectile {expectile} is not strictly between 0 and 1" in result.stderr
-    assert len(result.stderr.strip().splitlines()) == 1
-
-
-@pytest.mark.parametrize("noise", [[0.1], [0.0, -0.2], ["a", "b"], [0.0, float("inf")]])
-def test_resume_refuses_a_run_file_whose_command_noise_is_not_two_deviations(copied, noise):
-    run = runs.read_run_file(copied)
-    run["config"]["demo_command_noise"] = noise
-    (copied / runs.RUN_FILE).write_text(json.dumps(run))
-    result = runner.invoke(app, ["train", "--resume", str(copied), "--steps", str(run["steps_done"] + 1024)])
-    assert result.exit_code == 2 and "is not two standard deviations (arm, grip)" in result.stderr
-    assert len(result.stderr.strip().splitlines()) == 1
+    assert "Traceback" not in result.stderr
 
 
 def test_an_error_during_training_checkpoints_and_reports_one_line(tmp_path, monkeypatch):

@@ -14,12 +14,12 @@ Prints success per controller, cell and backend; the learned policy's lead over 
 controller that believes the nominal cell over all cells, over those whose nominal grip is too loose
 (:func:`load_factor` above 1) and the others, and on each simulator over the cells where that belief
 costs the scripted controller (:data:`COSTS`), with the smallest lead among them; and a markdown
-table; draws the paper's Fig. 4 for the
-mismatched cells (``--plot``, default ``model_mismatch.png`` in the results folder): a panel per cell
-and simulator, four to a row (each cell's MuJoCo and PyBullet panels side by side), each controller's
-final error against target (mean and standard deviation over the runs and parts, pooled from the
-sweeps' ``results.json``), the success zone shaded, targets with drops marked, each controller's
-success rate on that cell and simulator in the legend.
+table. Draws the paper's Fig. 4 for the mismatched cells (``--plot``, default ``model_mismatch.png``
+in the results folder): a panel per cell and simulator, four to a row (each cell's MuJoCo and
+PyBullet panels side by side), each controller's final error against target (mean and standard
+deviation over the runs and parts, pooled from the sweeps' ``results.json``), the success zone
+shaded, targets with drops marked, each controller's success rate on that cell and simulator in the
+legend.
 
     python benchmarks/model_mismatch.py [--policy examples/policy-randomized] [--runs 3] [--cells all] [--plot FILE.png]
 """
@@ -63,8 +63,9 @@ CELLS: dict[str, dict[str, float]] = {
     "light on high friction": {"mass": 0.7, "sliding": 1.4},
 }
 """Factors on the nominal cell (training ranges: mass 0.4-1.6, width 0.8-1.9, sliding 0.8-1.2,
-torsional 0.5-2, gains 0.8-1.2). The first seven are the benchmark's first version (mildly off); the
-other ten take each quantity further, in both directions, beyond the training ranges."""
+torsional 0.5-2, gains 0.8-1.2). The first seven are the benchmark's first version; the
+other ten take each quantity further off in both directions, most beyond the training ranges (part
+mass x0.5 and the torsional factors of x0.6 and x1.5 are inside them)."""
 
 
 def load_factor(factors: dict[str, float]) -> float:
@@ -75,12 +76,13 @@ def load_factor(factors: dict[str, float]) -> float:
 
 
 COSTS = 0.10
-"""Believing the nominal cell costs the scripted controller, in a cell on one simulator, where it succeeds
-this much less often there than the oracle. In those cells the model is wrong in a way that matters; in
-the others (a grip set too firm, an arm gain or width it does not use) its push and its margin absorb the
-error, and any lead there says more about which cells were drawn than about the policy."""
+"""A cell, on one simulator, is one where believing the nominal cell costs the scripted controller when
+it succeeds there at least this much less often than the oracle (an absolute fraction: 0.10 is 10 pp).
+There the model is wrong in a way that matters. In the others (a grip set too firm, an arm gain or a
+width it does not use) its push and its margin absorb the error, and a lead there would say more about
+which cells were drawn than about the policy."""
 BACKEND_NAMES = {"mujoco": "MuJoCo", "pybullet": "PyBullet"}
-"""One per controller, apart from the drop marker's red and the success zone's green."""
+"""How the plot names each backend."""
 DODGE = 1.0
 """Offset between the controllers' series along the target axis in the plot, deg."""
 
@@ -164,7 +166,8 @@ def main() -> None:
     print("overall (mean over cells):")
     for label, by_backend in totals.items():
         print(f"  {label}: " + ", ".join(f"{b} {sum(v) / len(v):.1%}" for b, v in by_backend.items()))
-    learned, believing, oracle = (totals[label] for label in controllers)
+    learned, believing, oracle = (totals[label] for label in
+                                  ("learned (told nominal)", "scripted believing nominal", "scripted oracle"))
     subsets = [("all cells", lambda f: True), ("the cells where the nominal grip is too loose", lambda f: load_factor(f) > 1),
                ("the others", lambda f: load_factor(f) <= 1)]
     for title, keep in subsets:
@@ -174,11 +177,11 @@ def main() -> None:
                 f"{b} {100 * sum(learned[b][i] - believing[b][i] for i in picked) / len(picked):+.1f} pp" for b in learned))
     for backend in learned:
         leads = {chosen[i]: 100 * (learned[backend][i] - believing[backend][i]) for i in range(len(chosen))
-                 if oracle[backend][i] - believing[backend][i] >= COSTS}
+                 if oracle[backend][i] - believing[backend][i] >= COSTS - 1e-9}  # float rates: 1.0 - 0.9 < 0.1
         if leads:
             worst = min(leads, key=leads.__getitem__)
-            print(f"learned lead over scripted believing nominal where that belief costs it at least {COSTS:.0%} of the "
-                  f"oracle's success, {backend} ({len(leads)} cells: {', '.join(leads)}): "
+            print(f"learned lead over scripted believing nominal where that belief costs it at least {100 * COSTS:.0f} pp "
+                  f"against the oracle, {backend} ({len(leads)} cells: {', '.join(leads)}): "
                   f"{sum(leads.values()) / len(leads):+.1f} pp, the smallest {leads[worst]:+.1f} pp ({worst})")
     print("\n".join(table))
     print(f"results in {work}")

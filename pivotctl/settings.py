@@ -1,9 +1,11 @@
 """What a training setting may hold, wherever one is read from a file: a tune file's ``[train]`` and
 ``[search]`` tables, and a run file's ``config`` on ``train --resume``.
 
-One table of bounds for both, so that a run file cannot set what a tune file may not: each
-:class:`~pivotctl.presets.TrainConfig` field is checked for its type, its range (the counts capped as
-``pivotctl train``'s) and, where it names something, its choices.
+One table of bounds for both, so that a run file cannot hold a type, a value or a choice that a tune
+file may not: each :class:`~pivotctl.presets.TrainConfig` field is checked for its type, its range
+(the counts capped as ``pivotctl train``'s) and, where it names something fixed, its choices. Part
+and backend names depend on the scene and the installed backends, and are checked where those are
+known.
 """
 
 from __future__ import annotations
@@ -88,4 +90,4 @@ def typed(where: str, value: Any, hint: Any) -> Any:
 
 def _number(bound: float) -> str:
     """A bound as a message writes it: a count in full, a fraction in few digits."""
-    return str(bound) if isinstance(bound, int) else f"{bound:g}"
+    return f"{bound:,}" if isinstance(bound, int) else f"{bound:g}"

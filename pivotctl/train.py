@@ -29,7 +29,7 @@ from stable_baselines3.common.callbacks import CallbackList
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
-from pivotctl import demos, runs, sb3zip, settings
+from pivotctl import backends, demos, runs, sb3zip, settings
 from pivotctl.callbacks import (
     Checkpoint,
     DemoAnchor,
@@ -45,6 +45,7 @@ from pivotctl.evaluation import Summary
 from pivotctl.plots import reward_curves
 from pivotctl.presets import EVAL_TARGETS, TrainConfig
 from pivotctl.runs import EnvSpec, RunError
+from pivotctl.scene import Scene, SceneError, scene_from_dict
 from pivotctl.scripted import TUNINGS
 
 
@@ -122,9 +123,21 @@ def resume_settings(run_dir: Path) -> tuple[EnvSpec, str, TrainConfig, int]:
             raise TypeError(f"its config is not a table of settings, got {reprlib.repr(saved)}")
         checked = {key: settings.check(f"config.{key}", key, value) for key, value in saved.items()}
         config = TrainConfig(**{key: tuple(v) if isinstance(v, list) else v for key, v in checked.items()})
-        return runs.env_spec(run), run["preset"], config, int(run["seed"])
-    except (KeyError, TypeError, ValueError) as exc:
+        spec = runs.env_spec(run)
+        _check_names(config, scene_from_dict(spec.scene))
+        return spec, run["preset"], config, int(run["seed"])
+    except (KeyError, TypeError, ValueError, SceneError) as exc:
         raise RunError(f"{run_dir}/{runs.RUN_FILE} does not describe a training run: {exc}") from None
+
+
+def _check_names(config: TrainConfig, scene: Scene) -> None:
+    """The parts ``config`` evaluates on are the scene's, and the backends it trains on are installed."""
+    for name in config.eval_parts or ():
+        scene.part(name)
+    known = backends.names()
+    for name in config.train_backends or ():
+        if name not in known:
+            raise ValueError(f"config.train_backends names backend {name!r}; choose from {', '.join(known)}")
 
 
 class TrainingError(RuntimeError):

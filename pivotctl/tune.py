@@ -117,10 +117,10 @@ class Experiment:
         at the reports of their evaluations, and a trial that starts again then goes on from the
         evaluation before, not from further back.
         """
-        settings = self.fixed | {key: value for key, value in values.items() if key != SEED}
-        tuples = {key: tuple(value) if isinstance(value, list) else value for key, value in settings.items()}
+        chosen = self.fixed | {key: value for key, value in values.items() if key != SEED}
+        tuples = {key: tuple(value) if isinstance(value, list) else value for key, value in chosen.items()}
         config = make_preset(self.preset, **tuples, total_steps=self.steps)
-        if "checkpoint_every" not in settings:
+        if "checkpoint_every" not in chosen:
             config = dataclasses.replace(config, checkpoint_every=config.eval_every)
         return config
 

@@ -44,9 +44,9 @@ def test_a_float_may_be_a_whole_number_a_tuple_a_list_and_an_optional_none():
     ("normalize_reward", 1, "x must be true or false, got 1"),
     ("log_std_init", [0.0], "x must be a list of 2 numbers, got [0.0]"),
     ("net_arch", [], "x must be a list of whole numbers, got []"),
-    ("net_arch", [64, 0], "x[1] must be between 1 and 4096, got 0"),
+    ("net_arch", [64, 0], "x[1] must be between 1 and 4,096, got 0"),
     ("lr_schedule", "cosine", "unknown x 'cosine'; choose from constant, linear"),
-    ("total_steps", 0, "x must be between 1 and 100000000, got 0"),
+    ("total_steps", 0, "x must be between 1 and 100,000,000, got 0"),
     ("nope", 1, "unknown training setting x"),
 ])
 def test_a_value_outside_the_table_is_refused_with_what_and_why(name, value, message):

@@ -113,10 +113,12 @@ def test_resume_refuses_more_evaluations_than_the_cap_before_it_trains(run_dir):
     ("demo_command_noise", [0.0, float("inf")], "config.demo_command_noise[1] must be a number, got inf"),
     ("n_envs", 10**9, "config.n_envs must be between 1 and 256, got 1000000000"),
     ("n_envs", "32", "config.n_envs must be a whole number, got '32'"),
-    ("demos", -1, "config.demos must be between 0 and 100000, got -1"),
+    ("demos", -1, "config.demos must be between 0 and 100,000, got -1"),
     ("net_arch", [64] * 9, "config.net_arch has 9 layers; at most 8"),
     ("learning_rate", None, "config.learning_rate must be a number, got None"),
     ("clairvoyance", 1, "unknown training setting config.clairvoyance"),
+    ("eval_parts", ["1", "9"], "unknown part '9'; the scene has parts"),
+    ("train_backends", ["mujoco", "gazebo"], "config.train_backends names backend 'gazebo'; choose from"),
 ])
 def test_resume_refuses_a_run_file_whose_setting_a_tune_file_could_not_give(copied, key, value, message):
     run = runs.read_run_file(copied)

@@ -226,7 +226,7 @@ BAD = [
     ('[search]\nlearning_rate = ["fast"]\n', "[search] learning_rate[0] must be a number, got 'fast'"),
     ('[search]\nn_epochs = [2.5]\n', "[search] n_epochs[0] must be a whole number"),
     ('[search]\nlog_std_init = [[-1.0]]\n', "log_std_init[0] must be a list of 2 numbers"),
-    ('[search]\nnet_arch = [[64, 0]]\n', "net_arch[0][1] must be between 1 and 4096"),
+    ('[search]\nnet_arch = [[64, 0]]\n', "net_arch[0][1] must be between 1 and 4,096"),
     ('[search]\nlearning_rate = []\n', "[search] learning_rate is an empty list"),
     ('[search]\n', "[search] in"),
     ('preset = "smoke"\n', "has no [search] table"),

@@ -440,6 +440,18 @@ for name, text in (("not JSON", "{"), ("empty", ""), ("a list", "[]"), ("binary"
                    ("a 5000-digit int", '{"format": "pivotctl-run/1", "seed": ' + BIG + "}"), ("deep", DEEP)):
     for command in (("eval", "pol"), ("deploy", "pol"), ("plot", "pol"), ("train", "--resume", "pol")):
         add(*command, policy=POSITION, files={"pol/run.json": text}, id=f"{command[0]} run.json {name}")
+# A run with a checkpoint, so that train --resume reads its config (and refuses it before loading anything).
+CHECKPOINTED = {"pol/checkpoints/pivot_1024_steps.zip": (EXAMPLES / POSITION / "policy.zip").read_bytes()}
+for name, edit in {"config a string": setter("config", value="x"), "n_envs 1e9": setter("config", "n_envs", value=10**9),
+                   "n_envs a string": setter("config", "n_envs", value="32"),
+                   "learning_rate null": setter("config", "learning_rate", value=None),
+                   "an unknown setting": setter("config", "clairvoyance", value=1),
+                   "an unknown teacher": setter("config", "demo_tuning", value="clairvoyant"),
+                   "a grip expectile of 1": setter("config", "demo_grip_expectile", value=1.0),
+                   "a negative command noise": setter("config", "demo_command_noise", value=[0.0, -0.2]),
+                   "an unknown evaluation part": setter("config", "eval_parts", value=["9"]),
+                   "an unknown training backend": setter("config", "train_backends", value=["mujoco", "gazebo"])}.items():
+    add("train", "--resume", "pol", policy=POSITION, edit=edit, files=CHECKPOINTED, id=f"train --resume run.json {name}")
 
 # --- policy files -------------------------------------------------------------------------------------------
 ZIP = (EXAMPLES / POSITION / "policy.zip").read_bytes()

@@ -7,20 +7,34 @@ policy's action to the smoother as its new target. The success rules are the env
 counts control steps in the zone, and the run ends once it reaches the hold time.
 
 It ends on success, timeout, a dropped part, a fault or Ctrl-C. A fault is any exception inside the
-loop (the driver's protective stop, a reading that is not finite, a policy that raises or returns
-NaN, a smoother failure); the report names where it arose and its type, in one line. In every case
-the setpoints brake to a stand-still within the limits, where the robot can still follow them, and
-the driver is stopped. The smoother brakes; if it fails while braking, or if its state has moved past
-the last setpoint the driver took, a jerk-limited brake of the loop's own (no ruckig) continues from
-the setpoints sent. The brake takes at most :data:`BRAKE_TIME`; while it runs (in the main thread),
-SIGINT and SIGTERM are only recorded, so a second Ctrl-C cannot cut it short. During the loop the
-first of them ends the run as Ctrl-C does.
+loop (the driver's protective stop, a reading that is not finite, a policy that raises, returns NaN
+or gives no action within its deadline, a smoother failure, the loop's own stall); the report names
+where it arose and its type, in one line. In every case but a stall the setpoints brake to a
+stand-still within the limits, where the robot can still follow them, and the driver is stopped.
+The smoother brakes; if it fails while braking, or if its state has moved past the last setpoint the
+driver took, a jerk-limited brake of the loop's own (no ruckig) continues from the setpoints sent.
+The brake takes at most :data:`BRAKE_TIME`; while it runs (in the main thread), SIGINT and SIGTERM
+are only recorded, so a second Ctrl-C cannot cut it short. During the loop the first of them ends
+the run as Ctrl-C does.
+
+The policy runs in a worker thread (:mod:`pivotctl.deadline`) and the loop waits for its action at most
+half the robot's silence (:data:`POLICY_DEADLINE_SILENCE`; :data:`LOCKSTEP_DEADLINE` in lock-step). On
+the wall clock it waits half a cycle at a time and streams each cycle's setpoint toward the last target
+in between, so the robot never holds a setpoint for the policy and a late action takes effect late (the
+report counts them). A policy that hangs is a fault, its run is cancelled where the runtime allows it
+(onnxruntime), and the loop never waits on it again, so a hung policy can neither hold the stream nor
+keep SIGINT and SIGTERM from ending the run. Before every write, while braking too, the loop checks the
+wall time since its last write against the driver's :attr:`~pivotctl.robots.driver.Driver.silence`: a
+loop that ran later than that (the process stopped, the machine stalled) has been silent long enough
+for the controller to stop the robot itself, so it streams no motion after the gap, not even a brake:
+it stops the driver and the report says why.
 """
 
 from __future__ import annotations
 
 import math
 import signal
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -32,11 +46,12 @@ import numpy as np
 
 from pivotctl import rules
 from pivotctl.backends.base import State
+from pivotctl.deadline import DeadlineCall, DeadlineMissed
 from pivotctl.policy import LearnedPolicy, PolicyError
 from pivotctl.recording import Pose, RolloutTrace
 from pivotctl.robots.cell import CellJoints
 from pivotctl.robots.driver import Driver
-from pivotctl.robots.limits import JOINTS, RobotLimits, cell_limits, cycles_in_step, egm_limits, load_limits
+from pivotctl.robots.limits import JOINTS, RobotLimits, cycles_in_step, policy_limits
 from pivotctl.robots.mock import MockDriver, held_plant
 from pivotctl.robots.sensor import MockPartSensor, PartSensor
 from pivotctl.robots.smoother import REST_VELOCITY, Smoother
@@ -48,6 +63,28 @@ BRAKE_TIME = 2.0
 """Longest the setpoints may take to come to rest at the end, s."""
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 """The signals that end a run, and that the brake defers."""
+POLICY_DEADLINE_SILENCE = 0.5
+"""The longest wait for the policy's action on a robot that runs on the wall clock, as a share of the
+driver's silence: the time scale on which the controller itself gives up on a PC. The stream goes on
+toward the last target meanwhile (:data:`ACTION_WAIT_CYCLES`), so a wait costs the robot no setpoint,
+only an action that comes late. Tighter bounds, one driver cycle or one control step, fault on a loaded
+machine alone: there each call's two thread wake-ups wait behind other processes' time slices, tens of
+ms at p99 (BENCHMARKS.md, deploy timing)."""
+ACTION_WAIT_CYCLES = 0.5
+"""On the wall clock, how long the loop waits for the policy's action before it streams a cycle's setpoint
+toward the last target, in driver cycles: the write must still land within its cycle. An action that comes
+later takes effect a cycle or more late (counted in the report), as if its control step were longer; the
+robot never holds a setpoint for the policy, so a brake after a missed deadline continues a live stream."""
+LOCKSTEP_DEADLINE = 1.0
+"""The wait for the policy's action, s, on a driver in lock-step with the loop (no silence): the robot waits
+for the loop there, so the deadline only has to catch a policy that hangs."""
+SWITCH_INTERVAL_CYCLES = 0.25
+"""Python's GIL switch interval during a run, in driver cycles: a policy thread that holds the GIL (Python
+code; onnxruntime and torch release it) hands it back within a quarter cycle, not Python's default 5 ms."""
+
+
+class Stall(RuntimeError):
+    """The loop fell silent past the robot's silence: the controller has stopped the robot on its own."""
 
 
 class ReadingError(ValueError):
@@ -109,7 +146,8 @@ class DeployReport:
     """Per joint: the largest velocity, acceleration and jerk of the streamed setpoints (finite
     differences at the driver's cycle) and the limits."""
     timing: dict[str, float]
-    """Compute time per cycle (median, p99, max, microseconds), of which the smoother's; cycles over budget."""
+    """Compute time per cycle (median, p99, max, microseconds), of which the smoother's; the policy's action per
+    control step (``act_``, before the step's first cycle); cycles over budget."""
     faults: list[str] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
 
@@ -153,14 +191,15 @@ def mock_deploy(policy: LearnedPolicy, part: str, setup: MockSetup, robot: Path 
                 trace: RolloutTrace | None = None) -> tuple[DeployLoop, MockDriver]:
     """``policy`` in closed loop on a mock robot holding ``part``, set up as ``pivotctl deploy --driver mock``
     sets it up: the policy's cell and start perturbation, and the ruckig smoother (or, without
-    ``smoothing``, none) with the limits of ``robot``, else those the policy was trained with, else the
-    built-in ones. The caller closes the driver after the run."""
+    ``smoothing``, none) with the limits of ``robot``, else the built-in ones, tightened where the policy
+    was trained tighter (:func:`~pivotctl.robots.limits.policy_limits`: a looser contract is refused). The
+    caller closes the driver after the run."""
     spec = policy.spec
     cell = scene_from_dict(spec.scene)
-    limits = load_limits(robot, cell) if robot or spec.smoothing is None else cell_limits(cell, spec.smoothing)
+    limits = policy_limits(robot, cell, spec.smoothing)
     arm, sensor, joints = mock_robot(cell, part, limits, setup, init_noise=spec.init_noise)
     loop = DeployLoop(policy.act, spec.observation, cell, arm, sensor, joints, Smoother(limits) if smoothing else None,
-                      trace=trace, part_pose=arm.plant.part_pose, part=cell.part(part))
+                      trace=trace, part_pose=arm.plant.part_pose, part=cell.part(part), cancel=policy.cancel)
     return loop, arm
 
 
@@ -168,15 +207,16 @@ def egm_deploy(policy: LearnedPolicy, part: str, robot: Path | None = None, smoo
                trace: RolloutTrace | None = None) -> tuple[DeployLoop, Callable[[], None]]:
     """``policy`` in closed loop on an ABB cell (EGM, Modbus TCP gripper, UDP part angle) at the connections
     of the robot file ``robot`` (default: those of ``pivotctl emulate egm``), as ``pivotctl deploy --driver
-    egm`` sets it up: the limits of ``robot``, else those the policy was trained with, at EGM's 250 Hz unless
-    the file sets the period. The sockets are bound here (:class:`~pivotctl.robots.driver.DriverFault` if one
-    cannot be); the cell connects when the loop runs. Returns the loop and what closes the sockets."""
+    egm`` sets it up: the limits of ``robot``, else the built-in ones, tightened where the policy was trained
+    tighter (a looser contract is refused), at EGM's 250 Hz unless the file sets the period. The sockets
+    are bound here (:class:`~pivotctl.robots.driver.DriverFault` if one cannot be); the cell connects when
+    the loop runs. Returns the loop and what closes the sockets."""
     from pivotctl.robots.abb_cell import open_abb_cell
     from pivotctl.robots.connections import check_timing, load_connections
 
     spec = policy.spec
     cell = scene_from_dict(spec.scene)
-    limits = egm_limits(robot, cell, None if robot else spec.smoothing)
+    limits = policy_limits(robot, cell, spec.smoothing, egm=True)
     connections = load_connections(robot)
     check_timing(connections, limits.period, str(robot) if robot else "the robot file")
     driver, sensor = open_abb_cell(connections, limits)
@@ -186,7 +226,7 @@ def egm_deploy(policy: LearnedPolicy, part: str, robot: Path | None = None, smoo
         sensor.close()
 
     loop = DeployLoop(policy.act, spec.observation, cell, driver, sensor, CellJoints(cell, part),
-                      Smoother(limits) if smoothing else None, trace=trace, part=cell.part(part))
+                      Smoother(limits) if smoothing else None, trace=trace, part=cell.part(part), cancel=policy.cancel)
     return loop, close
 
 
@@ -205,12 +245,22 @@ class DeployLoop:
         smoothed (the setpoint streamed) and measured; ``part_pose`` gives the part's pose for its 3D view.
     :param part: the part held, as the operator declares it: a policy with the ``part`` observation
         sees its mass and size.
+    :param deadline: the longest wait for the policy's action, s (default :data:`POLICY_DEADLINE_SILENCE` of the
+        driver's silence; :data:`LOCKSTEP_DEADLINE` for a driver without one).
+    :param cancel: stops a policy run in flight once its deadline has passed (``LearnedPolicy.cancel``), or None.
     """
 
     def __init__(self, policy: Policy, observation: rules.ObservationMode, scene: Scene, driver: Driver,
                  sensor: PartSensor, joints: CellJoints, smoother: Smoother | None, trace: RolloutTrace | None = None,
-                 part_pose: Callable[[], Pose] | None = None, part: Part | None = None) -> None:
+                 part_pose: Callable[[], Pose] | None = None, part: Part | None = None, deadline: float | None = None,
+                 cancel: Callable[[], None] | None = None) -> None:
         self.policy, self.observation, self.scene, self.part = policy, observation, scene, part
+        if deadline is None:
+            silence = driver.silence
+            deadline = LOCKSTEP_DEADLINE if silence is None else POLICY_DEADLINE_SILENCE * silence
+        self.deadline = deadline
+        self.cancel = cancel
+        self._inference: DeadlineCall | None = None
         self.trace, self.part_pose = trace, part_pose
         self.driver, self.sensor, self.joints, self.smoother = driver, sensor, joints, smoother
         self.limits: RobotLimits = driver.limits
@@ -226,28 +276,54 @@ class DeployLoop:
         """Per cycle, seconds from the cycle's start to its setpoint's write."""
         self.smoother_times: list[float] = []
         """Per cycle, seconds the smoother took."""
+        self.act_times: list[float] = []
+        """Per control step, seconds by which the policy's action (its call under the deadline, with the checks)
+        delayed the step's first cycle."""
+        self.late_actions = 0
+        """Control steps whose action came after the loop had streamed a cycle toward the last target."""
         self._steps, self._error = 0, None
         self._where = "driver"
         """What the loop is calling: where a fault arose."""
         self._brake_notes: list[str] = []
+        self._last_write: float | None = None
+        """time.monotonic() of the last write (or of connect), for the check against the driver's silence."""
+        self._stalled = False
+        """Whether the loop ran past the driver's silence: from then on nothing is streamed."""
+
+    def policy_settles(self, timeout: float) -> bool:
+        """Whether the policy's worker thread is idle, waiting at most ``timeout`` s for a call that missed its
+        deadline to return."""
+        return self._inference is None or self._inference.settle(timeout)
 
     def run(self, target: float, duration: float) -> DeployReport:
         """Pivot to ``target`` (deg) within ``duration`` seconds; whatever fails inside is a fault in the report."""
         self.sent, self._steps, self._error, self._where, self._brake_notes = [], 0, None, "driver", []
+        self._last_write, self._stalled, self.late_actions = None, False, 0
+        self._inference = inference = DeadlineCall(self.policy, self.deadline, self.cancel, what="action")
         faults: list[str] = []
-        with _StopSignals() as signals:
-            try:
+        switch = sys.getswitchinterval()
+        sys.setswitchinterval(min(switch, SWITCH_INTERVAL_CYCLES * self.limits.period))
+        try:
+            with _StopSignals() as signals:
                 try:
-                    signals.armed = True
-                    outcome = self._control(target, duration)
-                finally:  # a signal before this disarms is a KeyboardInterrupt still caught below; none after it is
-                    signals.armed = False
-            except KeyboardInterrupt:
-                outcome = "interrupted"
-            except Exception as exc:  # any failure: the robot must still brake and stop
-                outcome, faults = "fault", [f"{self._where}: {describe(exc)}"]
-            faults += self._brake_and_stop(faults)
+                    try:
+                        signals.armed = True
+                        outcome = self._control(target, duration, inference)
+                    finally:  # a signal before this disarms is a KeyboardInterrupt still caught below; none after it is
+                        signals.armed = False
+                except KeyboardInterrupt:
+                    outcome = "interrupted"
+                except Exception as exc:  # any failure: the robot must still brake and stop
+                    outcome, faults = "fault", [f"{self._where}: {describe(exc)}"]
+                faults += self._brake_and_stop(faults)
+        finally:
+            sys.setswitchinterval(switch)
+            if inference.busy:  # a call the run ended during (a fault, a signal): nothing will wait for it
+                inference.abandon()
+            inference.close()  # its thread ends now, or when a call past its deadline returns
         notes = self._notes() + self._brake_notes
+        if self.late_actions:
+            notes.append(f"{self.late_actions} actions came late: the stream went on toward the last target meanwhile")
         if signals.deferred:
             notes.append(f"{', '.join(signals.deferred)} deferred: the robot braked and stopped first")
         if self.trace is not None:
@@ -261,11 +337,13 @@ class DeployLoop:
             control_steps=self._steps, cycles=max(len(self.sent) - 1, 0), setpoints=self._setpoint_stats(),
             timing=self._timing(), faults=faults, notes=notes)
 
-    def _control(self, target: float, duration: float) -> str:
-        """Connect, then run control steps until the run ends; the outcome (success, timeout or dropped)."""
+    def _control(self, target: float, duration: float, inference: DeadlineCall) -> str:
+        """Connect, then run control steps until the run ends, asking ``inference`` for each action; the outcome
+        (success, timeout or dropped)."""
         scene, task = self.scene, self.scene.task
         self._where = "driver"
         start = self.driver.connect()
+        self._last_write = time.monotonic()  # the controller's silence may count from connect
         if not np.isfinite(start.commanded).all():
             raise ReadingError(f"the held setpoint {start.commanded.tolist()} is not finite")
         self.sent = [start.commanded.copy()]
@@ -290,9 +368,9 @@ class DeployLoop:
             if step * scene.sim.control_dt >= duration:
                 break
             self._error_integral = rules.integrate_error(self._error_integral, error, scene.sim.control_dt)
-            self._act(rules.observation(state, target, self.observation, self.part, command=self._command,
-                                        error_integral=self._error_integral))
-            for _ in range(cycles_in_step(step, self.limits.period, scene.sim.control_dt)):
+            streamed = self._act(inference, rules.observation(state, target, self.observation, self.part,
+                                                              command=self._command, error_integral=self._error_integral))
+            for _ in range(cycles_in_step(step, self.limits.period, scene.sim.control_dt) - streamed):
                 self._cycle()
             self._steps = step + 1
         return "timeout"
@@ -321,12 +399,30 @@ class DeployLoop:
                "arm_measured": state.arm_angle}
         self.trace.add(step, state, target, pose, arm=arm)
 
-    def _act(self, obs: np.ndarray) -> None:
+    def _act(self, inference: DeadlineCall, obs: np.ndarray) -> int:
+        """Give the policy's action for ``obs`` to the smoother; the cycles streamed while it was awaited.
+
+        On the wall clock the loop waits for the action at most :data:`ACTION_WAIT_CYCLES` of a cycle at a
+        time, and streams the cycle's setpoint toward the last target in between (the robot never holds a
+        cycle for the policy), until the action comes or the deadline passes: then the brake continues the
+        stream as it is. In lock-step it waits for the whole deadline: the robot waits for the loop."""
+        begin = time.perf_counter()
         self._where = "observation"
         if not np.isfinite(obs).all():
             raise ReadingError(f"the observation {obs.tolist()} is not finite")
         self._where = "policy"
-        action = np.asarray(self.policy(obs), dtype=float)
+        inference.submit(obs)
+        wait = self.deadline if self.driver.silence is None else ACTION_WAIT_CYCLES * self.limits.period
+        streamed, delay = 0, None
+        while not (answer := inference.result(wait))[0]:
+            if time.perf_counter() - begin >= self.deadline or self.driver.silence is None:
+                inference.abandon()
+                raise DeadlineMissed(f"no action within {self.deadline * 1e3:g} ms")
+            delay = time.perf_counter() - begin if delay is None else delay
+            self._cycle()  # the stream goes on toward the last target while the policy computes
+            self._where, streamed = "policy", streamed + 1
+        self.late_actions += streamed > 0
+        action = np.asarray(answer[1], dtype=float)
         if action.shape != (2,) or not np.isfinite(action).all():
             raise PolicyError(f"the policy returned {action.tolist()}, not two finite numbers; the robot holds")
         arm, grip = np.clip(action, -1.0, 1.0)
@@ -338,6 +434,8 @@ class DeployLoop:
         else:
             self._where = "smoother"
             self.smoother.set_target(target)
+        self.act_times.append(time.perf_counter() - begin if delay is None else delay)
+        return streamed
 
     def _cycle(self) -> None:
         """Send this cycle's setpoint and wait for the next cycle."""
@@ -346,21 +444,37 @@ class DeployLoop:
             self._where = "smoother"
             self._setpoint = self.smoother.update()
             self.smoother_times.append(time.perf_counter() - begin)
-        self._where = "driver"
-        self.driver.write(self._setpoint)
+        self._write(self._setpoint)
         self.compute_times.append(time.perf_counter() - begin)
-        self.sent.append(self._setpoint)
         self.driver.wait()
+
+    def _write(self, setpoint: np.ndarray) -> None:
+        """Send ``setpoint``, unless the loop has been silent past the driver's silence (:class:`Stall`)."""
+        now, silence = time.monotonic(), self.driver.silence
+        if silence is not None and self._last_write is not None and now - self._last_write > silence:
+            self._where, self._stalled = "loop", True
+            raise Stall(f"the loop ran {(now - self._last_write) * 1e3:.0f} ms late, past the robot's "
+                        f"{silence * 1e3:g} ms silence; no motion streamed after it (the controller stops the robot "
+                        "itself)")
+        self._where = "driver"
+        self.driver.write(setpoint)
+        self._last_write = now
+        self.sent.append(setpoint)
 
     def _brake_and_stop(self, known: list[str]) -> list[str]:
         """Bring the setpoints to rest within the limits in at most :data:`BRAKE_TIME`, and stop the driver.
 
         The faults met on the way, less those in ``known`` (a protective stop refuses the brake's setpoints
         with the reason it already gave). Without a smoother nothing brakes: the steps were the policy's own.
+        After a :class:`Stall` nothing brakes either: the controller has stopped the robot on its own, and a
+        setpoint after the gap would start it again.
         """
         faults, cycles = [], round(BRAKE_TIME / self.limits.period)
         try:
-            if self.smoother is not None and self.sent and not self._brake(self.smoother, cycles):
+            if self._stalled:
+                self._brake_notes.append("no brake streamed: the loop ran past the robot's silence, so the controller "
+                                         "stops the robot itself; the driver was stopped")
+            elif self.smoother is not None and self.sent and not self._brake(self.smoother, cycles):
                 faults.append(f"brake: not at rest after {BRAKE_TIME:g} s; the driver's stop holds the robot")
         except Exception as exc:  # the driver failed while braking: all that is left is to stop it
             reason = f"{self._where}: {describe(exc)}"
@@ -400,9 +514,7 @@ class DeployLoop:
 
     def _send(self, setpoint: np.ndarray) -> None:
         """One braking cycle: send ``setpoint`` and wait for the next cycle."""
-        self._where = "driver"
-        self.driver.write(setpoint)
-        self.sent.append(setpoint)
+        self._write(setpoint)
         self.driver.wait()
 
     def _setpoint_stats(self) -> dict[str, dict[str, float]]:
@@ -420,6 +532,7 @@ class DeployLoop:
     def _timing(self) -> dict[str, float]:
         compute = np.array(self.compute_times) * 1e6
         smoothing = np.array(self.smoother_times) * 1e6
+        acting = np.array(self.act_times) * 1e6
         period_us = self.limits.period * 1e6
 
         def percentiles(values: np.ndarray, prefix: str) -> dict[str, float]:
@@ -430,9 +543,11 @@ class DeployLoop:
 
         overruns = int((compute > period_us).sum())
         return {"period_us": period_us, **percentiles(compute, ""), **percentiles(smoothing, "smoother_"),
+                **percentiles(acting, "act_"),
                 "overruns": overruns, "overrun_share": overruns / max(len(compute), 1),
                 "late_cycles": getattr(self.driver, "late_cycles", 0),
-                "skipped_messages": getattr(self.driver, "skipped_messages", 0)}
+                "skipped_messages": getattr(self.driver, "skipped_messages", 0), "late_actions": self.late_actions,
+                "ignored_datagrams": getattr(self.driver, "ignored_datagrams", 0)}
 
     def _notes(self) -> list[str]:
         if self.smoother is None:

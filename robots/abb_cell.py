@@ -1,11 +1,15 @@
 """The cell on an ABB robot: joint R over EGM and the finger stroke over the gripper's Modbus TCP,
 as one position-streaming :class:`Driver` (the cycle is the controller's, 4 ms at 250 Hz).
 
-The gripper is written only when the requested stroke moves by one of its 256 positions, and before
-the arm's target, so that a cycle's gripper request is in before the controller's next message; it is
-read once per cycle (over loopback a Modbus round trip is a fraction of the 4 ms cycle; a real gripper
-behind a serial gateway takes longer, see the README). The joint state is measured once per cycle
-too, and reads of it within the cycle cost nothing.
+The gripper cannot hold the cycle up: its Modbus round trips run in a thread of their own
+(:class:`~pivotctl.robots.gripper.GripperLink`), and the cycle gives each at most
+:data:`GRIPPER_WAIT_CYCLES` of a cycle to end. A request, written only when the requested stroke moves
+by one of its 256 positions, goes before the arm's target, and the status is read once a cycle, after
+the controller's message: over loopback each round trip ends well within its wait, so the cycle sees
+what a blocking call would have; a slower one (a real gripper behind a serial gateway, see the README)
+is taken a cycle later. A status older than the gripper's timeout is a fault: a gripper that never
+answers costs each cycle no more than its waits until then, is reported once, and R streams on. The
+joint state is measured once per cycle, and reads of it within the cycle cost nothing.
 """
 
 from __future__ import annotations
@@ -19,23 +23,32 @@ import numpy as np
 from pivotctl.robots.connections import Connections
 from pivotctl.robots.driver import Driver, DriverFault, JointState
 from pivotctl.robots.egm import ControllerStopped, EgmArm, EgmAxis, EgmEndpoint
-from pivotctl.robots.gripper import GripperError, ModbusGripper, to_position, to_stroke
+from pivotctl.robots.gripper import GripperError, GripperLink, ModbusGripper, to_position, to_stroke
 from pivotctl.robots.limits import RobotLimits
-from pivotctl.robots.part_stream import UdpPartSensor
+from pivotctl.robots.part_stream import PartStreamError, UdpPartSensor
 from pivotctl.robots.udp import SEQUENCE_MOD
+
+GRIPPER_WAIT_CYCLES = 0.25
+"""The longest a cycle waits for a gripper round trip, in cycles: several loopback round trips, and little
+enough of the cycle that even two of them (a request, then the status) leave the arm's answer in time."""
 
 
 class AbbCell(Driver):
     """Joint R streamed by ``arm`` (EGM) and the finger by ``gripper`` (Modbus TCP) within ``limits``.
 
     A fault raises once where it happens, and what still works goes on, so that the loop can brake: a
-    gripper that failed is left holding its last request (the finger reads where it was last measured)
-    while R streams; a malformed datagram costs only its cycle. A controller that stopped
-    (:class:`ControllerStopped`) takes no more targets, so every later write and wait raises that again.
+    gripper that failed or went silent is left holding its last request (the finger reads where it was
+    last measured) while R streams; a datagram that is not the controller's costs nothing but its count.
+    A controller that stopped (:class:`ControllerStopped`) takes no more targets, so every later write and
+    wait raises that again. ``part``, the cell's part sensor, is connected with the rest: :meth:`connect`
+    waits for its first reading, so that no read of it during the run waits.
     """
 
-    def __init__(self, limits: RobotLimits, arm: EgmArm, gripper: ModbusGripper, connect_timeout: float = 5.0) -> None:
+    def __init__(self, limits: RobotLimits, arm: EgmArm, gripper: ModbusGripper, connect_timeout: float = 5.0,
+                 part: UdpPartSensor | None = None) -> None:
         self.limits, self.arm, self.gripper, self.connect_timeout = limits, arm, gripper, connect_timeout
+        self.part = part
+        self._link: GripperLink | None = None
         self._requested: int | None = None
         self._t0 = 0
         self._state: JointState | None = None
@@ -44,10 +57,20 @@ class AbbCell(Driver):
 
     def connect(self) -> JointState:
         status = self.gripper.connect()
+        timeout = self.gripper.timeout  # the status may age up to the gripper's timeout; the cycles keep it fresh
+        self._link = GripperLink(self.gripper, max_age=timeout, poll=timeout / 4).start(status)
         self.arm.connect(self.connect_timeout)
+        if self.part is not None and not self.part.wait(self.part.max_age):
+            raise PartStreamError(f"no part-angle reading received within {self.part.max_age * 1000:.0f} ms on "
+                                  f"{self.part.address[0]}:{self.part.address[1]}")
         self._requested, self._t0 = status.requested, self.arm.feedback.time_ms
         self._measure(to_stroke(status.position, self.gripper.travel))
         return self.read()
+
+    @property
+    def silence(self) -> float:
+        """The robot file's ``egm.silence_ms``, s: a PC silent for this long is stopped by the controller."""
+        return self.arm.silence
 
     def read(self) -> JointState:
         """The state measured at the start of this cycle (reading it again reads the same)."""
@@ -65,15 +88,22 @@ class AbbCell(Driver):
         """Controller messages skipped because a newer one was waiting: cycles the PC fell behind."""
         return self.arm.endpoint.skipped
 
+    @property
+    def ignored_datagrams(self) -> int:
+        """Datagrams on the EGM port ignored: not from the controller, or not an EGM robot message."""
+        return self.arm.endpoint.ignored
+
     def write(self, setpoint: np.ndarray) -> None:
+        if self._link is None:
+            raise DriverFault("the cell is not connected")
         r, finger = (float(v) for v in setpoint)
         if not (math.isfinite(r) and math.isfinite(finger)):
             raise DriverFault(f"a setpoint that is not finite: {setpoint.tolist()}")
         position = to_position(finger, self.gripper.travel)
         if position != self._requested and not self._gripper_lost:
-            with self._gripper():
-                self.gripper.command(finger)
+            self._link.request(finger)
             self._requested = position
+            self._round_trip()  # the request goes before the arm's target, when the gripper is prompt
         with self._controller():
             self.arm.write(r)
 
@@ -83,10 +113,16 @@ class AbbCell(Driver):
         finger = self.read().position[1]
         try:
             if not self._gripper_lost:
+                self._round_trip()
                 with self._gripper():
-                    finger = self.gripper.stroke()
+                    finger = self._link.stroke()
         finally:
             self._measure(finger)
+
+    def _round_trip(self) -> None:
+        """Start a gripper round trip and give it at most :data:`GRIPPER_WAIT_CYCLES` to end."""
+        self._link.kick()
+        self._link.settle(GRIPPER_WAIT_CYCLES * self.limits.period)
 
     @contextlib.contextmanager
     def _controller(self) -> Iterator[None]:
@@ -126,7 +162,10 @@ class AbbCell(Driver):
 
     def close(self) -> None:
         self.arm.endpoint.close()
-        self.gripper.close()
+        if self._link is not None:
+            self._link.close()
+        else:
+            self.gripper.close()
 
 
 def open_abb_cell(connections: Connections, limits: RobotLimits) -> tuple[AbbCell, UdpPartSensor]:
@@ -143,4 +182,4 @@ def open_abb_cell(connections: Connections, limits: RobotLimits) -> tuple[AbbCel
                  silence=egm.silence_ms / 1000, pose=egm.pose_deg, tolerance_deg=egm.pose_tolerance_deg)
     gripper = ModbusGripper(limits.joints["finger"].upper, grip.host, grip.port, grip.device_id,
                             timeout=grip.timeout_ms / 1000, speed=grip.speed, force=grip.force)
-    return AbbCell(limits, arm, gripper, connect_timeout=egm.connect_timeout_s), sensor
+    return AbbCell(limits, arm, gripper, connect_timeout=egm.connect_timeout_s, part=sensor), sensor

@@ -16,7 +16,8 @@ client's loop is the same for all of them::
 A real driver is one new module implementing :class:`Driver` (RTDE: ``initPeriod``/``servoJ``/
 ``waitPeriod``/``servoStop``; EGM: the UDP sensor messages). The controller, not the client,
 enforces the robot's limits: a setpoint it will not follow raises :class:`ProtectiveStop` with the
-controller's reason, and a client that falls silent is stopped by the controller's watchdog.
+controller's reason, and a client that falls silent for :attr:`Driver.silence` is stopped by the
+controller's watchdog.
 """
 
 from __future__ import annotations
@@ -59,6 +60,13 @@ class Driver(abc.ABC):
     def period(self) -> float:
         """The fixed cycle, s."""
         return self.limits.period
+
+    @property
+    @abc.abstractmethod
+    def silence(self) -> float | None:
+        """Seconds without a setpoint after which the controller stops the robot on its own, or None where
+        wall time does not matter (a simulation in lock-step with the client). A client that was silent
+        longer (stopped, stalled) must not stream a motion after the gap: the robot has already stopped."""
 
     @abc.abstractmethod
     def connect(self) -> JointState:

@@ -8,7 +8,9 @@ message came from.
 
 The messages are abb-robot-client's compiled ones. The socket is this module's own, so that it binds
 where it is told (127.0.0.1 unless a cell says otherwise) and a packet that is not an EGM robot
-message is an :class:`EgmError`, never a crash.
+message is an :class:`EgmError`, never a crash. The PC's endpoint ignores (and counts) such a packet,
+and any from another address than the controller's, within the bounds of its wait for the controller:
+nothing another program sends can end, hurry or stall a stream, a brake included.
 """
 
 from __future__ import annotations
@@ -140,13 +142,19 @@ def _joints(values: Sequence[float], what: str) -> np.ndarray:
     return joints
 
 
+MAX_READS = 64
+"""Most datagrams :meth:`EgmEndpoint.receive` reads once it has the controller's message: a flood from
+elsewhere costs a bounded share of the cycle, and what is left of it waits in the socket."""
+
+
 class EgmEndpoint:
     """The PC's side of EGM: receives the controller's messages on ``host:port`` and answers each.
 
-    A message whose sequence number is not ahead of the newest received (allowing for the wrap at
-    2**32) is an :class:`EgmError`: EGM needs a point-to-point link, and one that reorders or repeats
-    datagrams is not one. So is a datagram from another address than the first message's: the
-    endpoint answers one controller only.
+    The first EGM robot message fixes the controller's address. A datagram from any other address, or one
+    that is not an EGM robot message, is ignored and counted in ``ignored``: another program on the network
+    (or a stray sender) must not end a stream, nor cut a brake short. A message from the controller whose
+    sequence number is not ahead of the newest received (allowing for the wrap at 2**32) is an
+    :class:`EgmError`: EGM needs a point-to-point link, and one that reorders or repeats datagrams is not one.
     """
 
     def __init__(self, host: str = LOCALHOST, port: int = EGM_PORT) -> None:
@@ -156,6 +164,8 @@ class EgmEndpoint:
         self._sent = 0
         self.skipped = 0
         """Messages skipped because a newer one was waiting."""
+        self.ignored = 0
+        """Datagrams ignored: not from the controller's address, or not an EGM robot message."""
 
     @property
     def address(self) -> tuple[str, int]:
@@ -167,30 +177,46 @@ class EgmEndpoint:
 
         Messages that queued up while the PC was busy are read and checked, and all but the newest are
         skipped (counted in ``skipped``): answering an old one would act on a state cycles out of date,
-        and would keep the PC that many cycles behind the controller from then on.
+        and would keep the PC that many cycles behind the controller from then on. Other datagrams
+        neither end the wait early (the cycle keeps the controller's pace) nor prolong it: until a message
+        comes the wait ends at ``timeout`` whatever arrives, and after one at most :data:`MAX_READS` more
+        datagrams are read.
         """
-        self._socket.settimeout(max(timeout, 1e-6))
-        try:
-            newest = self._take(*self._socket.recvfrom(MAX_PACKET + 1))
-        except TimeoutError:
-            return None
-        self._socket.setblocking(False)
-        while True:
+        deadline = time.monotonic() + timeout
+        newest, reads, after = None, 0, 0
+        while after < MAX_READS:
+            if newest is None:
+                left = deadline - time.monotonic()
+                if left <= 0 and reads:  # the whole timeout waited (and at least one read tried)
+                    return None
+                self._socket.settimeout(max(left, 1e-6))
+            else:
+                self._socket.setblocking(False)
+                after += 1
+            reads += 1
             try:
                 data, sender = self._socket.recvfrom(MAX_PACKET + 1)
-            except BlockingIOError:
+            except (TimeoutError, BlockingIOError):
                 return newest
-            newest = self._take(data, sender)
-            self.skipped += 1
+            feedback = self._take(data, sender)
+            if feedback is not None:
+                self.skipped += newest is not None
+                newest = feedback
+        return newest
 
-    def _take(self, data: bytes, sender: tuple[str, int]) -> RobotFeedback:
-        """A received datagram's message, checked: well formed, ahead of the last, from the controller."""
-        feedback = decode_robot(data)
+    def _take(self, data: bytes, sender: tuple[str, int]) -> RobotFeedback | None:
+        """A received datagram's message, checked to be ahead of the last; None (counted) if it is not from the
+        controller or not an EGM robot message."""
+        if self._robot is not None and sender != self._robot:
+            self.ignored += 1
+            return None
+        try:
+            feedback = decode_robot(data)
+        except EgmError:
+            self.ignored += 1
+            return None
         if self._last is not None and not is_ahead(feedback.sequence, self._last):
             raise EgmError(f"EGM messages out of order: sequence {feedback.sequence} came after {self._last}")
-        if self._robot is not None and sender != self._robot:
-            raise EgmError(f"an EGM message from {sender[0]}:{sender[1]}, not from the controller at "
-                           f"{self._robot[0]}:{self._robot[1]}")
         self._last, self._robot = feedback.sequence, sender
         return feedback
 

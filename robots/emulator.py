@@ -13,6 +13,13 @@ when the PC has been silent for :data:`END_SILENCE_S` (deploy has stopped); the 
 a fresh part in the gripper, perturbed by the next seed, for the next run. A new stream (the PC's
 sequence numbers start again) before that silence ends the run too, and the next run goes on with the
 cell as it is: the new deploy connected to it.
+
+As ABB's controller ends an EGM session on its communication timeout, the emulated one ends the session
+once the PC has sent no target for the robot file's ``egm.silence_ms``. A stream that had come to rest
+has simply ended; one still moving R is stopped there, the stop reported with the velocity R was
+stopped from, and the controller reports RAPID stopped. Either way a target that continues the old
+stream (its sequence number ahead of the last) is refused, not followed, and counted; only a new stream
+starts a new session.
 """
 
 from __future__ import annotations
@@ -80,7 +87,13 @@ class RunReport:
     part_angle: float = 0.0
     held: bool = True
     stop: str | None = None
-    """Why the robot stopped, if it did (a limit the PC broke), else None: the PC ended the stream."""
+    """Why the robot stopped, if it did (a limit the PC broke, or the PC fell silent while R moved), else None:
+    the PC ended the stream."""
+    end_velocity_deg_s: float = 0.0
+    """R's velocity in the last target the robot took, deg/s: 0 where the stream came to rest, else the
+    velocity the robot was stopped from."""
+    refused: int = 0
+    """Targets the robot did not take: they came after it stopped, or after the session ended on silence."""
     continued: bool = False
     """Whether the run went on with the last run's cell: its deploy began before that run's silence ended."""
 
@@ -97,6 +110,11 @@ class EmulatedCell:
         self.scene, self.part, self.plant_name, self.limits = scene, part, plant, limits
         self.pose = np.array(connections.pose(), dtype=float)
         self.axis, self.sign, self.offset = connections.egm.axis - 1, connections.egm.sign, connections.egm.offset_deg
+        self.silence = connections.egm.silence_ms / 1000
+        """The controller's communication timeout, s: a session without a target for this long ends."""
+        self.still = limits.joints["R"].max_jerk * limits.period**2 / 2
+        """R's speed (rad/s, from the last two targets) up to which a stream the PC left had come to rest: what a
+        stop at the jerk limit sheds in its last cycle. A faster one was still moving R."""
         self.joints = CellJoints(scene, part)
         self.loss, self.on_run = loss, on_run
         self.part_address = (connections.part_sensor.host, connections.part_sensor.port)
@@ -123,6 +141,10 @@ class EmulatedCell:
         self._accepted: int | None = None
         """The newest target's sequence number, and that of the last the robot took."""
         self._streaming, self._heard, self._silent, self._trailing_late = False, 0.0, 0, 0
+        self._session_over = False
+        """Whether the session ended on the PC's silence: the robot takes no target of this stream again."""
+        self._taken, self._velocity = float(state.commanded[0]), 0.0
+        """R in the last target the robot took (rad), and its velocity from the one before (rad/s)."""
         self._trips0 = self._dropped0 = 0
         with self._gripper_lock:
             self._finger = float(state.commanded[1])
@@ -134,12 +156,17 @@ class EmulatedCell:
     def cycle(self) -> tuple[np.ndarray, np.ndarray, bool]:
         """One cycle: the newest target to the robot, the plant advanced, the part reading sent."""
         robot, report = self.robot, self.current
-        if self._target is not None and not robot.stopped:
+        if self._target is not None and (robot.stopped or self._session_over):
+            report.refused += 1
+            self._stop("a target after the EGM session ended on the PC's silence")
+        elif self._target is not None:
             with self._gripper_lock:
                 self._finger = self._finger_towards_request()
                 finger = self._finger
+            gap = self._stream_gap()
             try:  # a target lost on the way lets the next one move as far as the PC's stream did meanwhile
-                robot.write(np.array([self._target, finger]), stream_cycles=self._stream_gap())
+                robot.write(np.array([self._target, finger]), stream_cycles=gap)
+                self._taken, self._velocity = self._target, (self._target - self._taken) / (gap * self.limits.period)
             except ProtectiveStop:
                 pass  # the robot holds; the messages now report RAPID stopped
             self._accepted = self._sequence_in
@@ -158,7 +185,10 @@ class EmulatedCell:
         self._send_part()
         with self._gripper_lock:
             self._status = self._gripper_status(float(state.position[1]))
-        if self._streaming and time.perf_counter() - self._heard >= END_SILENCE_S:
+        silent = time.perf_counter() - self._heard
+        if self._streaming and not self._session_over and not robot.stopped and silent >= self.silence:
+            self._time_out(silent)
+        if self._streaming and silent >= max(END_SILENCE_S, self.silence):
             self._end_run()
             robot, state = self.robot, self.robot.read()
         return self._axes(state.position[0]), self._axes(state.commanded[0]), robot.fault is None
@@ -181,11 +211,24 @@ class EmulatedCell:
             return
         self._target = math.radians((joints[self.axis] - self.offset) / self.sign)
 
+    def _time_out(self, silent: float) -> None:
+        """The PC sent no target for ``silent`` s, past the communication timeout: the session ends, and R, if
+        the stream was still moving it, is stopped where it is."""
+        self._session_over = True
+        if abs(self._velocity) > self.still:
+            self._stop(f"no target from the PC for {silent * 1000:.0f} ms (the EGM communication timeout is "
+                       f"{self.silence * 1000:g} ms) with R moving at {math.degrees(self._velocity):+.1f} deg/s")
+
     def _new_stream(self) -> None:
         """End the run for a new deploy that came before the silence did. It connected to this cell as it is,
-        so the next run goes on with it (the part where this run left it) rather than with a fresh part."""
+        so the next run goes on with it (the part where this run left it) rather than with a fresh part, in a
+        session of its own: a robot the last stream's session stopped takes this stream's targets."""
         self._end_run(reset=False)
         self._accepted = None
+        if self.robot.stopped:
+            self.robot = MockDriver(self.robot.plant, self.limits, self.joints, watchdog=10**9)
+            self._taken, self._velocity = float(self.robot.connect().commanded[0]), 0.0
+        self._session_over = False
         self._begin_run()
         self.current.continued = True
 
@@ -218,6 +261,7 @@ class EmulatedCell:
         report.cycles -= self._silent
         report.late_cycles -= self._trailing_late
         report.stop = robot.fault.removeprefix("protective stop: ") if robot.fault else None
+        report.end_velocity_deg_s = math.degrees(self._velocity)
         state = robot.plant_state()
         report.part_angle, report.held = state.part_angle, state.held
         if self.controller is not None:

@@ -123,7 +123,7 @@ class ModbusGripper:
         from pymodbus.client import ModbusTcpClient
 
         self.travel, self.device_id, self.address = travel, device_id, f"{host}:{port}"
-        self.speed, self.force = speed, force
+        self.speed, self.force, self.timeout = speed, force, timeout
         self._client = ModbusTcpClient(host, port=port, timeout=timeout, retries=0)
 
     def connect(self, activation_timeout: float = 3.0) -> GripperStatus:
@@ -177,6 +177,98 @@ class ModbusGripper:
 
     def close(self) -> None:
         self._client.close()
+
+
+class GripperLink:
+    """A :class:`ModbusGripper`'s round trips in a thread of their own, so that a gripper slow to answer, or
+    one that never does, cannot hold up the control cycle.
+
+    The cycle posts its latest request (:meth:`request`), starts a round trip (:meth:`kick`), may give it a
+    bounded time to end (:meth:`settle`) and reads the latest status (:meth:`status`): nothing it calls
+    waits on the network longer than it says. Each round trip writes the newest request not yet written
+    and reads the status; one runs per kick, or after ``poll`` seconds without one. A status older than
+    ``max_age`` seconds is a :class:`GripperError`, as is the error that ended the thread: a gripper that
+    stopped answering is not asked again.
+    """
+
+    def __init__(self, gripper: ModbusGripper, max_age: float, poll: float) -> None:
+        self.gripper, self.max_age, self.poll = gripper, max_age, poll
+        self._lock = threading.Condition()
+        self._kicks = self._served = 0
+        """Kicks so far, and how many of them the last round trip to end had seen at its start."""
+        self._wanted: float | None = None
+        self._status: GripperStatus | None = None
+        self._at = 0.0
+        self._error: GripperError | None = None
+        self._done, self._kicked = threading.Event(), threading.Event()
+        self._thread = threading.Thread(target=self._run, name="gripper-link", daemon=True)
+
+    def start(self, status: GripperStatus) -> GripperLink:
+        """Start the round trips from ``status``, just read (the connected gripper's)."""
+        self._status, self._at = status, time.monotonic()
+        self._thread.start()
+        return self
+
+    def request(self, stroke: float) -> None:
+        """Ask for the finger stroke ``stroke`` (m) at the next round trip; it replaces a request not yet written."""
+        with self._lock:
+            self._wanted = stroke
+
+    def kick(self) -> None:
+        """Start a round trip now (once the one under way, if any, has ended)."""
+        with self._lock:
+            self._kicks += 1
+        self._kicked.set()
+
+    def settle(self, timeout: float) -> bool:
+        """Wait at most ``timeout`` seconds for a round trip started after the last kick to end; whether one did
+        (or the link failed, which :meth:`status` raises)."""
+        with self._lock:
+            return self._lock.wait_for(lambda: self._served >= self._kicks or self._error is not None, timeout)
+
+    def status(self) -> GripperStatus:
+        """The latest status the gripper sent; :class:`GripperError` if it is too old or the gripper failed."""
+        with self._lock:
+            error, status, age = self._error, self._status, time.monotonic() - self._at
+        if error is not None:
+            raise error
+        if status is None:
+            raise GripperError(f"the gripper at {self.gripper.address} is not connected")
+        if age > self.max_age:
+            raise GripperError(f"the gripper at {self.gripper.address} did not answer for {age * 1000:.0f} ms "
+                               f"(at most {self.max_age * 1000:.0f} ms)")
+        return status
+
+    def stroke(self) -> float:
+        """The finger stroke the latest status measured, m."""
+        return to_stroke(self.status().position, self.gripper.travel)
+
+    def _run(self) -> None:
+        while not self._done.is_set():
+            self._kicked.wait(self.poll)
+            self._kicked.clear()
+            with self._lock:
+                wanted, self._wanted, kicks = self._wanted, None, self._kicks
+            try:
+                if wanted is not None:
+                    self.gripper.command(wanted)
+                status = self.gripper.status()
+            except GripperError as exc:
+                with self._lock:
+                    self._error = exc
+                    self._lock.notify_all()
+                return
+            with self._lock:
+                self._status, self._at, self._served = status, time.monotonic(), kicks
+                self._lock.notify_all()
+
+    def close(self) -> None:
+        """End the round trips (waiting for one under way at most ``max_age``) and the connection."""
+        self._done.set()
+        self._kicked.set()
+        if self._thread.is_alive():
+            self._thread.join(self.max_age)
+        self.gripper.close()
 
 
 class GripperModel(Protocol):

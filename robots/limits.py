@@ -132,6 +132,50 @@ def egm_limits(path: str | Path | None, scene: Scene, defaults: dict[str, Any] |
     return limits
 
 
+def policy_limits(path: str | Path | None, scene: Scene, contract: dict[str, Any] | None, egm: bool = False,
+                  source: str = "the policy's contract") -> RobotLimits:
+    """The limits to stream a policy's setpoints within: the robot's, tightened where the policy was trained tighter.
+
+    The robot's limits are the file's at ``path``, else the built-in ones (:func:`load_limits`; with ``egm``,
+    :func:`egm_limits`). ``contract`` is the smoothing the policy was trained through (tables as in a limits
+    file, or None): a value tighter than the robot's (a lower rate, a narrower range) is used, so the robot
+    streams as the policy was trained; a looser one is :class:`LimitsError` naming it, since a policy's file
+    must never raise what the robot may do. The period is not a limit: the file's, else EGM's 4 ms for
+    ``egm``, else the contract's (a mock robot runs at the cycle the policy was trained at).
+    """
+    trained = None if contract is None else cell_limits(scene, contract, source)
+    if egm:
+        robot = egm_limits(path, scene)
+    else:
+        robot = load_limits(path, scene, None if trained is None else {"period": trained.period})
+    if trained is None:
+        return robot
+    where = str(path) if path else "the built-in limits"
+    joints = {}
+    for name, ours in robot.joints.items():
+        theirs, values = trained.joints[name], dataclasses.asdict(ours)
+        for key, limit in values.items():
+            claimed = getattr(theirs, key)
+            looser = claimed < limit if key == "lower" else claimed > limit
+            if looser and not math.isclose(claimed, limit, rel_tol=_SAME, abs_tol=_SAME):
+                raise LimitsError(f"{source} claims {name}.{key} = {claimed:g} {_unit(name, key)}, looser than the "
+                                  f"robot's {limit:g} ({where}); a policy may only tighten the robot's limits")
+            if not looser:
+                values[key] = claimed
+        joints[name] = JointLimits(**values)
+    return dataclasses.replace(robot, joints=joints)
+
+
+_SAME = 1e-9
+"""Relative difference below which a contract's value is the robot's own (a run file's JSON round trip)."""
+
+
+def _unit(joint: str, key: str) -> str:
+    """The unit of ``joint``'s limit ``key``."""
+    order = {"max_velocity": 1, "max_acceleration": 2, "max_jerk": 3}.get(key, 0)
+    return UNITS[joint] + (f"/s^{order}" if order > 1 else "/s" if order else "")
+
+
 _BOUNDS = {"period": caps.DRIVER_PERIOD_S, "max_velocity": caps.VELOCITY, "max_acceleration": caps.ACCELERATION,
            "max_jerk": caps.JERK}
 """The range of the period (s) and of each rate limit (the joint's unit per s^k); :mod:`pivotctl.caps` says why."""

@@ -82,6 +82,11 @@ class MockDriver(Driver):
         """The reason of the protective stop, once there was one."""
         self.stopped = False
 
+    @property
+    def silence(self) -> float | None:
+        """The watchdog's cycles on the wall clock in real time; None in lock-step, where a client cannot be late."""
+        return self.watchdog * self.period if self.realtime else None
+
     def connect(self) -> JointState:
         self._connected = True
         self._deadline = time.perf_counter() + self.period

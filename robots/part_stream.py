@@ -18,6 +18,10 @@ The receiver keeps the newest reading. A datagram whose sequence number is not a
 (allowing for the wrap) arrived out of order or twice, and a reading older than ``max_age`` seconds
 (by the receiver's clock, from its arrival) is stale: both are faults, since the angle the policy
 would see is no longer the part's. A reading lost on the way is not: the next one replaces it.
+
+A read never waits: it takes what has arrived (at most :data:`MAX_READS` datagrams, so that a flood
+cannot hold the cycle up) and judges the newest reading's age. Waiting for the first reading is
+:meth:`UdpPartSensor.wait`'s, before the run streams (the ABB cell's connect calls it).
 """
 
 from __future__ import annotations
@@ -34,6 +38,8 @@ from pivotctl.robots.udp import SEQUENCE_MOD, is_ahead, listen
 
 MAGIC = b"PVA1"
 FORMAT = struct.Struct("!4sIdddB")
+MAX_READS = 64
+"""Most datagrams one read takes; the rest wait in the socket for the next read (a sensor sends one or two a cycle)."""
 
 
 class PartStreamError(DriverFault):
@@ -89,11 +95,11 @@ class UdpPartSensor(PartSensor):
         return self._socket.getsockname()
 
     def read(self) -> PartReading:
-        """The newest reading; :class:`PartStreamError` if none is younger than ``max_age`` or one came out of order."""
+        """The newest reading, without waiting; :class:`PartStreamError` if none has come, none is younger than
+        ``max_age``, or one came out of order."""
         self._drain()
-        if self._newest is None and not self.wait(self.max_age):  # the first read waits for the first reading
-            raise PartStreamError(f"no part-angle reading received within {self.max_age * 1000:.0f} ms on "
-                                  f"{self.address[0]}:{self.address[1]}")
+        if self._newest is None:
+            raise PartStreamError(f"no part-angle reading received yet on {self.address[0]}:{self.address[1]}")
         age = time.monotonic() - self._arrived
         if age > self.max_age:
             raise PartStreamError(f"the part-angle stream is stale: the newest reading arrived {age * 1000:.0f} ms "
@@ -109,8 +115,8 @@ class UdpPartSensor(PartSensor):
         return self._newest is not None
 
     def _drain(self) -> None:
-        """Take every datagram waiting, keeping the newest."""
-        while True:
+        """Take the datagrams waiting (at most :data:`MAX_READS`), keeping the newest."""
+        for _ in range(MAX_READS):
             try:
                 data = self._socket.recv(FORMAT.size + 1)
             except BlockingIOError:

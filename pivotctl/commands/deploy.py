@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
@@ -69,9 +71,13 @@ def deploy(
     TCP and the part angle over UDP, at the robot file's addresses (default: those of "pivotctl
     emulate egm", running in another terminal). Ends on success (exit 0), timeout, a dropped
     part or a fault (exit 1: a protective stop, a reading that is not finite, a policy or smoother
-    that fails; the reason in one line), or Ctrl-C or SIGTERM (exit 130). In every case the robot
-    brakes to rest within its limits and the driver stops (a controller that has itself stopped
-    takes no brake: it holds the robot); the brake takes at most 2 s and ignores further Ctrl-C.
+    that fails, a policy with no action within half the robot's silence (the stream goes on
+    toward its last target meanwhile), a loop that ran late past the robot's silence; the reason in
+    one line), or Ctrl-C or SIGTERM (exit 130, even while a policy
+    hangs). In every case the robot brakes to rest within its limits and the driver stops (a
+    controller that has itself stopped, or that the loop left silent past its silence, takes no
+    brake: it holds the robot); the brake takes at most 2 s and ignores further Ctrl-C. A policy
+    whose contract claims looser limits than the robot's is refused.
     A run file whose env no longer matches the policy's contract (observation, actuator, control
     step) is refused unless --ignore-contract is given.
 
@@ -86,7 +92,7 @@ def deploy(
         pivotctl deploy examples/policy-deploy --driver egm --robot examples/robot-egm.toml --target -20
     """
     from pivotctl.deploy import MockSetup, describe
-    from pivotctl.recording import Recording
+    from pivotctl.recording import Recording, RecordingError
     from pivotctl.robots.connections import load_connections
 
     check_choice("driver", driver, DRIVERS)
@@ -117,6 +123,8 @@ def deploy(
             close()
             if recording:
                 recording.close()
+    except RecordingError as exc:  # the arm is at rest; only the file could not be written (and none was left)
+        fail(str(exc))
     except Exception as exc:  # the loop reports its own faults; anything else is one line too, never a traceback
         typer.echo(f"pivotctl: fault: {describe(exc)}", err=True)
         raise typer.Exit(1) from None
@@ -133,10 +141,25 @@ def deploy(
         _print_deploy(report)
     if report.faults:  # one line: the first fault, then what failed after it while braking
         typer.echo(f"pivotctl: fault: {'; then '.join(report.faults)}", err=True)
-    if report.outcome == "interrupted":
-        raise typer.Exit(130)
-    if report.outcome != "success":
-        raise typer.Exit(1)
+    _exit(report.outcome, loop)
+
+
+EXIT_GRACE = 0.2
+"""Seconds deploy waits at exit for a policy call that missed its deadline to return (onnxruntime stops a
+cancelled run within milliseconds)."""
+
+
+def _exit(outcome: str, loop: DeployLoop) -> None:
+    """End with the outcome's exit code: 0 on success, 130 interrupted, else 1. While a policy call past its
+    deadline still runs in its worker thread after :data:`EXIT_GRACE`, the process exits at once (its report
+    written), not in the interpreter's teardown, which would free the runtime under the call."""
+    code = 130 if outcome == "interrupted" else 0 if outcome == "success" else 1
+    if not loop.policy_settles(EXIT_GRACE):
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    if code:
+        raise typer.Exit(code)
 
 
 def _load(policy: Path, target: float, part: str | None, ignore_contract: bool) -> tuple[LearnedPolicy, Scene, str]:

@@ -56,8 +56,11 @@ def egm(
     (Modbus TCP server) and the part-angle sensor (UDP). Its defaults are deploy's: run
     "pivotctl deploy POLICY --driver egm" in another terminal. Each run starts with deploy's first
     target and ends when deploy has been silent for 0.5 s; the cell then holds a fresh part for the
-    next run. A line per run gives its cycles, late cycles, round trip and where the part ended
-    (with --json, one object at exit). Give both commands the same --robot file, and --policy the
+    next run. As a real controller does, it ends the EGM session once deploy has sent nothing for
+    the robot file's egm.silence_ms: R, if still moving, is stopped there (reported with the velocity
+    it stopped from), and a target continuing that stream is refused. A line per run gives its
+    cycles, late cycles, round trip, where the part ended and any stop (with --json, one object at
+    exit). Give both commands the same --robot file, and --policy the
     policy deploy runs, so that both sides agree on the cell. Ctrl-C stops it (exit 0).
 
     Examples:
@@ -74,7 +77,7 @@ def egm(
     from pivotctl.robots.connections import load_connections
     from pivotctl.robots.driver import DriverFault
     from pivotctl.robots.emulator import EmulatedCell, check_loopback, serve
-    from pivotctl.robots.limits import egm_limits
+    from pivotctl.robots.limits import policy_limits
     from pivotctl.scene import load_scene
 
     check_backend(plant, "plant")
@@ -97,7 +100,7 @@ def egm(
             cell_scene, part = load_scene(scene), part or "1"
         cell_scene.part(part)
         connections = load_connections(robot)
-        limits = egm_limits(robot, cell_scene, None if robot else trained)
+        limits = policy_limits(robot, cell_scene, trained, egm=True)
         check_loopback(connections)
     if not 0 <= jitter < limits.period * 1000 or not math.isfinite(jitter):
         fail(f"--jitter must be at least 0 and below the {limits.period * 1000:g} ms cycle, got {jitter}")
@@ -139,6 +142,7 @@ def _run_line(run: RunReport) -> str:
     trip = run.round_trip_ms
     trip_text = f"round trip median {trip['median']:.2f} ms, p99 {trip['p99']:.2f} ms" if trip else "no round trips"
     where = f"part at {run.part_angle:+.2f} deg, {'held' if run.held else 'dropped'}"
-    end = f"; robot stopped: {run.stop}" if run.stop else ""
+    end = f"; robot stopped from R at {run.end_velocity_deg_s:+.1f} deg/s: {run.stop}" if run.stop else ""
+    end += f"; {run.refused} target(s) refused" if run.refused else ""
     went_on = f" (went on with run {run.run - 1}'s cell: its deploy came before the run had ended)" if run.continued else ""
     return f"run {run.run}{went_on}: {run.cycles} cycles, {run.late_cycles} late; {trip_text}; {where}{end}"

@@ -1,12 +1,20 @@
 """pivotctl deploy: the policy in closed loop through the driver interface, as trained, and safe when it fails."""
 
+import contextlib
 import dataclasses
+import hashlib
 import json
 import math
+import os
+import re
+import select
 import shutil
 import signal
+import subprocess
+import sys
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -17,11 +25,13 @@ from typer.testing import CliRunner
 
 from pivotctl import rules
 from pivotctl.cli import app
+from pivotctl.deadline import DeadlineCall, DeadlineMissed
 from pivotctl.deploy import BRAKE_TIME, DeployLoop, MockSetup, mock_robot
 from pivotctl.policy import LearnedPolicy, load_policy
 from pivotctl.robots.cell import CellJoints
 from pivotctl.robots.driver import Driver, JointState
 from pivotctl.robots.limits import RobotLimits, cell_limits
+from pivotctl.robots.mock import MockDriver
 from pivotctl.robots.sensor import PartReading, PartSensor
 from pivotctl.robots.smoother import Smoother
 from pivotctl.rollout import rollout
@@ -92,22 +102,163 @@ def test_the_report_measures_the_stream_against_the_limits():
     assert report.cycles >= 5 * report.control_steps
 
 
-def test_a_stalled_policy_trips_the_watchdog_and_the_robot_holds():
+ARM_RATE = 2
+"""Where the observation holds the arm's velocity, per 200 deg/s."""
+TOLERANT = 1000
+"""A watchdog of 2 s (the cap), for the real-time runs that test something else than a stall: a loaded
+machine stalls a process for 100-500 ms at times, past the default watchdog's 100 ms silence."""
+
+
+def swinging(hang_at: int | None = None, hang: Callable[[], None] | None = None, calls: list | None = None):
+    """A policy that swings the arm to its limit with the grip closed; ``hang()`` at call ``hang_at``."""
+    calls = [] if calls is None else calls
+
+    def policy(obs):
+        calls.append(obs)
+        if len(calls) == hang_at:
+            hang()
+        return np.array([1.0, 1.0])
+
+    return policy
+
+
+def assert_came_to_rest(deployed: DeployLoop, moving: bool = True):
+    """The setpoints the loop sent keep the limits' velocity, acceleration and jerk, and the brake after the
+    control cycles brought them to rest within :data:`BRAKE_TIME`; ``moving``: it braked from speed."""
+    limits, dt = deployed.limits, deployed.limits.period
+    stream = np.array(deployed.sent)
+    braking = len(stream) - 1 - len(deployed.compute_times)
+    assert 0 <= braking <= round(BRAKE_TIME / dt)
+    held = np.concatenate([stream, stream[-1:].repeat(3, axis=0)])  # then the robot holds the last setpoint
+    for order, name in ((1, "max_velocity"), (2, "max_acceleration"), (3, "max_jerk")):
+        peak = np.abs(np.diff(held, order, axis=0)).max(axis=0) / dt**order
+        assert (peak <= limits.array(name) * (1 + 1e-6)).all(), name
+    assert np.abs(np.diff(stream[-2:], axis=0)).max() / dt < 1e-3  # at rest at the end
+    if moving:  # the last control cycle's setpoint moved fast: the brake started from speed
+        brake_start = len(stream) - braking - 1
+        speed = abs(stream[brake_start, 0] - stream[brake_start - 1, 0]) / dt
+        assert speed > 0.3 * limits.joints["R"].max_velocity
+
+
+def test_on_the_wall_clock_the_policys_deadline_is_half_the_robots_silence():
+    deployed, robot = loop(scripted(30.0), MockSetup(realtime=True))
+    assert robot.silence == pytest.approx(0.1) and deployed.deadline == pytest.approx(0.05)
+    assert loop(scripted(30.0))[0].deadline == 1.0  # in lock-step: only a hang to catch
+
+
+def test_a_policy_that_hangs_is_a_fault_at_its_deadline_and_the_arm_brakes_to_rest():
+    release = threading.Event()  # never set while the loop runs: the call blocks for good
+    deployed, robot = loop(swinging(10, release.wait), MockSetup(realtime=True, watchdog=TOLERANT))
+    deployed.deadline = 0.05
+    begin = time.monotonic()
+    report = deployed.run(30.0, duration=5.0)
+    elapsed = time.monotonic() - begin
+    assert not deployed.policy_settles(0.0), report  # the call still hangs in its worker thread
+    release.set()
+    assert report.outcome == "fault" and report.faults == ["policy: DeadlineMissed: no action within 50 ms"]
+    assert robot.fault is None and robot.stopped and report.control_steps == 9
+    assert len(deployed.compute_times) - 9 * 5 >= 5  # the stream went on while the policy was awaited
+    assert_came_to_rest(deployed)  # and the brake continued it from speed
+    assert elapsed < 10 * SCENE.sim.control_dt + deployed.deadline + BRAKE_TIME + 0.5
+
+
+def test_a_policy_slow_only_when_the_arm_is_fast_is_a_fault_and_the_arm_brakes_from_speed():
+    def slow_when_fast(obs):
+        if abs(obs[ARM_RATE]) * 200 > 90:  # deg/s: half the wrist's top speed
+            time.sleep(5.0)
+        return np.array([1.0, 1.0])
+
+    deployed, robot = loop(slow_when_fast, MockSetup(realtime=True, watchdog=TOLERANT))
+    deployed.deadline = 0.05
+    report = deployed.run(30.0, duration=5.0)
+    assert report.outcome == "fault" and report.faults == ["policy: DeadlineMissed: no action within 50 ms"]
+    assert robot.fault is None and robot.stopped
+    assert_came_to_rest(deployed)
+
+
+def test_an_action_that_comes_late_takes_effect_late_while_the_stream_goes_on():
     calls = []
 
-    def stalling(obs):
+    def late_at_times(obs):
         calls.append(obs)
-        if len(calls) == 20:
-            time.sleep(0.3)
+        if len(calls) % 4 == 0:
+            time.sleep(0.005)  # two and a half cycles, well inside the deadline
         return scripted(30.0)(obs)
 
-    deployed, robot = loop(stalling, MockSetup(realtime=True, watchdog=50))
+    deployed, robot = loop(late_at_times, MockSetup(realtime=True, watchdog=TOLERANT))
+    report = deployed.run(30.0, duration=0.5)
+    assert report.outcome == "timeout" and report.faults == [] and report.timing["late_actions"] >= len(calls) // 4 - 1
+    assert any(note.startswith(f"{report.timing['late_actions']} actions came late") for note in report.notes)
+    assert len(deployed.compute_times) == report.control_steps * 5  # every step kept its cycles, late or not
+
+
+@pytest.mark.parametrize("stop", [signal.SIGTERM, signal.SIGINT])
+def test_a_stop_signal_ends_the_run_within_the_brakes_bound_while_the_policy_hangs(stop):
+    release, signalled = threading.Event(), []
+
+    def hang():
+        signalled.append(time.monotonic() + 0.05)
+        threading.Timer(0.05, os.kill, (os.getpid(), stop)).start()
+        release.wait()
+
+    deployed, robot = loop(swinging(10, hang), MockSetup(realtime=True, watchdog=TOLERANT))
+    deployed.deadline = 60.0  # the signal, not the deadline, ends this run
     report = deployed.run(30.0, duration=5.0)
-    assert report.outcome == "fault" and "watchdog: no setpoint for 50 cycles" in report.faults[0]
+    ended = time.monotonic()
+    release.set()
+    assert report.outcome == "interrupted" and report.faults == []
+    assert ended - signalled[0] < BRAKE_TIME + 0.3
+    assert robot.fault is None and robot.stopped
+    assert_came_to_rest(deployed)
+
+
+def stalling(robot: MockDriver, at_wait: int, gap: float) -> list[int]:
+    """Make ``robot``'s ``at_wait``-th wait take ``gap`` s longer, as a process stopped that long; returns
+    where the stream was then (the setpoints sent before the gap)."""
+    wait, waits, sent_before = robot.wait, [], []
+
+    def stalled():
+        waits.append(None)
+        if len(waits) == at_wait:
+            sent_before.append(robot.cycles)
+            time.sleep(gap)
+        wait()
+
+    robot.wait = stalled
+    return sent_before
+
+
+def test_a_loop_that_stalls_past_the_robots_silence_streams_no_motion_after_the_gap():
+    deployed, robot = loop(swinging(), MockSetup(realtime=True))
+    stalling(robot, 60, 0.3)
+    report = deployed.run(30.0, duration=5.0)
+    assert report.outcome == "fault" and len(report.faults) == 1
+    gap = int(re.fullmatch(r"loop: Stall: the loop ran (\d+) ms late, past the robot's 100 ms silence; no motion "
+                           r"streamed after it \(the controller stops the robot itself\)", report.faults[0])[1])
+    assert 300 <= gap < 400
+    assert len(deployed.sent) == 61  # the held setpoint and the 60 before the gap; nothing after it, not even a brake
+    assert any(note.startswith("no brake streamed") for note in report.notes) and robot.stopped
     held = robot.read().position[0]
-    for _ in range(200):
+    for _ in range(100):
         robot.wait()
     assert robot.read().position[0] == pytest.approx(held, abs=math.radians(1.0))
+
+
+def test_a_stall_while_braking_ends_the_brake_and_the_report_gives_both_faults():
+    deployed, robot = loop(swinging(15, boom), MockSetup(realtime=True))
+    stalling(robot, 14 * 5 + 10, 0.3)  # the tenth cycle of the brake
+    report = deployed.run(30.0, duration=5.0)
+    assert report.outcome == "fault" and len(report.faults) == 2 and report.faults[0] == "policy: RuntimeError: boom"
+    assert report.faults[1].startswith("brake: loop: Stall: the loop ran ")
+    assert len(deployed.sent) == 1 + 14 * 5 + 10 and robot.stopped
+
+
+def test_in_lock_step_a_slow_loop_is_no_stall():
+    deployed, robot = loop(scripted(30.0))
+    assert robot.silence is None
+    stalling(robot, 10, 0.3)
+    report = deployed.run(30.0, duration=0.5)
+    assert report.outcome == "timeout" and report.faults == []
 
 
 def test_a_policy_that_returns_nan_stops_the_robot_smoothly():
@@ -195,6 +346,8 @@ class RecordingDriver(Driver):
         self.stopped_after: int | None = None
         """How many setpoints had arrived when stop was called."""
         self._held = np.array([0.0, SCENE.gripper.travel])
+
+    silence = None  # in lock-step with the loop: wall time does not matter
 
     def connect(self):
         return self.read()
@@ -481,3 +634,162 @@ def test_a_command_observing_policy_sees_the_action_it_last_sent_as_in_training(
     assert np.allclose(deployed[1][commands], actions[0]) and deployed[0][13] == 1.0  # the held grip, then the sent action
     if observation == "integral":
         assert deployed[-1][-1] < deployed[0][-1] < 0  # the part short of +10 deg: the integral falls
+
+
+ANNOUNCED = """
+import sys
+from pivotctl.cli import main
+from pivotctl.robots.mock import MockDriver
+
+connect = MockDriver.connect
+
+
+def announced(self):
+    state = connect(self)
+    print("connected", file=sys.stderr, flush=True)
+    return state
+
+
+MockDriver.connect = announced
+sys.argv[0] = "pivotctl"
+main()
+"""
+"""``pivotctl`` with one line on stderr once the mock robot is connected: when the run has begun."""
+EXPORTED = f"{EXAMPLE}/export"
+
+
+@contextlib.contextmanager
+def deploy_process(*args: str) -> Iterator[subprocess.Popen]:
+    """``pivotctl deploy EXPORTED --driver mock --realtime --json ARGS`` in a process of its own, given once it
+    says that the robot is connected (within a minute), and killed at the end if it still runs."""
+    process = subprocess.Popen([sys.executable, "-c", ANNOUNCED, "deploy", EXPORTED, "--driver", "mock", "--realtime",
+                                "--json", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert select.select([process.stderr], [], [], 60)[0], "deploy did not connect within 60 s"
+        assert process.stderr.readline() == "connected\n"
+        yield process
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.communicate()
+
+
+def assert_within_limits(report: dict):
+    for name, s in report["setpoints"].items():
+        for kind in ("velocity", "acceleration", "jerk"):
+            assert s[f"max_{kind}"] <= s[f"limit_{kind}"] * (1 + 1e-6), (name, kind)
+
+
+@pytest.mark.parametrize(("stop", "seed"), [(signal.SIGTERM, 0), (signal.SIGTERM, 1), (signal.SIGINT, 2),
+                                            (signal.SIGINT, 3)])
+def test_a_stop_signal_at_a_random_moment_brakes_and_ends_the_command_within_the_brakes_bound(stop, seed):
+    with deploy_process("--target", "30", "--duration", "10", "--watchdog", str(TOLERANT)) as process:
+        time.sleep(np.random.default_rng(seed).uniform(0.0, 1.2))  # within the run: it needs 1.5 s to succeed
+        process.send_signal(stop)
+        signalled = time.monotonic()
+        out, err = process.communicate(timeout=BRAKE_TIME + 10)
+        ended = time.monotonic()
+    report = json.loads(out)
+    assert process.returncode == 130 and report["outcome"] == "interrupted" and report["faults"] == [], err
+    assert ended - signalled < BRAKE_TIME + 1.5  # the brake, the report and the process's exit
+    assert_within_limits(report)
+
+
+def test_a_process_stopped_past_the_robots_silence_reports_the_gap_and_streams_no_motion_after_it():
+    with deploy_process("--target", "30", "--duration", "10") as process:
+        time.sleep(0.3)
+        process.send_signal(signal.SIGSTOP)
+        time.sleep(0.3)
+        process.send_signal(signal.SIGCONT)
+        out, err = process.communicate(timeout=BRAKE_TIME + 10)
+    report = json.loads(out)
+    assert process.returncode == 1 and report["outcome"] == "fault"
+    stall = next(fault for fault in report["faults"] if "Stall" in fault)  # first, or first while braking
+    assert int(re.search(r"the loop ran (\d+) ms late, past the robot's 100 ms silence", stall)[1]) >= 300
+    assert any(note.startswith("no brake streamed") for note in report["notes"])
+    assert err.startswith("pivotctl: fault: ") and len(err.splitlines()) == 1
+    assert_within_limits(report)
+
+
+def exported_copy(tmp_path: Path, change: Callable[[dict], None] | None = None, model: bytes | None = None) -> Path:
+    """The example's export copied to ``tmp_path``, its ``policy.json`` changed by ``change`` and its model
+    replaced by ``model`` (the digest in ``policy.json`` made to match)."""
+    folder = tmp_path / "export"
+    shutil.copytree(EXPORTED, folder)
+    record = json.loads((folder / "policy.json").read_text())
+    if change:
+        change(record)
+    if model is not None:
+        (folder / "policy.onnx").write_bytes(model)
+        record["onnx"]["sha256"] = hashlib.sha256(model).hexdigest()
+    (folder / "policy.json").write_text(json.dumps(record))
+    return folder
+
+
+def test_a_contract_claiming_looser_limits_than_the_robots_is_refused(tmp_path):
+    folder = exported_copy(tmp_path, lambda record: record["env"]["smoothing"]["R"].update(max_velocity=1000.0))
+    for driver in ("mock", "egm"):
+        result = runner.invoke(app, ["deploy", str(folder), "--driver", driver, "--target", "20"])
+        assert result.exit_code == 2 and len(result.stderr.strip().splitlines()) == 1
+        assert "claims R.max_velocity = 1000 rad/s, looser than the robot's 3.14159" in result.stderr
+
+
+def test_a_contract_with_tighter_limits_streams_within_them(tmp_path):
+    folder = exported_copy(tmp_path, lambda record: record["env"]["smoothing"]["R"].update(max_velocity=1.0))
+    result = runner.invoke(app, ["deploy", str(folder), "--target", "20", "--duration", "1", "--json"])
+    wrist = json.loads(result.stdout)["setpoints"]["R"]
+    assert wrist["limit_velocity"] == 1.0 and 0.5 < wrist["max_velocity"] <= 1.0 * (1 + 1e-6)
+
+
+def looping_model(size: int) -> bytes:
+    """An ONNX model of the exported signature (``observation`` [N, size] to ``action`` [N, 2]) whose Loop runs
+    2^62 iterations: its first call never returns."""
+    from onnx import TensorProto, helper
+
+    body = helper.make_graph(
+        [helper.make_node("Identity", ["more"], ["more_out"]), helper.make_node("Add", ["x", "one"], ["x_out"])],
+        "body", [helper.make_tensor_value_info("i", TensorProto.INT64, []),
+                 helper.make_tensor_value_info("more", TensorProto.BOOL, []),
+                 helper.make_tensor_value_info("x", TensorProto.FLOAT, ["N", 2])],
+        [helper.make_tensor_value_info("more_out", TensorProto.BOOL, []),
+         helper.make_tensor_value_info("x_out", TensorProto.FLOAT, ["N", 2])],
+        [helper.make_tensor("one", TensorProto.FLOAT, [], [1.0])])
+    graph = helper.make_graph(
+        [helper.make_node("Slice", ["observation", "start", "stop", "axis"], ["first"]),
+         helper.make_node("Loop", ["trips", "more", "first"], ["last"], body=body),
+         helper.make_node("Tanh", ["last"], ["action"])],
+        "hang", [helper.make_tensor_value_info("observation", TensorProto.FLOAT, ["N", size])],
+        [helper.make_tensor_value_info("action", TensorProto.FLOAT, ["N", 2])],
+        [helper.make_tensor("start", TensorProto.INT64, [1], [0]), helper.make_tensor("stop", TensorProto.INT64, [1], [2]),
+         helper.make_tensor("axis", TensorProto.INT64, [1], [1]), helper.make_tensor("trips", TensorProto.INT64, [], [2**62]),
+         helper.make_tensor("more", TensorProto.BOOL, [], [True])])
+    return helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]).SerializeToString()
+
+
+@pytest.mark.parametrize("args", [[], ["--realtime", "--watchdog", str(TOLERANT)]], ids=["lock-step", "realtime"])
+def test_an_onnx_graph_that_never_returns_is_cancelled_at_its_deadline_and_deploy_exits(tmp_path, args):
+    size = load_policy(EXPORTED).observation_size
+    folder = exported_copy(tmp_path, model=looping_model(size))
+    begin = time.monotonic()
+    result = subprocess.run([sys.executable, "-m", "pivotctl", "deploy", str(folder), "--target", "20", "--json", *args],
+                            capture_output=True, text=True, timeout=60)
+    report = json.loads(result.stdout)
+    fault = "policy: DeadlineMissed: no action within 1000 ms"  # lock-step's; half the 2 s watchdog's silence
+    assert result.returncode == 1 and report["faults"] == [fault]
+    if args:  # on the wall clock the stream went on, holding where it started, until the deadline
+        assert report["cycles"] > 100 and report["setpoints"]["R"]["max_velocity"] == 0.0
+    else:
+        assert report["cycles"] == 0
+    assert result.stderr == f"pivotctl: fault: {fault}\n"
+    assert time.monotonic() - begin < 30  # start-up and all: the graph's 2^62 iterations were cut short
+
+
+def test_a_missed_deadline_cancels_the_onnx_run_in_flight(tmp_path):
+    learned = load_policy(exported_copy(tmp_path, model=looping_model(load_policy(EXPORTED).observation_size)))
+    inference = DeadlineCall(learned.act, 0.01, learned.cancel, what="action")
+    with pytest.raises(DeadlineMissed, match="no action within 10 ms"):
+        inference(np.zeros(learned.observation_size))
+    begin = time.monotonic()
+    while inference.busy and time.monotonic() - begin < 5.0:
+        time.sleep(0.001)
+    assert not inference.busy  # onnxruntime stopped the Loop between iterations

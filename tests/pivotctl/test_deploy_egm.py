@@ -1,8 +1,13 @@
 """``pivotctl deploy --driver egm`` against ``pivotctl emulate egm`` in a process of its own, over real
-sockets on 127.0.0.1: the two-terminal rehearsal, the link's losses and faults, and the emulator's death."""
+sockets on 127.0.0.1: the two-terminal rehearsal, the link's losses and faults, the emulator's death, and
+the faults on the PC's side (a silent gripper, a flood of foreign datagrams during the brake, a deploy
+stopped or killed mid-motion), each measured on the arm: where the stream ended and how fast."""
 
+import contextlib
 import json
+import math
 import re
+import selectors
 import signal
 import socket
 import subprocess
@@ -17,9 +22,12 @@ import pytest
 from typer.testing import CliRunner
 
 from pivotctl.cli import app
-from pivotctl.robots.egm import RobotFeedback, encode_robot
+from pivotctl.deploy import BRAKE_TIME
+from pivotctl.robots.egm import MAX_PACKET, RobotFeedback, decode_robot, decode_sensor, encode_robot, encode_sensor
+from pivotctl.robots.limits import egm_limits
 from pivotctl.robots.part_stream import PartMessage, encode
 from pivotctl.rules import success_band
+from pivotctl.scene import load_scene
 
 runner = CliRunner()
 EXAMPLE = str(Path(__file__).parents[2] / "examples" / "policy-deploy" / "export")
@@ -166,9 +174,24 @@ def controller_message(sequence: int) -> bytes:
     return encode_robot(RobotFeedback(sequence, 0, [0.0] * 6, [0.0] * 6, True, True))
 
 
+def send_from_another_socket(port: int, datagrams: list[bytes]) -> None:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        for datagram in datagrams:
+            sock.sendto(datagram, ("127.0.0.1", port))
+
+
+@pytest.mark.parametrize("datagram", [b"\x08\x96\x01garbage", controller_message(0)])
+def test_a_foreign_or_malformed_egm_datagram_mid_run_is_ignored_and_counted(emulate, robot_file, datagram):
+    emulator = emulate("--realtime")
+    port = tomllib.loads(robot_file.read_text())["egm"]["port"]
+    timer = mid_run(robot_file, lambda: send_from_another_socket(port, [datagram]))
+    report = emulator.deploy(30.0)
+    timer.join()
+    assert report["exit_code"] == 0 and report["outcome"] == "success", report
+    assert report["timing"]["ignored_datagrams"] == 1 and "robot stopped" not in emulator.lines[-1]
+
+
 @pytest.mark.parametrize(("port", "datagram", "fault"), [
-    ("egm", b"\x08\x96\x01garbage", "not an EGM robot message"),
-    ("egm", controller_message(0), "EGM messages out of order: sequence 0 came after"),
     ("part_sensor", b"garbage", "a part-angle datagram of 7 bytes"),
     ("part_sensor", encode(PartMessage(0, 0.0, 30.0, 0.0, True)), "part-angle readings out of order: sequence 0"),
 ])
@@ -256,4 +279,252 @@ def test_ctrl_c_ends_the_emulator_with_the_runs_it_served(emulate):
     assert emulator.deploy(10.0)["outcome"] == "success"
     emulator.process.send_signal(signal.SIGINT)
     served = emulator.finish()
-    assert emulator.process.returncode == 0 and served["interrupted"] and len(served["runs"]) == 1
+    assert emulator.process.returncode == 0 and served["interrupted"] and len(served["runs"]) == 1, emulator.lines
+
+
+
+class EgmTap:
+    """A relay on the EGM link, between the emulated controller (which sends to ``port``) and deploy (on
+    ``pc_port``), that records every target deploy sends: the arm as the controller sees it. Once R's
+    velocity in the stream reaches ``speed`` (deg/s), ``action`` runs (in a thread of its own, so that the
+    link goes on meanwhile). It relays for a minute at most."""
+
+    def __init__(self, pc_port: int, speed: float, action) -> None:
+        self.pc, self.speed, self.action = ("127.0.0.1", pc_port), speed, action
+        self.controller_side = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.controller_side.bind(("127.0.0.1", 0))
+        self.port = self.controller_side.getsockname()[1]
+        self.pc_side = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.pc_side.bind(("127.0.0.1", 0))
+        self.controller: tuple[str, int] | None = None
+        self.stream: list[tuple[float, int, float]] = []
+        """Each target: its arrival (time.monotonic()), its sequence number and R's angle, deg."""
+        self.fired: float | None = None
+        """When ``action`` ran (time.monotonic())."""
+        self.fired_at_velocity = 0.0
+        """R's velocity then, deg/s."""
+        self._done = threading.Event()
+        self._thread = threading.Thread(target=self._relay, daemon=True)
+        self._thread.start()
+
+    def _relay(self) -> None:
+        deadline = time.monotonic() + 60
+        with selectors.DefaultSelector() as selector:
+            selector.register(self.controller_side, selectors.EVENT_READ)
+            selector.register(self.pc_side, selectors.EVENT_READ)
+            while not self._done.is_set() and time.monotonic() < deadline:
+                for key, _ in selector.select(0.05):
+                    with contextlib.suppress(OSError):  # deploy not listening (yet, or any more)
+                        data, sender = key.fileobj.recvfrom(MAX_PACKET + 1)
+                        if key.fileobj is self.controller_side:
+                            self.controller = sender
+                            self.pc_side.sendto(data, self.pc)
+                        else:
+                            self.controller_side.sendto(data, self.controller)
+                            self._record(data)
+
+    def _record(self, data: bytes) -> None:
+        sequence, _, joints = decode_sensor(data)
+        self.stream.append((time.monotonic(), sequence, float(joints[5])))
+        if self.fired is None and abs(self.velocities()[-1]) >= self.speed:
+            self.fired, self.fired_at_velocity = time.monotonic(), self.velocities()[-1]
+            threading.Thread(target=self.action, daemon=True).start()
+
+    def velocities(self, since: float = 0.0) -> list[float]:
+        """R's velocity in each target after the first (arrived at ``since`` or later), deg/s, by sequence number."""
+        kept = [(sequence, r) for at, sequence, r in self.stream if at >= since]
+        return [0.0] + [(r - before) / ((sequence - previous) * 0.004)
+                        for (previous, before), (sequence, r) in zip(kept, kept[1:], strict=False)]
+
+    def to_controller(self, datagram: bytes) -> None:
+        """Send ``datagram`` to the controller as the PC."""
+        self.controller_side.sendto(datagram, self.controller)
+
+    def close(self) -> None:
+        self._done.set()
+        self._thread.join(5)
+        self.controller_side.close()
+        self.pc_side.close()
+
+
+@pytest.fixture
+def tapped(tmp_path, cell_ports):
+    """An emulator (real time, one run) whose EGM link to deploy goes through an :class:`EgmTap`; yields a function
+    of the tap's ``speed`` and ``action`` returning the emulator, the tap and deploy's robot file, with the
+    robot file's extra ``[gripper]`` keys, if any, and its ``silence_ms`` (a test of something else than a
+    stall gives it room for a loaded machine's pauses)."""
+    made = []
+
+    def make(speed: float, action, gripper: str = "", gripper_port: int | None = None, silence_ms: int = 100):
+        tap = EgmTap(cell_ports["egm"]["port"], speed, action)
+        files = []
+        for name, egm_port, grip_port in (("controller", tap.port, cell_ports["gripper"]["port"]),
+                                          ("pc", cell_ports["egm"]["port"], gripper_port or cell_ports["gripper"]["port"])):
+            path = tmp_path / f"{name}.toml"
+            path.write_text(f"period = 0.004\n[egm]\nport = {egm_port}\nsilence_ms = {silence_ms}\n"
+                            f"[gripper]\nport = {grip_port}\n{gripper}"
+                            f"[part_sensor]\nport = {cell_ports['part_sensor']['port']}\n")
+            files.append(path)
+        emulator = Emulator(files[0], "--realtime", "--runs", "1")
+        made.append((emulator, tap))
+        return emulator, tap, files[1]
+
+    yield make
+    for emulator, tap in made:
+        emulator.kill()
+        tap.close()
+
+
+def deploy_process(robot: Path, target: float = 30.0) -> subprocess.Popen:
+    """``pivotctl deploy --driver egm`` in a process of its own, for the signals a test sends it."""
+    return subprocess.Popen([sys.executable, "-m", "pivotctl", "deploy", EXAMPLE, "--driver", "egm", "--robot",
+                             str(robot), "--target", str(target), "--json"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def finished(process: subprocess.Popen) -> dict:
+    stdout, stderr = process.communicate(timeout=60)
+    assert len(stderr.strip().splitlines()) <= 1 and "Traceback" not in stderr, stderr
+    return {"exit_code": process.returncode, "stderr": stderr} | json.loads(stdout)
+
+
+LIMITS = egm_limits(None, load_scene())
+SPEED = math.degrees(LIMITS.joints["R"].max_velocity)
+"""R's velocity limit, deg/s (the example policy's cell is the built-in one)."""
+ACCELERATION_STEP = math.degrees(LIMITS.joints["R"].max_acceleration * LIMITS.period)
+"""The most R's velocity may change in a cycle, deg/s."""
+STILL = math.degrees(LIMITS.joints["R"].max_jerk * LIMITS.period**2 / 2)
+"""The most R's velocity sheds in the last cycle of a stop at the jerk limit, deg/s: a slower stream is at rest."""
+
+
+def assert_braked_to_rest(report: dict, run: dict, tap: EgmTap) -> None:
+    """The stream, from where the fault or signal met it moving, came to rest within the brake's bound with every
+    setpoint within the limits, and the controller never had to stop the robot."""
+    assert tap.fired is not None and abs(tap.fired_at_velocity) >= tap.speed  # it was met mid-motion
+    for joint in ("R", "finger"):
+        stats = report["setpoints"][joint]
+        for what in ("velocity", "acceleration", "jerk"):
+            assert stats[f"max_{what}"] <= stats[f"limit_{what}"] * (1 + 1e-6), (joint, what, stats)
+    assert not any(fault.startswith("brake") for fault in report["faults"]), report["faults"]
+    braking = tap.velocities(since=tap.fired)
+    assert max(abs(v) for v in braking) <= SPEED * (1 + 1e-6) and abs(braking[-1]) <= STILL, braking
+    assert tap.stream[-1][0] - tap.fired <= BRAKE_TIME  # at rest within the brake's bound
+    assert run["stop"] is None and abs(run["end_velocity_deg_s"]) <= STILL, run
+
+
+def test_a_flood_of_foreign_datagrams_during_the_brake_does_not_cut_it_short(tapped, cell_ports):
+    deploy: list[subprocess.Popen] = []
+
+    def terminate_and_flood() -> None:
+        deploy[0].send_signal(signal.SIGTERM)  # the loop brakes, and meets the flood
+        send_from_another_socket(cell_ports["egm"]["port"],
+                                 [[b"\x08\x96\x01garbage", controller_message(10**6), b""][k % 3] for k in range(200)])
+
+    emulator, tap, pc_robot = tapped(SPEED / 2, terminate_and_flood, silence_ms=500)
+    deploy.append(deploy_process(pc_robot))
+    report = finished(deploy[0])
+    run = emulator.finish()["runs"][0]
+    assert report["outcome"] == "interrupted" and report["faults"] == [], report["faults"]
+    assert 0 < report["timing"]["ignored_datagrams"] <= 200  # read and ignored while braking (the last may come after)
+    assert_braked_to_rest(report, run, tap)
+
+
+class SilentGripperProxy:
+    """A TCP relay between deploy and the emulator's gripper that, once ``silence`` is set, keeps the connection
+    open and takes the requests but answers none: a gripper that never answers."""
+
+    def __init__(self, gripper: tuple[str, int]) -> None:
+        self.gripper, self.silence = gripper, threading.Event()
+        self.server = socket.create_server(("127.0.0.1", 0))
+        self.server.settimeout(30)
+        self.port = self.server.getsockname()[1]
+        self._thread = threading.Thread(target=self._relay, daemon=True)
+        self._thread.start()
+
+    def _relay(self) -> None:
+        with contextlib.suppress(OSError), self.server, self.server.accept()[0] as pc, \
+                socket.create_connection(self.gripper, timeout=30) as gripper:
+            pc.settimeout(30)
+            for _ in range(10**5):  # bounded: one request and its answer per turn
+                request = pc.recv(4096)
+                if not request:
+                    return
+                if not self.silence.is_set():
+                    gripper.sendall(request)
+                    pc.sendall(gripper.recv(4096))
+
+    def close(self) -> None:
+        self.server.close()
+        self._thread.join(35)
+
+
+def test_a_gripper_that_falls_silent_mid_motion_is_one_fault_and_the_arm_brakes_over_egm(tapped, cell_ports):
+    proxy = SilentGripperProxy(("127.0.0.1", cell_ports["gripper"]["port"]))
+    try:
+        emulator, tap, pc_robot = tapped(SPEED / 2, proxy.silence.set, gripper="timeout_ms = 50\n",
+                                         gripper_port=proxy.port, silence_ms=500)
+        report = finished(deploy_process(pc_robot))
+        run = emulator.finish()["runs"][0]
+    finally:
+        proxy.close()
+    assert report["exit_code"] == 1 and report["outcome"] == "fault"
+    assert len(report["faults"]) == 1 and re.match("driver: GripperError: .*did not answer", report["faults"][0])
+    assert run["late_cycles"] < 10  # the cycle kept the controller's 250 Hz: nothing waited on the silent gripper
+    assert_braked_to_rest(report, run, tap)
+
+
+STOP_FROM = re.compile(r"no target from the PC for (\d+) ms \(the EGM communication timeout is 100 ms\) with R moving "
+                       r"at ([+-][\d.]+) deg/s")
+
+
+def assert_stopped_by_the_controller(run: dict, tap: EgmTap, last_velocity: float) -> None:
+    """The emulated controller stopped R on the PC's silence, as the timeout ran out, from ``last_velocity``, that
+    of the last target deploy sent (mid-motion, within the limit; to within a cycle's acceleration, as the
+    controller takes the newest of two targets that came in one of its cycles)."""
+    found = STOP_FROM.search(run["stop"] or "")
+    assert found, run
+    assert 100 <= int(found[1]) < 160
+    assert float(found[2]) == pytest.approx(run["end_velocity_deg_s"], abs=0.05)
+    assert run["end_velocity_deg_s"] == pytest.approx(last_velocity, abs=ACCELERATION_STEP)
+    assert tap.speed / 2 < abs(run["end_velocity_deg_s"]) <= SPEED * (1 + 1e-6)
+
+
+def test_a_deploy_stopped_for_300_ms_mid_motion_is_stopped_by_the_controller_and_never_streams_again(tapped):
+    deploy: list[subprocess.Popen] = []
+
+    def stall() -> None:
+        deploy[0].send_signal(signal.SIGSTOP)
+        time.sleep(0.3)
+        deploy[0].send_signal(signal.SIGCONT)
+
+    emulator, tap, pc_robot = tapped(SPEED / 2, stall)
+    deploy.append(deploy_process(pc_robot))
+    report = finished(deploy[0])
+    run = emulator.finish()["runs"][0]
+    assert report["exit_code"] == 1 and report["outcome"] == "fault"
+    # deploy saw its own cycle run late, or the controller's stop, whichever it met first after the gap
+    assert re.match(r"(loop|driver): (Stall|ControllerStopped)", report["faults"][0]), report["faults"]
+    assert_stopped_by_the_controller(run, tap, tap.velocities()[-1])
+    assert run["refused"] == 0 and tap.stream[-1][0] < tap.fired + 0.3  # no target after the gap
+
+
+def test_a_deploy_killed_mid_motion_is_stopped_by_the_controller_which_refuses_the_stream_after(tapped):
+    deploy: list[subprocess.Popen] = []
+    emulator, tap, pc_robot = tapped(SPEED / 2, lambda: deploy[0].kill())
+    deploy.append(deploy_process(pc_robot))
+    deploy[0].wait(60)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as pc:  # the killed deploy's port, to go on with its stream
+        pc.bind(tap.pc)
+        pc.settimeout(2.0)
+        for _ in range(250):  # a second of messages at most: the controller reports the stop within its timeout
+            if not (feedback := decode_robot(pc.recv(MAX_PACKET))).rapid_running:
+                break
+        assert not feedback.rapid_running, "the controller did not stop the robot"
+        moved = feedback.planned.copy()
+        moved[5] += 0.1
+        last, last_velocity = tap.stream[-1][1], tap.velocities()[-1]
+        pc.sendto(encode_sensor(last + 1, feedback.time_ms, moved), tap.pc_side.getsockname())  # its next target
+    run = emulator.finish()["runs"][0]
+    assert deploy[0].returncode == -signal.SIGKILL
+    assert_stopped_by_the_controller(run, tap, last_velocity)
+    assert run["refused"] == 1

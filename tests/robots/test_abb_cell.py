@@ -2,6 +2,9 @@
 
 import dataclasses
 import math
+import socket
+import threading
+import time
 
 import numpy as np
 import pytest
@@ -25,13 +28,23 @@ class Gripper:
     def __init__(self) -> None:
         self.commands: list[GripperCommand] = []
         self.fault = 0
+        self.answering = threading.Event()
+        """Cleared: the gripper goes silent (its server holds each request unanswered)."""
+        self.answering.set()
 
     def on_command(self, command: GripperCommand) -> None:
         self.commands.append(command)
 
     def status(self) -> GripperStatus:
+        self.answering.wait(10)
         position = self.commands[-1].position if self.commands else 200
         return GripperStatus(activation=3, object=3, fault=self.fault, requested=position, position=position, current=0)
+
+
+def stream(driver: AbbCell, setpoints) -> None:
+    for setpoint in setpoints:
+        driver.write(np.asarray(setpoint))
+        driver.wait()
 
 
 @pytest.fixture
@@ -42,6 +55,7 @@ def cell():
     controller.start()
     driver = AbbCell(LIMITS, EgmArm(endpoint), ModbusGripper(TRAVEL, LOCALHOST, server.port))
     yield driver, controller, model
+    model.answering.set()
     driver.close()
     controller.stop()
     server.stop()
@@ -80,15 +94,44 @@ def test_a_gripper_fault_is_raised_once_and_r_streams_on_so_that_the_loop_can_br
     driver, controller, model = cell
     start = driver.connect()
     model.fault = 0x0A
-    driver.write(start.commanded)
-    with pytest.raises(DriverFault, match="fault 0x0a"):
-        driver.wait()
+    with pytest.raises(DriverFault, match="fault 0x0a"):  # within the next few cycles' status reads
+        stream(driver, [start.commanded] * 50)
     asked = len(model.commands)
     for i in range(1, 30):  # R ramps on; the finger's requests no longer go to the failed gripper
         driver.write(start.commanded + [math.radians(0.1) * i, -TRAVEL / 100 * i])
         driver.wait()
     assert driver.read().position[0] == pytest.approx(start.commanded[0] + math.radians(2.9), abs=1e-6)
     assert len(model.commands) == asked and driver.read().position[1] == pytest.approx(start.position[1])
+
+
+def test_a_gripper_that_goes_silent_holds_up_no_cycle_is_one_fault_and_r_streams_on(cell):
+    driver, controller, model = cell
+    start = driver.connect()
+    model.answering.clear()
+    faults, longest = [], 0.0
+    for i in range(1, 301):  # 1.2 s, past the gripper's 0.5 s timeout
+        begin = time.perf_counter()
+        try:
+            driver.write(start.commanded + [math.radians(0.02) * i, -TRAVEL / 1000 * i])
+            driver.wait()
+        except DriverFault as exc:
+            faults.append(str(exc))
+        longest = max(longest, time.perf_counter() - begin)
+    assert len(faults) == 1 and "did not answer" in faults[0]
+    assert longest < 0.05  # a cycle and some scheduling, not the gripper's 500 ms timeout
+    assert driver.read().position[0] == pytest.approx(start.commanded[0] + math.radians(6.0), abs=1e-6)
+    assert driver.read().position[1] == pytest.approx(start.position[1])  # the finger reads where it was measured
+
+
+def test_the_cell_says_the_controllers_silence_and_counts_the_datagrams_it_ignored(cell):
+    driver, controller, _ = cell
+    start = driver.connect()
+    assert driver.silence == driver.arm.silence == 0.1
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as other:
+        for _ in range(20):
+            other.sendto(b"not egm", driver.arm.endpoint.address)
+        stream(driver, [start.commanded] * 20)
+    assert driver.ignored_datagrams == 20
 
 
 def test_a_controller_that_stopped_stays_stopped(cell):

@@ -14,6 +14,7 @@ from pivotctl.robots.driver import DriverFault
 from pivotctl.robots.egm import (
     LOCALHOST,
     MAX_PACKET,
+    MAX_READS,
     ControllerStopped,
     EgmArm,
     EgmAxis,
@@ -137,11 +138,45 @@ def test_of_the_messages_queued_up_the_newest_is_taken(link):
     assert endpoint.receive(timeout=0.02) is None
 
 
-def test_a_malformed_datagram_on_the_wire_is_an_egm_error(link):
+def test_a_malformed_datagram_on_the_wire_is_ignored_and_counted(link):
     endpoint, controller = link
     controller.sendto(b"\x08\x96\x01garbage", endpoint.address)
-    with pytest.raises(EgmError):
-        endpoint.receive(timeout=1.0)
+    controller.sendto(encode_robot(FEEDBACK), endpoint.address)
+    time.sleep(0.01)
+    assert endpoint.receive(timeout=1.0).sequence == FEEDBACK.sequence
+    assert (endpoint.ignored, endpoint.skipped) == (1, 0)
+
+
+def flood(endpoint: EgmEndpoint, count: int) -> None:
+    """``count`` datagrams from another socket: well-formed robot messages, garbage and empty ones in turn."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as other:
+        other.bind((LOCALHOST, 0))
+        for k in range(count):
+            other.sendto([encode_robot(dataclasses.replace(FEEDBACK, sequence=100 + k)), b"\xff" * 40, b""][k % 3],
+                         endpoint.address)
+
+
+def test_a_flood_from_another_socket_neither_ends_the_wait_early_nor_hides_the_controller(link):
+    endpoint, controller = link
+    controller.sendto(encode_robot(FEEDBACK), endpoint.address)
+    assert endpoint.receive(1.0).sequence == FEEDBACK.sequence  # the controller's address is known from here
+    flood(endpoint, 200)
+    begin = time.monotonic()
+    assert endpoint.receive(timeout=0.05) is None  # nothing from the controller: the wait is the whole timeout
+    assert 0.05 <= time.monotonic() - begin < 0.5 and endpoint.ignored == 200
+    flood(endpoint, 200)
+    controller.sendto(encode_robot(dataclasses.replace(FEEDBACK, sequence=8)), endpoint.address)
+    assert endpoint.receive(timeout=1.0).sequence == 8 and endpoint.ignored == 400  # read through the flood
+
+
+def test_after_the_controllers_message_a_flood_is_read_a_bounded_batch_per_cycle(link):
+    endpoint, controller = link
+    controller.sendto(encode_robot(FEEDBACK), endpoint.address)
+    flood(endpoint, 200)
+    controller.sendto(encode_robot(dataclasses.replace(FEEDBACK, sequence=8)), endpoint.address)
+    time.sleep(0.05)
+    assert endpoint.receive(1.0).sequence == FEEDBACK.sequence and endpoint.ignored == MAX_READS
+    assert endpoint.receive(1.0).sequence == 8 and endpoint.ignored == 200  # the next cycle reads on
 
 
 def test_a_port_in_use_is_one_clear_error(link):
@@ -211,15 +246,35 @@ def test_silence_at_connect_is_one_fault(link):
         EgmArm(endpoint).connect(timeout=0.05)
 
 
-def test_a_datagram_from_another_address_than_the_controllers_is_an_egm_error(link):
+def test_a_message_from_another_address_than_the_controllers_is_ignored_and_counted(link):
     endpoint, controller = link
     controller.sendto(encode_robot(FEEDBACK), endpoint.address)
     assert endpoint.receive(1.0).sequence == FEEDBACK.sequence
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as other:
         other.bind((LOCALHOST, 0))
         other.sendto(encode_robot(dataclasses.replace(FEEDBACK, sequence=8)), endpoint.address)
-        with pytest.raises(EgmError, match=f"message from {LOCALHOST}:{other.getsockname()[1]}, not from the controller"):
-            endpoint.receive(1.0)
+        assert endpoint.receive(0.05) is None and endpoint.ignored == 1
+    endpoint.send([0.0] * 6, 0)  # the answer still goes to the controller
+    assert decode_sensor(controller.recvfrom(MAX_PACKET)[0])[0] == 1
+
+
+def test_a_stream_goes_on_through_a_flood_of_foreign_datagrams(link):
+    endpoint, _ = link
+    controller = Controller(endpoint.address)
+    controller.start()
+    arm = EgmArm(endpoint)
+    try:
+        arm.connect(timeout=2.0)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as other:
+            other.bind((LOCALHOST, 0))
+            for k in range(200):
+                other.sendto(b"\x08\x96\x01garbage" if k % 2 else encode_robot(FEEDBACK), endpoint.address)
+                if k % 40 == 0:
+                    stream(arm, 5, 0.1 * k / 200)
+        stream(arm, 50, 0.1)
+        assert endpoint.ignored == 200 and arm.measured() == pytest.approx(0.1)
+    finally:
+        controller.stop()
 
 
 def test_the_arm_refuses_to_stream_unless_the_robot_is_at_the_pivoting_pose(link):

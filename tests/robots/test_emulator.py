@@ -4,6 +4,7 @@
 """
 
 import math
+import re
 import threading
 import time
 
@@ -13,7 +14,7 @@ import pytest
 from pivotctl.robots.abb_cell import open_abb_cell
 from pivotctl.robots.connections import connections_from
 from pivotctl.robots.driver import DriverFault
-from pivotctl.robots.emulator import EmulatedCell, EmulatorError, check_loopback, serve
+from pivotctl.robots.emulator import END_SILENCE_S, EmulatedCell, EmulatorError, check_loopback, serve
 from pivotctl.robots.limits import egm_limits
 from pivotctl.scene import load_scene
 
@@ -155,3 +156,56 @@ def test_a_new_stream_before_the_silence_ends_the_run_and_goes_on_with_the_same_
     assert [run.cycles for run in cell.runs] == [20] and cell.current.continued
     assert cell.robot is plant and cell.robot.fault is None
     assert cell.robot.read().commanded[0] == pytest.approx(math.radians(r - 5 * STEP_DEG))
+
+
+def test_a_pc_silent_past_the_timeout_while_r_moves_is_stopped_there_and_its_stream_refused(cell):
+    r = ramp(cell, 20, 0.5 * STEP_DEG)
+    time.sleep(cell.silence + 0.01)  # the PC stalls (SIGSTOP) or was killed mid-motion
+    assert not cell.cycle()[2] and cell.robot.stopped  # the controller stopped the robot and reports RAPID stopped
+    held = cell.cycle()[1][5]  # where R's servo stopped it
+    speed = math.degrees(0.5 * LIMITS.joints["R"].max_velocity)
+    assert re.search(rf"no target from the PC for \d+ ms \(the EGM communication timeout is 100 ms\) with R moving "
+                     rf"at \+{speed:.1f} deg/s", cell.robot.fault)
+    cell.target(np.concatenate([cell.pose[:5], [r + 0.5 * STEP_DEG]]), 21)  # the stream resumes where it left off
+    assert cell.cycle()[1][5] == held  # refused: R holds
+    time.sleep(END_SILENCE_S)
+    cell.cycle()
+    run = cell.runs[0]
+    assert run.refused == 1 and run.end_velocity_deg_s == pytest.approx(speed) and "R moving" in run.stop
+    assert cell.current.seed == 1 and cell.cycle()[2]  # the next run: a fresh part, RAPID running
+
+
+def test_a_stream_that_came_to_rest_ends_its_session_quietly_and_only_a_new_stream_starts_another(cell):
+    r = ramp(cell, 20, 0.5 * STEP_DEG)
+    cell.target(np.concatenate([cell.pose[:5], [r]]), 21)  # R at rest: the brake's last setpoint
+    cell.cycle()
+    time.sleep(cell.silence + 0.01)
+    assert cell.cycle()[2] and not cell.robot.stopped  # a stream that ended, not a stop
+    ramp(cell, 10, 0.5 * STEP_DEG, first_sequence=1)  # the next deploy: its sequence numbers start again
+    assert cell.current.continued and cell.current.refused == 0 and cell.robot.fault is None
+    time.sleep(cell.silence + 0.01)
+    cell.cycle()  # this session too ends: R moved, and is stopped
+    cell.target(np.concatenate([cell.pose[:5], [r + 6 * STEP_DEG]]), 11)
+    assert not cell.cycle()[2] and cell.current.refused == 1
+
+
+def test_a_target_after_a_quiet_end_continuing_that_stream_is_refused_and_stops_the_robot(cell):
+    r = ramp(cell, 20, 0.5 * STEP_DEG)
+    cell.target(np.concatenate([cell.pose[:5], [r]]), 21)
+    cell.cycle()
+    time.sleep(cell.silence + 0.01)
+    held = cell.cycle()[1][5]
+    cell.target(np.concatenate([cell.pose[:5], [r + 0.5 * STEP_DEG]]), 22)
+    _, planned, running = cell.cycle()
+    assert not running and cell.current.refused == 1 and planned[5] <= held  # not followed: R stops where it is
+    assert "a target after the EGM session ended on the PC's silence" in cell.robot.fault
+
+
+def test_a_new_stream_after_a_stop_on_silence_starts_a_session_of_its_own(cell):
+    ramp(cell, 20, 0.5 * STEP_DEG)
+    time.sleep(cell.silence + 0.01)
+    assert not cell.cycle()[2]  # stopped mid-motion
+    r = ramp(cell, 10, 0.5 * STEP_DEG, first_sequence=1)  # a deploy that had connected before the stop
+    assert "R moving" in cell.runs[0].stop and cell.current.continued
+    assert cell.robot.fault is None and cell.current.refused == 0
+    assert cell.cycle()[1][5] == pytest.approx(r, abs=1e-6)  # followed, from where the stop held R

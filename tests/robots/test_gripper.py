@@ -1,5 +1,8 @@
 """The gripper over Modbus TCP: Robotiq's register map, activation, requests and status, over loopback."""
 
+import threading
+import time
+
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
@@ -8,6 +11,7 @@ from pivotctl.robots.gripper import (
     LOCALHOST,
     GripperCommand,
     GripperError,
+    GripperLink,
     GripperServer,
     GripperStatus,
     ModbusGripper,
@@ -106,3 +110,41 @@ def test_a_port_in_use_is_one_error(cell):
     _, server, _ = cell
     with pytest.raises(GripperError, match=f"cannot serve the gripper on {LOCALHOST}:{server.port}"):
         GripperServer(InstantGripper(), LOCALHOST, server.port).start()
+
+
+def test_the_link_posts_requests_and_reads_status_without_waiting_on_the_network(cell):
+    model, _, gripper = cell
+    link = GripperLink(gripper, max_age=0.5, poll=0.004).start(gripper.connect())
+    try:
+        link.request(TRAVEL / 4)
+        link.request(TRAVEL / 2)  # replaces the first, if not yet written
+        link.kick()
+        assert link.settle(1.0)  # a round trip started after the kick has ended: the request is in, and read back
+        assert link.stroke() == pytest.approx(TRAVEL * 128 / 255) and model.commands[-1].position == 128
+        assert 128 not in [c.position for c in model.commands[:-1]]  # written once
+    finally:
+        link.close()
+
+
+def test_a_link_whose_gripper_fell_silent_reports_its_age_without_blocking(cell):
+    model, server, gripper = cell
+    link = GripperLink(gripper, max_age=0.2, poll=0.004).start(gripper.connect())
+    answering = threading.Event()
+    try:
+        model.status = lambda: answering.wait(10)  # the server now holds every read unanswered
+        link.kick()
+        settling = time.perf_counter()
+        assert not link.settle(0.01) and time.perf_counter() - settling < 0.05  # the wait is the caller's bound
+        begin, slowest = time.monotonic(), 0.0
+        with pytest.raises(GripperError, match="did not answer"):
+            while time.monotonic() - begin < 2.0:
+                call = time.perf_counter()
+                try:
+                    link.status()
+                finally:
+                    slowest = max(slowest, time.perf_counter() - call)
+                time.sleep(0.004)
+        assert 0.15 < time.monotonic() - begin < 1.0 and slowest < 0.01
+    finally:
+        answering.set()
+        link.close()

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from pivotctl.robots.limits import JOINTS, LimitsError, cell_limits, cycles_in_step, load_limits
+from pivotctl.robots.limits import JOINTS, LimitsError, cell_limits, cycles_in_step, load_limits, policy_limits
 from pivotctl.scene import load_scene
 
 SCENE = load_scene()
@@ -71,3 +71,36 @@ def test_egms_250_hz_is_a_period_the_cell_takes(tmp_path):
     path = tmp_path / "egm.toml"
     path.write_text("period = 0.004\n")
     assert load_limits(path, SCENE).period == 0.004
+
+
+def test_a_policy_trained_tighter_streams_within_its_own_tighter_limits():
+    contract = cell_limits(SCENE).to_dict()
+    contract["R"] |= {"max_velocity": 2.0, "upper": 0.5}
+    limits = policy_limits(None, SCENE, contract)
+    assert limits.joints["R"].max_velocity == 2.0 and limits.joints["R"].upper == 0.5
+    assert limits.joints["R"].max_jerk == cell_limits(SCENE).joints["R"].max_jerk
+
+
+@pytest.mark.parametrize(("joint", "key", "value"), [("R", "max_velocity", 1000.0), ("finger", "max_jerk", 1e4),
+                                                     ("R", "lower", -1.0), ("finger", "upper", 0.01)])
+def test_a_policy_never_loosens_the_robots_limits(tmp_path, joint, key, value):
+    contract = cell_limits(SCENE).to_dict()
+    contract[joint][key] = value
+    robot = tmp_path / "robot.toml"
+    robot.write_text("period = 0.004\n")
+    for path, egm in ((None, False), (robot, False), (None, True), (robot, True)):
+        with pytest.raises(LimitsError, match=f"claims {joint}.{key} = {value:g} .*looser than the robot's"):
+            policy_limits(path, SCENE, contract, egm=egm)
+
+
+def test_the_robot_file_bounds_a_policy_and_the_period_is_the_robots(tmp_path):
+    robot = tmp_path / "robot.toml"
+    robot.write_text("period = 0.004\n[R]\nmax_velocity = 2.0\n")
+    trained = cell_limits(SCENE, {"R": {"max_velocity": 1.5}}).to_dict()
+    assert policy_limits(robot, SCENE, trained).joints["R"].max_velocity == 1.5
+    assert policy_limits(robot, SCENE, trained).period == 0.004
+    assert policy_limits(None, SCENE, cell_limits(SCENE, {"period": 0.01}).to_dict()).period == 0.01  # the mock
+    assert policy_limits(None, SCENE, cell_limits(SCENE, {"period": 0.002}).to_dict(), egm=True).period == 0.004
+    assert policy_limits(None, SCENE, None) == cell_limits(SCENE)
+    with pytest.raises(LimitsError, match="R.max_velocity = 3.14159 rad/s, looser than the robot's 2"):
+        policy_limits(robot, SCENE, cell_limits(SCENE).to_dict())

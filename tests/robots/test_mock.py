@@ -128,6 +128,28 @@ def test_in_real_time_a_silent_client_trips_the_watchdog_on_the_wall_clock():
     assert arm.late_cycles >= 25
 
 
+def test_in_real_time_the_silence_is_the_watchdog_on_the_wall_clock_and_the_robot_stops_past_it():
+    arm = robot(realtime=True, watchdog=25)
+    assert arm.silence == pytest.approx(25 * LIMITS.period)
+    setpoint = ramp(arm, 5, 0.5 * STEP[0])
+    time.sleep(0.5 * arm.silence)  # silent for half of it: the robot holds and then follows again
+    arm.write(setpoint)
+    arm.wait()
+    assert arm.fault is None
+    time.sleep(arm.silence + 2 * LIMITS.period)
+    with pytest.raises(ProtectiveStop, match="watchdog"):
+        arm.write(setpoint)
+
+
+def test_in_lock_step_wall_time_does_not_matter():
+    arm = robot(watchdog=25)
+    assert arm.silence is None
+    setpoint = ramp(arm, 5, 0.5 * STEP[0])
+    time.sleep(0.1)  # twice the watchdog's cycles on the wall clock, none on the plant's
+    arm.write(setpoint)
+    assert arm.fault is None and arm.late_cycles == 0
+
+
 def test_writing_after_stop_is_refused():
     arm = robot()
     arm.stop()

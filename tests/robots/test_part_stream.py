@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 from pivotctl.robots.part_stream import (
     FORMAT,
     LOCALHOST,
+    MAX_READS,
     PartMessage,
     PartStreamError,
     UdpPartSensor,
@@ -90,10 +91,28 @@ def test_a_reading_out_of_order_or_repeated_is_a_fault(stream, late, what):
         until_read(sensor)
 
 
+def test_a_read_never_waits_not_even_for_the_first_reading(stream):
+    sensor, send = stream
+    begin = time.perf_counter()
+    with pytest.raises(PartStreamError, match=f"no part-angle reading received yet on {LOCALHOST}:"):
+        sensor.read()
+    assert time.perf_counter() - begin < 0.01  # far below the 200 ms the reading may be old
+    assert not sensor.wait(0.05)  # waiting is the caller's, before the run
+    send(PartMessage(1, 0.0, 1.0, 0.0, True))
+    assert sensor.wait(1.0) and sensor.read().angle == 1.0
+
+
+def test_a_flood_of_readings_is_taken_a_bounded_batch_per_read(stream):
+    sensor, send = stream
+    for sequence in range(1, 201):
+        send(PartMessage(sequence, 0.0, float(sequence), 0.0, True))
+    time.sleep(0.05)
+    angles = [sensor.read().angle for _ in range(4)]
+    assert angles == [float(MAX_READS * k) for k in range(1, 4)] + [200.0]
+
+
 def test_a_stream_that_stops_goes_stale(stream):
     sensor, send = stream
-    with pytest.raises(PartStreamError, match="no part-angle reading received within 200 ms"):
-        sensor.read()
     send(PartMessage(1, 0.0, 1.0, 0.0, True))
     until_read(sensor)
     time.sleep(0.25)

@@ -98,18 +98,10 @@ class PeriodicEval(BaseCallback):
         self.latest: Summary | None = None
         self.on_cell: Callable[[int, int], None] | None = None
         """Called with (cells done, cells) as an evaluation goes, from none done to all (a progress display)."""
-        self.best = self._best_so_far(run_dir / runs.EVALUATIONS)
+        self.best = runs.best_score(run_dir)
+        """The best (success rate, minus mean absolute error) so far: a resumed run's best.zip is kept unless beaten."""
         self.last_step: int | None = None
         self._start = time.perf_counter()
-
-    @staticmethod
-    def _best_so_far(log: Path) -> tuple[float, float] | None:
-        """The best score in an existing evaluation log (a resumed run keeps its ``best.zip`` unless beaten)."""
-        if not log.is_file():
-            return None
-        with log.open() as f:
-            scores = [(float(r["success_rate"]), -float(r["mean_abs_error"])) for r in csv.DictReader(f)]
-        return max(scores, default=None)
 
     def _on_training_start(self) -> None:
         self._next = (self.num_timesteps // self.every + 1) * self.every

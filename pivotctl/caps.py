@@ -46,6 +46,18 @@ robot max_acceleration                   1e-3 to 1e5 per s^2             robots.
 robot max_jerk                           1e-2 to 1e7 per s^3             robots.limits
 robot position limits                    +-2 pi rad (R), +-2 m (finger)  robots.limits
 scene and robot TOML files               1 MiB, regular files only       scene.read_toml
+run.json                                 1 MiB, regular files only       runs.read_run_file
+episodes.csv                             64 MiB                          runs (files.csv_rows)
+evaluations.csv, eval_summary.json       1 MiB each                      runs, export
+vecnormalize.json                        64 KiB                          runs.read_normalization
+eval results.json                        16 MiB                          commands.plot
+tune experiment.json, its summary        4 MiB                           tune
+policy .zip, policy.onnx                 64 MiB, members 64 MiB          sb3zip, policy
+a policy zip's data member               1 MiB                           sb3zip.read_data
+policy.json                              4 MiB                           policy.load_exported
+ONNX graph                               10 000 nodes, subgraphs too     policy.check_onnx
+ONNX tensor (declared or inferred)       16 M elements                   policy.check_onnx
+onnxruntime's memory                     512 MiB                         policy.load_exported
 robot file [egm], [gripper],             ports 1-65535, times and ids    robots.connections
 [part_sensor]                            as stated there
 tune: trials in one experiment           1 000                           tune
@@ -189,6 +201,54 @@ zip bombs), bytes: the example policies are 30-200 kB."""
 
 POLICY_CONTRACT_BYTES_MAX = 4 * 2**20
 """Largest exported ``policy.json`` read, bytes (the examples' are under 10 kB)."""
+
+JSON_COST = 25
+"""Python's memory for parsed JSON, per byte of the text, at worst (a file of ``[],`` or ``{},``:
+a list or dict object per 3 bytes): what a JSON cap below bounds, times this."""
+
+RUN_FILE_BYTES_MAX = 2**20
+"""Largest ``run.json`` read, bytes: the examples' are 3-5 kB (a scene, robot limits, a config and
+the command lines); 1 MiB parses into at most :data:`JSON_COST` MiB."""
+
+EPISODE_LOG_BYTES_MAX = 64 * 2**20
+"""Largest ``episodes.csv`` read, bytes: a row is about 60 bytes, so a million episodes, which is
+:data:`TRAIN_STEPS_MAX` in episodes of 100 steps (the paper's last 4000)."""
+
+EVALUATION_LOG_BYTES_MAX = 2**20
+"""Largest ``evaluations.csv``, and largest ``eval_summary.json``, read, bytes: an evaluation's row
+is about 100 bytes and a run makes at most :data:`INTERVALS_MAX`; a summary is 2 kB per 9 targets."""
+
+RESULTS_BYTES_MAX = 16 * 2**20
+"""Largest eval ``results.json`` read (``pivotctl plot``), bytes: :data:`CELLS_MAX` cells of some 400 bytes."""
+
+EXPERIMENT_BYTES_MAX = 4 * 2**20
+"""Largest tune experiment record (``experiment.json``: the tune file as JSON) and experiment summary
+read, bytes: a tune file is at most 1 MiB, a summary holds :data:`TRIALS_MAX` trials of under 1 kB."""
+
+NORMALIZATION_BYTES_MAX = 64 * 2**10
+"""Largest reward-normalization statistics file (``vecnormalize.json``) read, bytes: six numbers, 200 bytes."""
+
+POLICY_DATA_BYTES_MAX = 2**20
+"""Largest ``data`` member of a policy zip read, bytes: stable-baselines3 writes 19-23 kB (the
+hyperparameters, and spaces and schedules as base64 pickles, which are skipped unread). The member
+is parsed as JSON, so its structure costs at most :data:`JSON_COST` MiB; the 64 MiB of the general
+member cap would cost 1.6 GB."""
+
+ONNX_NODES_MAX = 10_000
+"""Nodes of an exported ONNX graph, those of its subgraphs (If, Loop, Scan) and functions counted:
+pivotctl's export of an MLP of :data:`NETWORK_LAYERS_MAX` layers has under 50; onnxruntime takes
+seconds and gigabytes to load a graph of hundreds of thousands."""
+
+ONNX_TENSOR_ELEMENTS_MAX = 2**24
+"""Elements of any one tensor of an ONNX model whose size is known before it runs (declared, or
+inferred by ONNX shape inference; a free dimension such as the batch counts as 1): 16 M, 64 MiB of
+float32, the most a model within the 64 MiB file cap can hold as weights."""
+
+ONNX_MEMORY_BYTES_MAX = 512 * 2**20
+"""Memory onnxruntime may hold for a process's exported policies (the arena all their sessions
+allocate from; an allocation past it fails the inference): a model's weights (at most the 64 MiB of
+the file) and the activations of a batch of 10 000 observations through layers of up to
+:data:`NETWORK_WIDTH_MAX` units (160 MB each)."""
 
 NETWORK_LAYERS_MAX, NETWORK_WIDTH_MAX = 8, 4096
 """A recorded network: hidden layers, units per layer (the presets use 2-3 layers of 10-64)."""

@@ -13,12 +13,13 @@ The graph follows stable-baselines3's export guide: ``policy(obs, deterministic=
 ``nn.Module`` and handed to ``torch.onnx.export``; the clip is in the wrapper, since the graph alone
 gives the unclipped mean. Before anything is written, onnxruntime's actions are compared with
 stable-baselines3's on :data:`CHECK_OBSERVATIONS` observations, and the export is refused if any differs
-by more than :data:`TOLERANCE`. The folder is written beside its place and then moved there.
+by more than :data:`TOLERANCE`. The folder is written beside its place and then swapped in
+(:func:`pivotctl.folders.swap_in`): an export there before is replaced whole, or, if writing fails, kept whole.
+Which ``--out`` may be replaced is the command's check (:func:`pivotctl.commands.export.check_out`).
 """
 
 from __future__ import annotations
 
-import csv
 import hashlib
 import json
 import logging
@@ -30,11 +31,14 @@ from typing import Any
 
 import numpy as np
 
-from pivotctl import rules, runs
+from pivotctl import caps, files, rules, runs
+from pivotctl.folders import missing_folders, remove_made, swap_in
 from pivotctl.policy import (
     EXPORT_FORMAT,
     EXPORTED_CONTRACT,
     EXPORTED_MODEL,
+    ONNX_INPUT,
+    ONNX_OUTPUT,
     LearnedPolicy,
     PolicyError,
     contract_differences,
@@ -47,6 +51,8 @@ CHECK_OBSERVATIONS = 10_000
 TOLERANCE = 1e-5
 """Largest difference between the exported and the original action allowed."""
 NOTE = "NOTE.md"
+EXPORTED_FILES = (EXPORTED_MODEL, EXPORTED_CONTRACT, NOTE)
+"""Everything an export folder holds."""
 SUMMARY = "eval_summary.json"
 
 
@@ -64,25 +70,28 @@ def check_observations(size: int, count: int = CHECK_OBSERVATIONS, seed: int = 0
     return np.concatenate([typical, wide]).astype(np.float32)
 
 
-def export_policy(policy: LearnedPolicy, out: Path, force: bool = False) -> dict[str, Any]:
-    """Write ``policy`` (a stable-baselines3 one) as an exported folder at ``out``; its ``policy.json`` record."""
+def export_policy(policy: LearnedPolicy, out: Path) -> dict[str, Any]:
+    """Write ``policy`` (a stable-baselines3 one) as an exported folder at ``out``, replacing the export
+    there if any (``out`` checked by the command); its ``policy.json`` record."""
     if policy.form != "sb3":
         raise ExportError(f"{policy.path} is already an exported policy")
     differences = contract_differences(policy.run["contract"], policy.spec.contract())
     if differences:  # policy.json would describe a policy other than the network it holds
         raise ExportError(f"{policy.path}: its run file's env breaks the contract the policy was trained under "
                           f"({'; '.join(differences)}); nothing exported")
-    if out.exists() and not force and any(out.iterdir() if out.is_dir() else [out]):
-        raise ExportError(f"{out} already exists; choose another --out or pass --force to replace it")
+    evaluation = _evaluation(policy.path.parent)  # the run's logs, refused before anything is made
+    made = missing_folders(out.parent)
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
         staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     except OSError as exc:
+        remove_made(made)
         raise ExportError(f"cannot write to {out.parent}: {exc.strerror or exc}") from None
+    written = False
     try:
         model = staging / EXPORTED_MODEL
         _write_onnx(policy, model)
-        record = _record(policy, model)
+        record = _record(policy, model, evaluation)
         (staging / EXPORTED_CONTRACT).write_text(json.dumps(record, indent=2))
         exported = load_exported(staging)
         observations = check_observations(policy.observation_size)
@@ -94,13 +103,14 @@ def export_policy(policy: LearnedPolicy, out: Path, force: bool = False) -> dict
         (staging / EXPORTED_CONTRACT).write_text(json.dumps(record, indent=2))
         (staging / NOTE).write_text(_note(record))
         staging.chmod(0o755)  # mkdtemp's folder is private; an exported policy is for sharing
-        if out.exists():
-            shutil.rmtree(out) if out.is_dir() else out.unlink()
-        staging.replace(out)
+        swap_in(staging, out, old=EXPORTED_FILES)
+        written = True
     except OSError as exc:
         raise ExportError(f"cannot write {out}: {exc.strerror or exc}") from None
     finally:
-        shutil.rmtree(staging, ignore_errors=True)
+        if not written:  # the staging folder is this call's own (mkdtemp): nothing else is in it
+            shutil.rmtree(staging, ignore_errors=True)
+            remove_made(made)
     return record
 
 
@@ -136,7 +146,7 @@ def _write_onnx(policy: LearnedPolicy, path: Path) -> None:
         logging.getLogger(name).setLevel(logging.ERROR)
     with warnings.catch_warnings(), torch.no_grad():
         warnings.simplefilter("ignore")
-        torch.onnx.export(module, (example,), str(path), input_names=["observation"], output_names=["action"],
+        torch.onnx.export(module, (example,), str(path), input_names=[ONNX_INPUT], output_names=[ONNX_OUTPUT],
                           dynamic_shapes=({0: batch},), dynamo=True, external_data=False, verbose=False,
                           report=False)
 
@@ -150,7 +160,7 @@ def scene_digest(scene: dict[str, Any]) -> str:
     return _digest(json.dumps(scene, sort_keys=True, separators=(",", ":")).encode())
 
 
-def _record(policy: LearnedPolicy, model: Path) -> dict[str, Any]:
+def _record(policy: LearnedPolicy, model: Path, evaluation: dict[str, Any] | None) -> dict[str, Any]:
     run, spec = policy.run, policy.spec
     config = run.get("config", {})
     limit = spec.scene["arm"]["joint_limit_deg"]
@@ -171,29 +181,43 @@ def _record(policy: LearnedPolicy, model: Path) -> dict[str, Any]:
                     "seed": run.get("seed"), "steps": run.get("steps_done"), "command": run.get("command")},
         "scene_sha256": scene_digest(spec.scene),
         "versions": {"trained_with": run.get("versions"), "exported_with": runs.versions()},
-        "evaluation": _evaluation(policy.path.parent),
-        "onnx": {"file": EXPORTED_MODEL, "sha256": _digest(model.read_bytes()), "input": "observation",
-                 "output": "action", "runtime": "onnxruntime"},
-        "source": {"file": str(policy.path), "sha256": _digest(policy.path.read_bytes())},
+        "evaluation": evaluation,
+        "onnx": {"file": EXPORTED_MODEL, "sha256": _digest(model.read_bytes()), "input": ONNX_INPUT,
+                 "output": ONNX_OUTPUT, "runtime": "onnxruntime"},
+        "source": {"file": str(policy.path),
+                   "sha256": _digest(files.read_bytes(policy.path, caps.POLICY_FILE_BYTES_MAX, "policy file", ExportError))},
     }
 
 
 def _evaluation(run_dir: Path) -> dict[str, Any] | None:
-    """The run's evaluation: its latest periodic evaluation and, if present, its eval summary's overall figures."""
+    """The run's evaluation: its latest periodic evaluation and, if present, its eval summary's overall figures.
+
+    Both files are read within :data:`pivotctl.caps.EVALUATION_LOG_BYTES_MAX`; a log that is not one,
+    or a summary that is not a table of figures (numbers, strings, and tables of them), is refused.
+    """
     found: dict[str, Any] = {}
     log = run_dir / runs.EVALUATIONS
-    if log.is_file():
-        with log.open(newline="") as f:
-            rows = list(csv.DictReader(f))
+    if log.exists() or log.is_symlink():
+        header, *rows = runs.log_rows(log)
         if rows:
-            found["latest_periodic"] = {k: _number(v) for k, v in rows[-1].items()}
-    summary = run_dir / SUMMARY
-    if summary.is_file():
-        try:
-            found["summary"] = {k: v for k, v in json.loads(summary.read_text()).items() if k != "per_target"}
-        except (OSError, ValueError):
-            pass
+            found["latest_periodic"] = {k: _number(v) for k, v in zip(header, rows[-1], strict=True)}
+    path = run_dir / SUMMARY
+    if path.exists() or path.is_symlink():
+        summary = files.read_json(path, caps.EVALUATION_LOG_BYTES_MAX, "evaluation summary", ExportError)
+        if not isinstance(summary, dict):
+            raise ExportError(f"{path} is not an evaluation summary (a JSON object)")
+        found["summary"] = {k: v for k, v in summary.items() if k != "per_target"}
+        if not all(_figure(v, depth=1) for v in found["summary"].values()):
+            raise ExportError(f"{path} is not an evaluation summary: its entries must be numbers, strings, "
+                              "or tables of them")
     return found or None
+
+
+def _figure(value: Any, depth: int) -> bool:
+    """Whether ``value`` is a JSON scalar, or (``depth`` more levels allowed) a table of such."""
+    if value is None or isinstance(value, bool | int | float | str):
+        return True
+    return depth > 0 and isinstance(value, dict) and all(_figure(v, depth - 1) for v in value.values())
 
 
 def _number(text: str) -> float | str | None:

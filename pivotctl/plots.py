@@ -4,7 +4,6 @@ success zone shaded) for evaluation sweeps."""
 
 from __future__ import annotations
 
-import csv
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -29,11 +28,13 @@ so that no series reads as the zone or as drops."""
 
 def _log_columns(path: Path, columns: Sequence[str], what: str) -> list[np.ndarray]:
     """The named columns of a run's CSV log as float arrays; :class:`runs.RunError` if it cannot be read."""
+    header, *rows = runs.log_rows(path)
+    missing = [c for c in columns if c not in header]
+    if missing:
+        raise runs.RunError(f"{path} is not a readable {what}: it has no column {', '.join(missing)}")
     try:
-        with path.open() as f:
-            rows = list(csv.DictReader(f))
-        return [np.array([float(r[c]) for r in rows]) for c in columns]
-    except (OSError, csv.Error, KeyError, TypeError, ValueError) as exc:  # ValueError: also undecodable text
+        return [np.array([float(r[header.index(c)]) for r in rows]) for c in columns]
+    except ValueError as exc:  # an empty field, where a value is undefined
         raise runs.RunError(f"{path} is not a readable {what}: {exc}") from None
 
 

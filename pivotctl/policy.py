@@ -6,15 +6,22 @@ Two forms, one interface (:class:`LearnedPolicy`):
   run file's recorded config and only its weights are read from the zip (``torch.load`` with
   ``weights_only=True``); none of the zip's pickled fields is ever unpickled (:mod:`pivotctl.sb3zip`);
 - a folder written by ``pivotctl export``: ``policy.onnx`` run by onnxruntime, with ``policy.json``
-  (the contract and the env it was trained in) beside it. Neither torch nor stable-baselines3 is
-  imported for it.
+  (the contract and the env it was trained in) beside it. The model is parsed as data by the onnx
+  package and checked (:func:`check_onnx`: no external data, a bounded graph and bounded tensors)
+  before onnxruntime sees it, and runs in an arena of bounded memory. Neither torch nor
+  stable-baselines3 is imported for it.
+
+Every file is read as a regular file within its cap (:mod:`pivotctl.files`, :mod:`pivotctl.caps`).
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
-import json
-from collections.abc import Callable
+import math
+import os
+import re
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -22,13 +29,15 @@ from typing import Any
 
 import numpy as np
 
-from pivotctl import caps, runs, sb3zip
+from pivotctl import caps, files, runs, sb3zip
 from pivotctl.errors import InputError
 from pivotctl.rules import OBSERVATION_BOUND
 
 EXPORTED_MODEL = "policy.onnx"
 EXPORTED_CONTRACT = "policy.json"
 EXPORT_FORMAT = "pivotctl-policy/1"
+ONNX_INPUT, ONNX_OUTPUT = "observation", "action"
+"""The names of an exported model's one input and one output."""
 MAX_CONTRACT_BYTES = caps.POLICY_CONTRACT_BYTES_MAX
 MAX_LAYERS, MAX_WIDTH = caps.NETWORK_LAYERS_MAX, caps.NETWORK_WIDTH_MAX
 
@@ -56,6 +65,9 @@ class LearnedPolicy:
     form: str
     """``sb3`` or ``onnx``."""
     module: Any = field(default=None, repr=False)
+    cancel: Callable[[], None] | None = field(default=None, repr=False)
+    """Stops an inference in flight, from another thread (deploy's deadline, :mod:`pivotctl.deadline`); every
+    later call fails too. None where the runtime cannot be stopped (torch)."""
 
     @cached_property
     def spec(self) -> runs.EnvSpec:
@@ -152,17 +164,14 @@ def _net_arch(run: dict[str, Any], where: Path) -> list[int]:
 def load_exported(folder: Path) -> LearnedPolicy:
     """An exported policy: ``policy.json`` checked, ``policy.onnx`` run by onnxruntime on one thread.
 
-    The model is handed to onnxruntime as bytes, so it cannot pull in external data files, and its
-    digest must match the one recorded in ``policy.json``.
+    Both are read as regular files within their caps; the model's digest must match the one recorded
+    in ``policy.json``, the model must pass :func:`check_onnx` before onnxruntime sees it, and it must
+    take ``observation`` float32 [N, size] to ``action`` float32 [N, 2] (the one signature check of
+    eval, rollout and deploy).
     """
     contract_path, model_path = folder / EXPORTED_CONTRACT, folder / EXPORTED_MODEL
-    try:
-        if contract_path.stat().st_size > MAX_CONTRACT_BYTES or model_path.stat().st_size > sb3zip.MAX_FILE_BYTES:
-            raise PolicyError(f"{folder}: {EXPORTED_CONTRACT} or {EXPORTED_MODEL} is too large to be a policy")
-        record = json.loads(contract_path.read_text())
-        model = model_path.read_bytes()
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
-        raise PolicyError(f"{folder} is not a readable exported policy: {exc}") from None
+    record = files.read_json(contract_path, MAX_CONTRACT_BYTES, "exported policy", PolicyError)
+    model = files.read_bytes(model_path, sb3zip.MAX_FILE_BYTES, "exported model", PolicyError)
     if not isinstance(record, dict) or record.get("format") != EXPORT_FORMAT:
         raise PolicyError(f"{contract_path} is not a pivotctl policy contract (format {EXPORT_FORMAT!r} expected)")
     onnx_record = record.get("onnx")
@@ -174,24 +183,159 @@ def load_exported(folder: Path) -> LearnedPolicy:
         runs.env_spec(run)
     except runs.RunError as exc:
         raise PolicyError(f"{contract_path}: {exc}") from None
-    import onnxruntime as ort
+    check_onnx(model, model_path)
+    session = _session(model, model_path)
+    _check_signature(session, size, model_path)
 
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = options.inter_op_num_threads = 1
-    options.log_severity_level = 3
-    try:
-        session = ort.InferenceSession(model, options, providers=["CPUExecutionProvider"])
-    except Exception as exc:  # noqa: BLE001 - onnxruntime raises its own exception types for a bad model
-        raise PolicyError(f"{model_path} is not a model onnxruntime can run: {str(exc).splitlines()[0][:300]}") from None
-    inputs, outputs = session.get_inputs(), session.get_outputs()
-    if len(inputs) != 1 or inputs[0].shape[1:] != [size] or len(outputs) < 1 or outputs[0].shape[1:] != [2]:
-        raise PolicyError(f"{model_path} does not map a batch of {size} observations to 2 actions")
-    name = inputs[0].name
+    run_options = _onnxruntime().RunOptions()
+    run_options.log_severity_level = 4  # fatal only: a cancelled run logs an error line of its own
 
     def infer(obs: np.ndarray) -> np.ndarray:
-        return session.run(None, {name: obs})[0]
+        try:
+            return session.run([ONNX_OUTPUT], {ONNX_INPUT: obs}, run_options)[0]
+        except Exception as exc:  # noqa: BLE001 - onnxruntime's own types: a refused allocation, a failing node
+            raise PolicyError(f"the policy {model_path} failed to act: {_first_line(exc)}") from None
 
-    return LearnedPolicy(run=record, path=model_path, infer=infer, observation_size=size, form="onnx")
+    def cancel() -> None:
+        run_options.terminate = True  # checked between the graph's nodes, a Loop's iterations included
+
+    return LearnedPolicy(run=record, path=model_path, infer=infer, observation_size=size, form="onnx", cancel=cancel)
+
+
+def check_onnx(model: bytes, where: Path) -> None:
+    """Refuse an ONNX model, parsed as data by the onnx package, that onnxruntime should not be given.
+
+    - a tensor that keeps its data in an external file (an initializer, a Constant node's value or
+      any tensor attribute, a sparse tensor's values or indices, in the graph, the subgraphs of If,
+      Loop and Scan, or a function): onnxruntime would read it from the working folder, outside the
+      digest, so that swapping that file would change the actions;
+    - more than :data:`pivotctl.caps.ONNX_NODES_MAX` nodes, subgraphs and functions counted;
+    - a tensor whose size is known before it runs (its declared dims, or those ONNX shape inference
+      finds, with constants propagated) of more than :data:`pivotctl.caps.ONNX_TENSOR_ELEMENTS_MAX`
+      elements; a free dimension counts as 1. What only a run can size is bounded by the memory cap
+      of the session (:func:`_session`).
+    """
+    import onnx
+    from google.protobuf.message import DecodeError
+
+    try:
+        proto = onnx.load_model_from_string(model)
+    except (DecodeError, ValueError, RuntimeError) as exc:
+        raise PolicyError(f"{where} is not a model onnxruntime can run: not ONNX ({_first_line(exc)})") from None
+    nodes = 0
+    for graph in _graphs(proto):
+        nodes += len(graph.node)
+        if nodes > caps.ONNX_NODES_MAX:
+            raise PolicyError(f"{where} has more than {caps.ONNX_NODES_MAX:,} nodes; not an exported policy")
+    for tensor in _tensors(proto):
+        if tensor.data_location == onnx.TensorProto.EXTERNAL or len(tensor.external_data):
+            location = next((entry.value for entry in tensor.external_data if entry.key == "location"), "?")
+            raise PolicyError(f"{where}: tensor {tensor.name[:80]!r} keeps its data in an external file "
+                              f"({location[:80]!r}); external data is never read, an exported policy holds its weights")
+        _check_elements(where, f"tensor {tensor.name[:80]!r}", tensor.dims)
+    try:
+        inferred = onnx.shape_inference.infer_shapes(proto, check_type=False, strict_mode=False, data_prop=True)
+    except (onnx.shape_inference.InferenceError, ValueError, RuntimeError) as exc:
+        raise PolicyError(f"{where} is not a model onnxruntime can run: {_first_line(exc)}") from None
+    for graph in _graphs(inferred):
+        if isinstance(graph, onnx.GraphProto):
+            for value in (*graph.input, *graph.output, *graph.value_info):
+                dims = value.type.tensor_type.shape.dim
+                _check_elements(where, f"value {value.name[:80]!r}", [d.dim_value for d in dims if d.HasField("dim_value")])
+
+
+def _graphs(proto: Any) -> Iterator[Any]:
+    """Every graph and function of an ONNX model: the main graph, its functions and training graphs, and
+    every subgraph (If, Loop, Scan attributes) of any of these, however deep."""
+    todo = [proto.graph, *proto.functions,
+            *(graph for info in proto.training_info for graph in (info.initialization, info.algorithm))]
+    while todo:
+        graph = todo.pop()
+        yield graph
+        for node in graph.node:
+            for attribute in node.attribute:
+                if attribute.HasField("g"):
+                    todo.append(attribute.g)
+                todo.extend(attribute.graphs)
+
+
+def _tensors(proto: Any) -> Iterator[Any]:
+    """Every tensor an ONNX model holds: initializers, the values and indices of sparse ones, and the
+    tensor attributes of every node (a Constant's value among them) and of functions' defaults."""
+    for graph in _graphs(proto):
+        attributes = [attribute for node in graph.node for attribute in node.attribute]
+        if hasattr(graph, "initializer"):
+            yield from graph.initializer
+            for sparse in graph.sparse_initializer:
+                yield from (sparse.values, sparse.indices)
+        else:
+            attributes.extend(graph.attribute_proto)
+        for attribute in attributes:
+            if attribute.HasField("t"):
+                yield attribute.t
+            yield from attribute.tensors
+            for sparse in (*([attribute.sparse_tensor] if attribute.HasField("sparse_tensor") else []),
+                           *attribute.sparse_tensors):
+                yield from (sparse.values, sparse.indices)
+
+
+def _check_elements(where: Path, what: str, dims: Any) -> None:
+    """Refuse a tensor whose known dims hold more than :data:`pivotctl.caps.ONNX_TENSOR_ELEMENTS_MAX` elements."""
+    elements = math.prod(max(int(d), 1) for d in dims)
+    if elements > caps.ONNX_TENSOR_ELEMENTS_MAX:
+        raise PolicyError(f"{where}: {what} has {elements:.3g} elements, more than the "
+                          f"{caps.ONNX_TENSOR_ELEMENTS_MAX:,} a policy's tensor may")
+
+
+@functools.cache
+def _onnxruntime() -> Any:
+    """onnxruntime, set up once per process: its log silenced (a refusal is one line, pivotctl's), and
+    one CPU arena for every session, which allocates at most :data:`pivotctl.caps.ONNX_MEMORY_BYTES_MAX`
+    (an allocation past it fails the call that asked for it, not the machine). Its telemetry is off: left
+    on, it writes a device id and an event store under ``~/.cache`` at every session."""
+    os.environ["ORT_DISABLE_TELEMETRY"] = "1"  # read as the module loads
+    import onnxruntime as ort
+
+    ort.set_default_logger_severity(4)  # fatal only: warnings and errors come back as exceptions
+    memory = ort.OrtMemoryInfo("Cpu", ort.OrtAllocatorType.ORT_ARENA_ALLOCATOR, 0, ort.OrtMemType.DEFAULT)
+    ort.create_and_register_allocator(memory, ort.OrtArenaCfg({"max_mem": caps.ONNX_MEMORY_BYTES_MAX,
+                                                               "arena_extend_strategy": 1}))  # as requested
+    return ort
+
+
+def _session(model: bytes, where: Path) -> Any:
+    """An onnxruntime session of ``model`` (bytes: nothing is read beside it) on one thread, in the
+    shared capped arena, its log silenced."""
+    ort = _onnxruntime()
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = options.inter_op_num_threads = 1
+    options.log_severity_level = 4
+    options.add_session_config_entry("session.use_env_allocators", "1")
+    try:
+        return ort.InferenceSession(model, options, providers=["CPUExecutionProvider"])
+    except Exception as exc:  # noqa: BLE001 - onnxruntime raises its own exception types for a bad model
+        raise PolicyError(f"{where} is not a model onnxruntime can run: {_first_line(exc)}") from None
+
+
+def _check_signature(session: Any, size: int, where: Path) -> None:
+    """Refuse a model that does not take ``observation`` float32 [N, size] to ``action`` float32 [N, 2]."""
+    def fits(args: list[Any], name: str, width: int) -> bool:
+        return (len(args) == 1 and args[0].name == name and args[0].type == "tensor(float)"
+                and len(args[0].shape) == 2 and not isinstance(args[0].shape[0], int) and args[0].shape[1] == width)
+
+    inputs, outputs = session.get_inputs(), session.get_outputs()
+    if not (fits(inputs, ONNX_INPUT, size) and fits(outputs, ONNX_OUTPUT, 2)):
+        found = "; ".join(f"{kind} {a.name[:40]!r} {a.type} {a.shape}"
+                          for kind, args in (("input", inputs), ("output", outputs)) for a in args[:4])
+        raise PolicyError(f"{where} does not map a batch of observations to actions as a policy must (input "
+                          f"{ONNX_INPUT!r} float32 [N, {size}], output {ONNX_OUTPUT!r} float32 [N, 2]); it has {found}")
+
+
+def _first_line(exc: BaseException) -> str:
+    """The first line of an exception's message, at most 300 characters (onnxruntime's run on), without
+    the source location onnxruntime puts before its reason."""
+    line = (str(exc).splitlines() or [type(exc).__name__])[0]
+    return re.sub(r"/onnxruntime_src/\S+:\d+ .*?\(.*?\)\s*", "", line)[:300]
 
 
 def contract_differences(trained: dict[str, Any], requested: dict[str, Any]) -> list[str]:

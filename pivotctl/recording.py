@@ -16,7 +16,10 @@ as a tree::
 
 on the timelines ``step`` (control steps) and ``sim_time``. A rollout's values are buffered while
 it runs and sent as columns when it ends, one message per entity: logging each step as it came
-would cost more than stepping the simulator. Files are only written, never streamed to a viewer.
+would cost more than stepping the simulator. Files are only written, never streamed to a viewer:
+Rerun encodes the recording in memory, and :meth:`Recording.close` writes it beside its place and
+renames it there, so a full disk leaves no file (rather than part of one) and a refusal in one line,
+and no write waits on Rerun's file writer (whose failure would stall the flush).
 """
 
 from __future__ import annotations
@@ -35,6 +38,7 @@ from pivotctl import rules
 from pivotctl.backends.base import State
 from pivotctl.backends.geometry import finger_bar
 from pivotctl.errors import InputError
+from pivotctl.folders import atomic_write, missing_folders, remove_made
 from pivotctl.scene import Scene
 
 Pose = tuple[tuple[float, float, float], tuple[float, float, float, float]]
@@ -50,27 +54,37 @@ def _rot_y(angle_deg: float) -> tuple[float, float, float, float]:
     return (0.0, math.sin(half), 0.0, math.cos(half))
 
 
+FLUSH_TIMEOUT_S = 10.0
+"""Longest wait for Rerun to encode what was logged, when a recording is closed."""
+
+
 class Recording:
-    """One ``.rrd`` file, opened on a layout that shows the rollout under ``prefix``."""
+    """One ``.rrd`` file, opened on a layout that shows the rollout under ``prefix``; written by :meth:`close`."""
 
     def __init__(self, path: str | Path, prefix: str) -> None:
         if os.environ.get("RERUN", "").lower() in ("0", "off", "false", "no"):
             raise RecordingError(f"RERUN={os.environ['RERUN']} in the environment disables Rerun's recording; unset it")
         self.path = Path(path)
-        try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise RecordingError(f"cannot write a recording to {self.path}: {exc.strerror or exc}") from None
         self.stream = rr.RecordingStream("pivotctl", recording_id=str(uuid.uuid4()))
-        self.stream.save(str(self.path), default_blueprint=blueprint(prefix))
+        self._encoded = self.stream.binary_stream()
+        self.stream.send_blueprint(blueprint(prefix), make_active=False, make_default=True)
 
     def trace(self, prefix: str, scene: Scene, part: str) -> RolloutTrace:
         """A new rollout under ``prefix``."""
         return RolloutTrace(self.stream, prefix, scene, part)
 
     def close(self) -> None:
-        self.stream.flush()
+        """Write the file (whole or not at all), and its folder if missing; :class:`RecordingError` in one
+        line if it cannot be written, and then the folders made for it are gone again."""
+        data = self._encoded.read(flush=True, flush_timeout_sec=FLUSH_TIMEOUT_S) or b""
         self.stream.disconnect()
+        made = missing_folders(self.path.parent)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            atomic_write(self.path, lambda tmp: tmp.write_bytes(data))
+        except OSError as exc:
+            remove_made(made)
+            raise RecordingError(f"cannot write the recording {self.path}: {exc.strerror or exc}") from None
 
 
 def blueprint(prefix: str) -> rrb.Blueprint:

@@ -29,17 +29,18 @@ import os
 import re
 import shutil
 import tempfile
-from collections.abc import Callable
+from collections.abc import Iterator
 from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
 from typing import Any
 
 import pivotctl
-from pivotctl import backends, caps, rules
+from pivotctl import backends, caps, files, rules
 from pivotctl.backends import ACTUATORS
 from pivotctl.env import PivotEnv
 from pivotctl.errors import InputError
+from pivotctl.folders import atomic_write, temporary
 from pivotctl.presets import TrainConfig
 from pivotctl.robots.limits import LimitsError, cell_limits
 from pivotctl.scene import Scene, SceneError, scene_from_dict
@@ -56,6 +57,8 @@ TENSORBOARD = "tb"
 RECORDINGS = "recordings"
 CHECKPOINT_PREFIX = "pivot"
 LOCK = ".lock"
+LOCK_TRIES = 10
+"""Times a lock is taken again when the lock file is replaced meanwhile (each by a holder that removed it)."""
 FORMAT = "pivotctl-run/1"
 NORMALIZATION_FORMAT = "pivotctl-vecnormalize/1"
 NORMALIZATION_FIELDS = ("gamma", "epsilon", "clip_reward", "ret_mean", "ret_var", "ret_count")
@@ -64,6 +67,12 @@ running mean, variance and count of the discounted return."""
 ARTIFACTS = (RUN_FILE, POLICY, BEST, VECNORMALIZE, CHECKPOINTS, EPISODES, EVALUATIONS, REWARD_CURVE, TENSORBOARD,
              RECORDINGS)
 """What training writes to a run folder (besides the lock)."""
+LOGS = {EPISODES: caps.EPISODE_LOG_BYTES_MAX, EVALUATIONS: caps.EVALUATION_LOG_BYTES_MAX}
+"""The run's CSV logs, each with the most bytes read of it."""
+SCORE_COLUMNS = ("success_rate", "mean_abs_error")
+"""The columns of the evaluation log that rank a run's evaluations (:func:`best_score`)."""
+STEP_DIGITS_MAX = 18
+"""Digits of a step count in a log (the step cap has 9; 18 still fit a 64-bit integer)."""
 _VERSIONED = ("mujoco", "gymnasium", "stable-baselines3", "torch", "numpy")
 
 
@@ -139,27 +148,71 @@ def write_run_file(run_dir: Path, spec: EnvSpec, preset: str, config: TrainConfi
     atomic_write(run_dir / RUN_FILE, lambda tmp: tmp.write_text(json.dumps(data, indent=2)))
 
 
-def atomic_write(path: Path, write: Callable[[Path], Any]) -> None:
-    """Call ``write`` on a temporary path beside ``path``, then move the result into place.
+def log_rows(path: Path) -> Iterator[list[str]]:
+    """The header of a run's CSV log (:data:`LOGS`), then its rows; :class:`RunError` on a row that is
+    not a whole step count followed by numbers (or empty fields, where a value is undefined)."""
+    rows = files.csv_rows(path, LOGS[path.name], "run log", RunError)
+    header = next(rows)
+    if header[0] != "step":
+        raise RunError(f"{path} is not a run's log: its first column is {header[0][:40]!r}, not 'step'")
+    yield header
+    for number, row in enumerate(rows, start=1):
+        if not (row[0].isascii() and row[0].isdigit() and len(row[0]) <= STEP_DIGITS_MAX):
+            raise RunError(f"{path}: row {number} has step {row[0][:40]!r}, not a whole number of steps")
+        for name, value in zip(header[1:], row[1:], strict=True):
+            if value and not _number_text(value):
+                raise RunError(f"{path}: row {number} has {name} {value[:40]!r}, not a number")
+        yield row
 
-    A reader sees the old file or the new one, never part of one; a failed ``write`` leaves nothing.
-    """
-    tmp = path.with_name(path.name + ".tmp")
+
+def _number_text(text: str) -> bool:
+    """Whether ``text`` is a number as Python's ``float`` reads it (nan and inf included, as the logs write them)."""
     try:
-        write(tmp)
-        tmp.replace(path)
-    finally:
-        tmp.unlink(missing_ok=True)
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+def check_logs(run_dir: Path) -> None:
+    """:class:`RunError` unless each of the run's logs that is there reads as :func:`log_rows` reads it,
+    and its evaluations rank (:func:`best_score`): what resuming the run reads of them."""
+    for name in LOGS:
+        path = Path(run_dir) / name
+        if path.exists() or path.is_symlink():
+            for _ in log_rows(path):
+                pass
+    best_score(run_dir)
+
+
+def best_score(run_dir: Path) -> tuple[float, float] | None:
+    """The best (success rate, minus mean absolute error) of the run's logged evaluations, None if none
+    is logged (a resumed run keeps its ``best.zip`` unless an evaluation beats this)."""
+    path = Path(run_dir) / EVALUATIONS
+    if not (path.exists() or path.is_symlink()):
+        return None
+    header, *rows = log_rows(path)
+    if not set(SCORE_COLUMNS) <= set(header):
+        raise RunError(f"{path} is not a run's evaluation log: it has no {' or '.join(SCORE_COLUMNS)} column")
+    success, error = (header.index(name) for name in SCORE_COLUMNS)
+    try:
+        return max(((float(row[success]), -float(row[error])) for row in rows), default=None)
+    except ValueError:
+        raise RunError(f"{path}: an evaluation has no {' or '.join(SCORE_COLUMNS)}") from None
 
 
 def truncate_log(path: Path, max_step: int) -> None:
     """Drop the rows of the CSV log at ``path`` whose step is past ``max_step``."""
-    if not path.is_file():
+    if not (path.exists() or path.is_symlink()):
         return
-    with path.open(newline="") as f:
-        rows = list(csv.reader(f))
-    kept = rows[:1] + [row for row in rows[1:] if row and int(row[0]) <= max_step]
-    if len(kept) != len(rows):
+    rows = log_rows(path)
+    kept, dropped = [next(rows)], 0
+    for row in rows:
+        if int(row[0]) <= max_step:
+            kept.append(row)
+        else:
+            dropped += 1
+    if dropped:
         def write(tmp: Path) -> None:
             with tmp.open("w", newline="") as f:
                 csv.writer(f).writerows(kept)
@@ -169,12 +222,9 @@ def truncate_log(path: Path, max_step: int) -> None:
 def read_run_file(run_dir: Path) -> dict[str, Any]:
     """The run file of ``run_dir``; :class:`RunError` if the folder is not a run."""
     path = Path(run_dir) / RUN_FILE
-    if not path.is_file():
+    if not (path.exists() or path.is_symlink()):
         raise RunError(f"{run_dir} is not a pivotctl run (no {RUN_FILE})")
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, ValueError, RecursionError) as exc:  # ValueError: also not JSON, and ints past Python's digit limit
-        raise RunError(f"{path} is not a readable run file: {exc}") from None
+    data = files.read_json(path, caps.RUN_FILE_BYTES_MAX, "run file", RunError)
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         raise RunError(f"{path} is not a pivotctl run file (format {FORMAT!r} expected)")
     return data
@@ -252,10 +302,7 @@ def write_normalization(path: Path, stats: dict[str, float]) -> None:
 
 def read_normalization(path: Path) -> dict[str, float]:
     """The statistics of :func:`write_normalization`, each checked; :class:`RunError` if missing or not valid."""
-    try:
-        data = json.loads(Path(path).read_text())
-    except (OSError, ValueError, RecursionError) as exc:  # ValueError: also not JSON, and ints past Python's digit limit
-        raise RunError(f"{path} is not a readable statistics file: {exc}") from None
+    data = files.read_json(Path(path), caps.NORMALIZATION_BYTES_MAX, "statistics file", RunError)
     if not isinstance(data, dict) or data.get("format") != NORMALIZATION_FORMAT:
         raise RunError(f"{path} is not a normalization statistics file (format {NORMALIZATION_FORMAT!r} expected)")
     stats = {}
@@ -283,16 +330,19 @@ def check_writable(run_dir: Path) -> None:
         raise RunError(f"cannot write to {run_dir}: {exc.strerror or exc}") from None
 
 
+def written_names() -> tuple[str, ...]:
+    """Every name training writes in a run folder: :data:`ARTIFACTS` and their temporary names (not the lock)."""
+    return ARTIFACTS + tuple(temporary(Path(name)).name for name in ARTIFACTS)
+
+
 def clear(run_dir: Path) -> None:
-    """Remove what training wrote to ``run_dir`` (:data:`ARTIFACTS`, and temporary files), but not the lock."""
-    for name in ARTIFACTS:
+    """Remove what training wrote to ``run_dir`` (:func:`written_names`), but not the lock nor anything else."""
+    for name in written_names():
         path = Path(run_dir) / name
-        if path.is_dir():
+        if path.is_dir() and not path.is_symlink():
             shutil.rmtree(path)
         else:
             path.unlink(missing_ok=True)
-    for tmp in Path(run_dir).glob("*.tmp"):
-        tmp.unlink()
 
 
 class RunLock:
@@ -300,7 +350,11 @@ class RunLock:
 
     The kernel releases the lock when its process ends, however it ends; a lock file that still names
     a process (one killed before it could clear it) is then taken over, and :attr:`took_over` says from
-    whom. Use as a context manager; the folder must exist.
+    whom. A ``.lock`` that holds anything but a PID is not pivotctl's and is refused, never written
+    over. The file may be removed once released (by a command removing the folder it made): a lock
+    taken on a file that is no longer at its path is dropped and taken again on the new one. Any
+    folder a command writes as one writer uses it (a run folder, ``eval --out``). Use as a context
+    manager; the folder must exist.
     """
 
     def __init__(self, run_dir: Path) -> None:
@@ -310,22 +364,49 @@ class RunLock:
         self._fd: int | None = None
 
     def __enter__(self) -> RunLock:
+        for _ in range(LOCK_TRIES):
+            fd = self._open()
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = self._pid(fd)
+                os.close(fd)
+                who = f"process {holder}" if holder is not None else "another process"
+                raise RunError(f"{self.path.parent} is in use: {who} is writing to it (holding {self.path})") from None
+            if self._current(fd):
+                break
+            os.close(fd)  # its holder removed it after we opened it: lock the file now at the path
+        else:
+            raise RunError(f"cannot lock {self.path}: it was replaced {LOCK_TRIES} times while being locked")
         try:
-            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
-        except OSError as exc:
-            raise RunError(f"cannot write to {self.path.parent}: {exc.strerror or exc}") from None
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            holder = self._pid(fd)
+            text = os.pread(fd, 32, 0).decode(errors="replace").strip()
+            if text and not text.isdigit():
+                raise RunError(f"{self.path} is not a pivotctl lock (it holds {text[:20]!r}); it is not written "
+                               "over: remove it or choose another folder")
+            self.took_over = int(text) if text else None
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        except OSError as exc:  # a full disk: the lock cannot name its holder
             os.close(fd)
-            who = f"process {holder}" if holder is not None else "another process"
-            raise RunError(f"{self.path.parent} is in use: {who} is writing to it (holding {self.path})") from None
-        self.took_over = self._pid(fd)
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+            raise RunError(f"cannot write to {self.path.parent}: {exc.strerror or exc}") from None
+        except BaseException:
+            os.close(fd)
+            raise
         self._fd = fd
         return self
+
+    def _open(self) -> int:
+        try:
+            return os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644)
+        except OSError as exc:
+            raise RunError(f"cannot write to {self.path.parent}: {exc.strerror or exc}") from None
+
+    def _current(self, fd: int) -> bool:
+        """Whether the locked ``fd`` is still the file at :attr:`path` (not one removed since it was opened)."""
+        try:
+            return os.path.samestat(os.fstat(fd), os.stat(self.path, follow_symlinks=False))
+        except FileNotFoundError:
+            return False
 
     def __exit__(self, *exc_info: object) -> None:
         if self._fd is not None:

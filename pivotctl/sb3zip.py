@@ -15,9 +15,10 @@ import zipfile
 from pathlib import Path
 from typing import Any
 
-from pivotctl import caps
+from pivotctl import caps, files
 
 MAX_FILE_BYTES = MAX_MEMBER_BYTES = caps.POLICY_FILE_BYTES_MAX
+MAX_DATA_BYTES = caps.POLICY_DATA_BYTES_MAX
 DATA = "data"
 POLICY_WEIGHTS = "policy.pth"
 OPTIMIZER_STATE = "policy.optimizer.pth"
@@ -27,24 +28,22 @@ class ZipError(ValueError):
     """A file that is not a readable stable-baselines3 zip."""
 
 
-def _member(path: Path, name: str) -> bytes:
-    """The bytes of member ``name`` of the zip at ``path``, within the caps."""
+def _member(path: Path, name: str, cap: int = MAX_MEMBER_BYTES) -> bytes:
+    """The bytes of member ``name`` of the zip at ``path`` (a regular file within the caps), at most ``cap`` of them."""
     try:
-        if path.stat().st_size > MAX_FILE_BYTES:
-            raise ZipError(f"{path} is larger than {MAX_FILE_BYTES // 2**20} MiB; not a policy file")
-        with zipfile.ZipFile(path) as archive:
+        with files.open_regular(path, MAX_FILE_BYTES, "policy file", ZipError) as file, zipfile.ZipFile(file) as archive:
             try:
                 info = archive.getinfo(name)
             except KeyError:
                 raise ZipError(f"{path} has no {name!r}; not a stable-baselines3 policy file") from None
-            if info.file_size > MAX_MEMBER_BYTES:
-                raise ZipError(f"{path}: {name} unpacks to more than {MAX_MEMBER_BYTES // 2**20} MiB")
+            if info.file_size > cap:
+                raise ZipError(f"{path}: {name} unpacks to more than {files.size_text(cap)}")
             with archive.open(info) as member:
-                content = member.read(MAX_MEMBER_BYTES + 1)
+                content = member.read(cap + 1)  # the size a zip declares is its writer's word
     except (OSError, zipfile.BadZipFile, zipfile.LargeZipFile, NotImplementedError, EOFError, RuntimeError) as exc:
         raise ZipError(f"{path} is not a readable zip: {exc}") from None
-    if len(content) > MAX_MEMBER_BYTES:
-        raise ZipError(f"{path}: {name} unpacks to more than {MAX_MEMBER_BYTES // 2**20} MiB")
+    if len(content) > cap:
+        raise ZipError(f"{path}: {name} unpacks to more than {files.size_text(cap)}")
     return content
 
 
@@ -52,7 +51,7 @@ def read_data(path: str | Path) -> dict[str, Any]:
     """The ``data`` fields that are plain JSON (numbers, strings, lists); serialized ones are left out."""
     path = Path(path)
     try:
-        data = json.loads(_member(path, DATA))
+        data = json.loads(_member(path, DATA, MAX_DATA_BYTES))
     except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
         raise ZipError(f"{path}: its data is not JSON ({exc})") from None
     if not isinstance(data, dict):

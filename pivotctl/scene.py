@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from pivotctl import caps
+from pivotctl import caps, files
 from pivotctl.errors import InputError
 
 
@@ -389,22 +389,11 @@ def scene_to_dict(scene: Scene) -> dict[str, Any]:
 def read_toml(path: Path, what: str, error: type[ValueError]) -> dict[str, Any]:
     """The tables of the TOML file at ``path``; ``error`` naming ``what`` the file is if it cannot be read.
 
-    Only a regular file of at most :data:`pivotctl.caps.TOML_BYTES_MAX` is read: a device such as
-    /dev/zero would fill memory, and a named pipe would wait forever for a writer.
+    Only a regular file of at most :data:`pivotctl.caps.TOML_BYTES_MAX` is read (:mod:`pivotctl.files`).
     """
-    if not path.is_file():
-        raise error(f"{what} {path} " + ("is not a regular file" if path.exists() else "does not exist"))
+    text = files.read_text(path, caps.TOML_BYTES_MAX, what, error)
     try:
-        with path.open("rb") as f:
-            raw = f.read(caps.TOML_BYTES_MAX + 1)
-    except OSError as exc:
-        raise error(f"cannot read {what} {path}: {exc.strerror or exc}") from None
-    if len(raw) > caps.TOML_BYTES_MAX:
-        raise error(f"{what} {path} is larger than {caps.TOML_BYTES_MAX // 1024} KiB")
-    try:
-        return tomllib.loads(raw.decode())
-    except UnicodeDecodeError as exc:
-        raise error(f"cannot read {what} {path}: {exc}") from None
+        return tomllib.loads(text)
     except (ValueError, RecursionError) as exc:  # TOMLDecodeError, and the parser's integer and nesting limits
         raise error(f"malformed TOML in {path}: {exc}") from None
 

@@ -96,6 +96,11 @@ class Cell:
         """Where the cell's rollouts lie in a recording."""
         return f"eval/{self.spec.backend}/part{self.spec.part}/target{self.target:g}"
 
+    @property
+    def recording(self) -> str:
+        """The name of the cell's file in the ``record`` folder."""
+        return f"{self.spec.backend}-part{self.spec.part}-target{self.target:g}.rrd"
+
 
 @dataclass(frozen=True)
 class CellResult:
@@ -135,8 +140,7 @@ def run_cell(cell: Cell) -> CellResult:
     """Run one cell (in whichever process)."""
     recording = None
     if cell.record is not None:
-        name = f"{cell.spec.backend}-part{cell.spec.part}-target{cell.target:g}.rrd"
-        recording = Recording(Path(cell.record) / name, f"{cell.prefix}/run0")
+        recording = Recording(Path(cell.record) / cell.recording, f"{cell.prefix}/run0")
     scene = scene_from_dict(cell.spec.scene)
 
     def trace(i: int) -> RolloutTrace | None:

@@ -13,8 +13,8 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import math
+import os
 import reprlib
-import shutil
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -42,8 +42,10 @@ from pivotctl.callbacks import (
     save_checkpoint,
 )
 from pivotctl.evaluation import Summary
+from pivotctl.folders import missing_folders, remove_made
 from pivotctl.plots import reward_curves
 from pivotctl.presets import EVAL_TARGETS, TrainConfig
+from pivotctl.recording import RecordingError
 from pivotctl.runs import EnvSpec, RunError
 from pivotctl.scene import Scene, SceneError, scene_from_dict
 from pivotctl.scripted import TUNINGS
@@ -117,6 +119,7 @@ def resume_settings(run_dir: Path) -> tuple[EnvSpec, str, TrainConfig, int]:
         stopped = run.get("status") == "running"
         hint = f"; it stopped before its first one: start it over with --out {run_dir}" if stopped else ""
         raise RunError(f"{run_dir} has no checkpoint to resume from{hint}")
+    runs.check_logs(run_dir)  # the logs are cut back to the checkpoint once the run is locked: refused before that
     try:
         saved = run["config"]
         if not isinstance(saved, dict):
@@ -157,8 +160,12 @@ def train(spec: EnvSpec, preset: str, config: TrainConfig, seed: int, run_dir: P
 
     The run folder is locked for the duration (:class:`runs.RunLock`): a second writer gets a
     :class:`RunError` naming the first. A new run refuses a folder that holds a run, except one killed
-    before its first checkpoint, which starts over. A new run that fails before its first checkpoint
-    leaves nothing behind: the folder is removed if this call made it, else cleared of what it wrote.
+    before its first checkpoint, which starts over, and a folder that holds a file of a name training
+    writes (:func:`runs.written_names`): it would be written over, so it is refused rather than lost;
+    anything else in the folder is left alone. A new run that fails or is interrupted before its first
+    checkpoint removes what it wrote, the lock file if it made it, and the folders it made if they are
+    empty by then; nothing else. A file that cannot be written (a full disk) is a :class:`RunError`
+    naming the folder, after which a run with a checkpoint can be resumed.
     A config with demonstrations needs the position actuator, the scripted teacher's (RunError).
     """
     if config.demos and spec.actuator != "position":
@@ -167,22 +174,40 @@ def train(spec: EnvSpec, preset: str, config: TrainConfig, seed: int, run_dir: P
     command = command or ["pivotctl", "train"]
     console = console or Console(stderr=True)
     torch.set_num_threads(1)  # small MLPs: one thread beats contention on two cores
-    created = [folder for folder in (run_dir, *run_dir.parents) if not folder.exists()]  # innermost first
+    made = missing_folders(run_dir)
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
+        remove_made(made)
         raise RunError(f"cannot write to {run_dir}: {exc.strerror or exc}") from None
-    with runs.RunLock(run_dir) as lock:
-        if lock.took_over is not None:
-            _note(console, f"took over the lock of process {lock.took_over}, which is no longer running")
-        if not resume:
-            _claim(run_dir, console)
-        try:
-            return _train(spec, preset, config, seed, run_dir, resume, console, command, stop_at_success, on_evaluation)
-        except BaseException:
-            if not resume and runs.latest_checkpoint(run_dir) is None:
-                _discard(run_dir, created)
-            raise
+    lock_file = run_dir / runs.LOCK
+    lock_made, locked, kept, done = not lock_file.exists(), False, resume, False
+    try:
+        with runs.RunLock(run_dir) as lock:
+            locked = True  # the lock file is this call's to remove (if it made it): refused, it is another's
+            if lock.took_over is not None:
+                _note(console, f"took over the lock of process {lock.took_over}, which is no longer running")
+            if not resume:
+                _claim(run_dir, console)
+            try:
+                result = _train(spec, preset, config, seed, run_dir, resume, console, command, stop_at_success,
+                                on_evaluation)
+                kept = done = True
+                return result
+            except BaseException:
+                kept = resume or runs.latest_checkpoint(run_dir) is not None
+                if not kept:
+                    runs.clear(run_dir)  # all of it this run's: a folder with these names was refused
+                raise
+    except (OSError, RecordingError) as exc:  # a full disk, among others: the file that failed is not left in part
+        failed = str(exc) if isinstance(exc, RecordingError) else f"cannot write to {run_dir}: {exc.strerror or exc}"
+        then = f"--resume {run_dir} continues from its last checkpoint" if kept else "nothing was kept"
+        raise RunError(f"{failed}; {then}") from None
+    finally:
+        if not kept:  # once released: the lock file if this call made it, then the folders it made if empty
+            remove_made(made, files=[lock_file] if lock_made and locked else [])
+        elif resume and lock_made and locked and not done:  # a resume refused or failed: the lock file it made, no more
+            lock_file.unlink(missing_ok=True)
 
 
 @contextlib.contextmanager
@@ -201,25 +226,18 @@ def _note(console: Console, text: str) -> None:
 
 def _claim(run_dir: Path, console: Console) -> None:
     """Make the locked ``run_dir`` ready for a new run. One that holds a run is refused, unless that run
-    was killed before its first checkpoint (still ``running``, nothing to resume): it starts over."""
+    was killed before its first checkpoint (still ``running``, nothing to resume): it starts over. One
+    that holds no run but a file of a name training writes is refused: that file is someone else's."""
     if not (run_dir / runs.RUN_FILE).exists():
+        taken = [name for name in runs.written_names() if os.path.lexists(run_dir / name)]
+        if taken:
+            raise RunError(f"{run_dir} holds {', '.join(taken[:4])}, which training writes, but no run; nothing "
+                           "there is written over: choose another --out")
         return
     if runs.read_run_file(run_dir).get("status") != "running" or runs.latest_checkpoint(run_dir) is not None:
         raise RunError(f"{run_dir} already holds a run; continue it with --resume {run_dir} or choose another --out")
     _note(console, f"{run_dir} holds a run that was stopped before its first checkpoint; starting it over")
     runs.clear(run_dir)
-
-
-def _discard(run_dir: Path, created: list[Path]) -> None:
-    """Undo a new run that failed before its first checkpoint: remove the folders made for it (``created``,
-    innermost first; a parent only if empty), or clear what it wrote to a folder that was there before."""
-    if run_dir not in created:
-        runs.clear(run_dir)
-        return
-    shutil.rmtree(run_dir, ignore_errors=True)
-    for folder in created[1:]:
-        with contextlib.suppress(OSError):
-            folder.rmdir()
 
 
 def _train(spec: EnvSpec, preset: str, config: TrainConfig, seed: int, run_dir: Path, resume: bool,
@@ -273,14 +291,7 @@ def _train(spec: EnvSpec, preset: str, config: TrainConfig, seed: int, run_dir: 
         *([DemoAnchor(imitation, config.demo_anchor)] if imitation is not None and config.demo_anchor else []),
     ])
     with catch_signals(stop):  # also over the saving below, so a second Ctrl-C cannot cut a file in half
-        try:
-            if remaining:
-                model.learn(total_timesteps=remaining, callback=callbacks, reset_num_timesteps=False, tb_log_name="ppo")
-        except Exception as exc:
-            _save(model, run_dir)
-            record("failed")
-            raise TrainingError(f"training failed at step {model.num_timesteps:,} ({type(exc).__name__}: {exc}); "
-                                f"checkpoint saved, --resume {run_dir} continues") from exc
+        _learn(model, remaining, callbacks, run_dir, record)
         status = "interrupted" if stop.signal is not None else "finished"
         _save(model, run_dir)
         final_eval_due = not evaluation.reached_goal and evaluation.last_step != model.num_timesteps
@@ -288,7 +299,7 @@ def _train(spec: EnvSpec, preset: str, config: TrainConfig, seed: int, run_dir: 
             evaluation.run()  # the final policy's evaluation
             model.logger.dump(model.num_timesteps)
         if (run_dir / runs.EPISODES).is_file():
-            reward_curves([run_dir], run_dir / runs.REWARD_CURVE)
+            runs.atomic_write(run_dir / runs.REWARD_CURVE, lambda tmp: reward_curves([run_dir], tmp))
         record(status)
     if evaluation.reached_goal:
         _note(console, f"stopped early at step {model.num_timesteps:,}: the evaluation's success "
@@ -300,6 +311,22 @@ def _train(spec: EnvSpec, preset: str, config: TrainConfig, seed: int, run_dir: 
         wall_time=time.perf_counter() - start, latest_eval=dataclasses.asdict(latest) if latest else None,
         best_success_rate=evaluation.best[0] if evaluation.best else None, stopped_early=evaluation.reached_goal,
     )
+
+
+def _learn(model: PPO, remaining: int, callbacks: CallbackList, run_dir: Path,
+           record: Callable[[str], None]) -> None:
+    """PPO's ``remaining`` steps. An error is answered with a checkpoint and :class:`TrainingError`, except
+    a file that cannot be written (a full disk): more writes would fail as well, so it is raised as it is."""
+    try:
+        if remaining:
+            model.learn(total_timesteps=remaining, callback=callbacks, reset_num_timesteps=False, tb_log_name="ppo")
+    except (OSError, RecordingError):
+        raise
+    except Exception as exc:
+        _save(model, run_dir)
+        record("failed")
+        raise TrainingError(f"training failed at step {model.num_timesteps:,} ({type(exc).__name__}: {exc}); "
+                            f"checkpoint saved, --resume {run_dir} continues") from exc
 
 
 def _resume(spec: EnvSpec, config: TrainConfig, seed: int, run_dir: Path, command: list[str],

@@ -38,7 +38,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from pivotctl import caps, jsonout, settings
+from pivotctl import caps, files, jsonout, settings
 from pivotctl.errors import InputError
 from pivotctl.presets import PRESETS, TrainConfig, too_many_intervals
 from pivotctl.presets import preset as make_preset
@@ -308,10 +308,7 @@ def check_folder(experiment: Experiment, out: Path, resume: bool) -> None:
         return
     if not record.is_file():
         raise TuneConfigError(f"{out} holds no experiment to resume (no {EXPERIMENT})")
-    try:
-        recorded = json.loads(record.read_text())
-    except (OSError, ValueError, RecursionError) as exc:
-        raise TuneConfigError(f"cannot read {record}: {exc}") from None
+    recorded = files.read_json(record, caps.EXPERIMENT_BYTES_MAX, "experiment record", TuneConfigError)
     if not isinstance(recorded, dict) or recorded.get("experiment") != experiment.to_dict():
         raise TuneConfigError(f"the tune file differs from the experiment in {out} (see {record}); resume with the "
                               "file that made it, or choose another --out")
@@ -518,7 +515,7 @@ def read_evaluations(run_dir: Path) -> list[tuple[int, float]]:
 def _previous_outcomes(out: Path) -> dict[str, Outcome] | None:
     """The trials' outcomes in the summary of an experiment that ended with none unfinished or failed, else None."""
     try:
-        summary = json.loads((out / SUMMARY).read_text())
+        summary = files.read_json(out / SUMMARY, caps.EXPERIMENT_BYTES_MAX, "experiment summary", InputError)
         trials = summary["trials"]
         if all(t["status"] in ("finished", "stopped") for t in trials):
             return {t["name"]: (True, None) for t in trials}

@@ -10,10 +10,11 @@ import contextlib
 import itertools
 from collections.abc import Iterator
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, NoReturn
+from typing import TYPE_CHECKING, Annotated, Any, NoReturn
 
 import typer
 from rich.console import Console
+from rich.progress import Progress
 
 from pivotctl import caps
 from pivotctl.errors import InputError
@@ -63,6 +64,22 @@ def bad_input() -> Iterator[None]:
         yield
     except InputError as exc:
         fail(str(exc))
+
+
+@contextlib.contextmanager
+def progress_bar(*columns: Any, disable: bool = False) -> Iterator[Progress]:
+    """A rich progress bar on stderr that is taken down if the work under it fails, so that the error
+    line after it (a refusal, a fault, an interruption) is the only line it leaves."""
+    progress = Progress(*columns, console=Console(stderr=True), disable=disable)
+    progress.start()
+    try:
+        yield progress
+    except BaseException:
+        if not disable:  # the display alone stopped: Progress.stop would end a log's bar with a blank line
+            progress.live.transient = True  # erased from a terminal, never printed to a log or pipe
+            progress.live.stop()
+        raise
+    progress.stop()
 
 
 def check_choice(kind: str, value: str, choices: tuple[str, ...] | list[str]) -> str:

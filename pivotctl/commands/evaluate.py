@@ -5,11 +5,11 @@ from __future__ import annotations
 import contextlib
 import csv
 import dataclasses
+from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
 import typer
-from rich.console import Console
 from rich.table import Table
 
 from pivotctl import caps, jsonout
@@ -28,6 +28,7 @@ from pivotctl.commands.common import (
     check_seed,
     console,
     fail,
+    progress_bar,
     say,
     smoothing_limits,
     split,
@@ -40,6 +41,7 @@ if TYPE_CHECKING:
     from pivotctl.sweep import Cell, CellResult
 
 EXECUTORS = ("local", "ray")
+RESULTS_CSV = "results.csv"
 
 
 def eval_command(
@@ -66,7 +68,8 @@ def eval_command(
     controller_scene: BelievedOption = None,
     out: Annotated[Path | None, typer.Option(help="Folder for results.json, results.csv and error_vs_target.png "
                                                   "(one that holds results is refused unless --force).")] = None,
-    force: Annotated[bool, typer.Option(help="Replace the results in --out.")] = False,
+    force: Annotated[bool, typer.Option(help="Replace the results in --out (a folder of eval's own) and the "
+                                             "recordings of the same cells in --record.")] = False,
     record: Annotated[Path | None, typer.Option(help="Folder for Rerun recordings, one .rrd file per cell.")] = None,
     record_every: Annotated[int, typer.Option(help="With --record: record runs 0, K, 2K, ... of each cell.")] = 1,
     min_success: Annotated[float | None, typer.Option(help="Exit 1 if overall success is below this (0-1).")] = None,
@@ -97,7 +100,7 @@ def eval_command(
     chosen = backends.names() if backend == "all" else [check_backend(backend)]
     _check_options(runs, workers, record_every, seed, min_success, parts)
     _check_executor(executor, workers, address)
-    with bad_input():
+    with bad_input(), contextlib.ExitStack() as owned:
         name, spec = _setup(policy, controller, scene, actuator, observation, ignore_contract, smoothing, robot)
         wanted, grid = _parts_and_targets(spec, parts, targets)
         believed = believed_scene(controller_scene, wanted)
@@ -105,17 +108,18 @@ def eval_command(
             check_creatable("--record", record, folder=True)
         todo = sweep.cells(name, spec, chosen, wanted, grid, runs, seed, record=None if record is None else str(record),
                            record_every=record_every, believed=None if believed is None else scene_to_dict(believed))
+        if record is not None and not force and (taken := [c.recording for c in todo if (record / c.recording).exists()]):
+            fail(f"--record {record} already holds {taken[0]}{f' and {len(taken) - 1} more' if len(taken) > 1 else ''} "
+                 "of the recordings this sweep writes; give --force to replace them, or choose another --record")
         if out is not None:
-            if (out / RESULTS).exists() and not force:
-                fail(f"{out} already holds results; give --force to replace them, or choose another --out")
-            check_creatable("--out", out, folder=True)
+            owned.enter_context(_owned_out(out, force))
         results = _run(todo, workers, executor, address, quiet=as_json, record=record)
-    report = {"policy": name, "controller_scene": believed_name(controller_scene), "runs": runs, "seed": seed,
-              "summary": sweep.summary(results), "cells": [dataclasses.asdict(r) for r in results]}
-    if record is not None:
-        report["recordings"] = str(record)
-    if out is not None:
-        _write_results(out, report)
+        report = {"policy": name, "controller_scene": believed_name(controller_scene), "runs": runs, "seed": seed,
+                  "summary": sweep.summary(results), "cells": [dataclasses.asdict(r) for r in results]}
+        if record is not None:
+            report["recordings"] = str(record)
+        if out is not None:
+            _write_results(out, report)
     if as_json:
         typer.echo(jsonout.dumps(report))
     else:
@@ -148,7 +152,7 @@ def _print_files(out: Path | None, record: Path | None, cells: int) -> None:
     from pivotctl.plots import ERROR_FIGURE
 
     if out is not None:
-        say(f"wrote {out / RESULTS}, {out / 'results.csv'} and {out / ERROR_FIGURE}")
+        say(f"wrote {out / RESULTS}, {out / RESULTS_CSV} and {out / ERROR_FIGURE}")
     if record is not None:
         say(f"recorded {cells} cells to {record}/ (open one with: rerun {record}/FILE.rrd)")
 
@@ -157,7 +161,7 @@ def _run(todo: list[Cell], workers: int, executor: str, address: str | None, qui
          record: Path | None) -> list[CellResult]:
     """The sweep on local workers or Ray, with a progress bar on stderr as its cells finish (none with
     ``quiet``); on Ctrl-C, one line saying what was kept (results are written once the sweep is complete)."""
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+    from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
     from pivotctl import sweep
 
@@ -165,7 +169,7 @@ def _run(todo: list[Cell], workers: int, executor: str, address: str | None, qui
     columns = (TextColumn("[bold]cells"), BarColumn(bar_width=24), MofNCompleteColumn(), TimeElapsedColumn(),
                TimeRemainingColumn())
     try:
-        with _executor(executor, address), Progress(*columns, console=Console(stderr=True), disable=quiet) as progress:
+        with _executor(executor, address), progress_bar(*columns, disable=quiet) as progress:
             task = progress.add_task("cells", total=len(todo))
 
             def done(index: int, result: CellResult) -> None:
@@ -202,6 +206,11 @@ def _check_executor(executor: str, workers: int, address: str | None) -> None:
         fail("--address names a Ray cluster; give it with --executor ray")
     if address is not None and not address.strip():
         fail("--address is empty; give HOST:PORT")
+    if address is not None:
+        from pivotctl import cluster
+
+        with bad_input():
+            cluster.check_address(address)  # before the policy loads: an address that is no Ray head is refused at once
 
 
 def _check_options(runs: int, workers: int, record_every: int, seed: int, min_success: float | None,
@@ -261,19 +270,77 @@ def _actor(policy: Path | None, controller: str, scene: Path | None, actuator: s
     return str(learned.path), spec
 
 
-def _write_results(out: Path, report: dict) -> None:
-    """results.json, results.csv and the error plot in ``out``."""
-    from pivotctl.plots import ERROR_FIGURE, error_vs_target, errors_by_part
+def result_files() -> tuple[str, ...]:
+    """What ``eval --out`` writes: the report, its table and the error plot."""
+    from pivotctl.plots import ERROR_FIGURE
 
+    return RESULTS, RESULTS_CSV, ERROR_FIGURE
+
+
+@contextlib.contextmanager
+def _owned_out(out: Path, force: bool) -> Iterator[None]:
+    """``--out`` made if missing and locked for this sweep (one writer: a second eval is refused, as a
+    second ``train`` is), from before the sweep until its results are written.
+
+    Results there already are kept unless ``--force``, which replaces them only in a folder of eval's
+    own (its result files, nothing else). On a refusal, an error or Ctrl-C, the folders made for it
+    are removed again; the lock file, if this call made it, goes once released.
+    """
+    from pivotctl import runs
+    from pivotctl.folders import missing_folders, remove_made
+
+    if out.is_dir():
+        _check_replaceable(out, force)  # refused before the lock is taken: the folder is left untouched
+    check_creatable("--out", out, folder=True)
+    made, lock = missing_folders(out), out / runs.LOCK
     try:
         out.mkdir(parents=True, exist_ok=True)
-        (out / RESULTS).write_text(jsonout.dumps(report, indent=2))
-        with (out / "results.csv").open("w", newline="") as f:
+    except OSError as exc:
+        remove_made(made)
+        fail(f"cannot write --out {out}: {exc.strerror or exc}")
+    lock_made, locked, ok = not lock.exists(), False, False
+    try:
+        with runs.RunLock(out):
+            locked = True  # the lock file is this call's to remove (if it made it): refused, it is another's
+            _check_replaceable(out, force)  # again, now that no other eval writes there
+            yield
+            ok = True
+    finally:
+        remove_made([] if ok else made, files=[lock] if lock_made and locked else [])
+
+
+def _check_replaceable(out: Path, force: bool) -> None:
+    """Refuse an ``--out`` that holds results, unless ``force``; and with it, one that holds anything else too."""
+    from pivotctl import runs
+    from pivotctl.folders import temporary
+
+    ours = {*result_files(), *(temporary(out / name).name for name in result_files())}
+    held = {p.name for p in out.iterdir()} - {runs.LOCK}
+    if held & ours:
+        if not force:
+            fail(f"{out} already holds results; give --force to replace them, or choose another --out")
+        if held - ours:
+            fail(f"--out {out} holds files eval does not write ({', '.join(sorted(held - ours)[:5])}); "
+                 "--force replaces results only in a folder of eval's own: choose another --out")
+
+
+def _write_results(out: Path, report: dict) -> None:
+    """results.json, results.csv and the error plot in ``out``: each written beside its place and all
+    moved there once every one is written, so a full disk leaves the folder as it was."""
+    from pivotctl.folders import atomic_writes
+    from pivotctl.plots import error_vs_target, errors_by_part
+
+    def table(path: Path) -> None:
+        with path.open("w", newline="") as f:
             writer = csv.DictWriter(f, fieldnames=list(report["cells"][0]))
             writer.writeheader()
             writer.writerows(report["cells"])
-        name = report["policy"] if report["policy"] == SCRIPTED else Path(report["policy"]).parent.name
-        error_vs_target(errors_by_part(report), out / ERROR_FIGURE, f"{name}: final error per part")
+
+    name = report["policy"] if report["policy"] == SCRIPTED else Path(report["policy"]).parent.name
+    results, csv_file, figure = (out / file for file in result_files())
+    try:
+        atomic_writes({results: lambda tmp: tmp.write_text(jsonout.dumps(report, indent=2)), csv_file: table,
+                       figure: lambda tmp: error_vs_target(errors_by_part(report), tmp, f"{name}: final error per part")})
     except OSError as exc:
         fail(f"cannot write to {out}: {exc.strerror or exc}")
 

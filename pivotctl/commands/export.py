@@ -8,7 +8,7 @@ from typing import Annotated
 import typer
 
 from pivotctl import jsonout
-from pivotctl.commands.common import JsonOption, bad_input
+from pivotctl.commands.common import JsonOption, bad_input, fail
 
 EXPORT_FOLDER = "export"
 """Default output: this folder beside the policy (``export-<name>`` for a zip other than ``policy.zip``)."""
@@ -21,10 +21,54 @@ def default_out(policy: Path) -> Path:
     return policy.parent / (EXPORT_FOLDER if policy.name == "policy.zip" else f"{EXPORT_FOLDER}-{policy.stem}")
 
 
+def source_folder(policy: Path) -> Path:
+    """The folder of the run that ``policy`` comes from: the folder given, or the zip's (its run's, for a
+    checkpoint in ``checkpoints/``), as :func:`pivotctl.policy.load_policy` finds the run file."""
+    if policy.is_dir():
+        return policy
+    return policy.parent.parent if policy.parent.name == "checkpoints" else policy.parent
+
+
+def check_out(policy: Path, out: Path, force: bool) -> None:
+    """Refuse an ``--out`` whose replacement would destroy what export did not write: the run exported
+    (or a folder holding it), a folder inside it but its default export, the working directory (or a
+    folder holding it), and, without ``--force``, anything there already; with it, anything but an export."""
+    from pivotctl.export import EXPORTED_FILES
+
+    if not policy.exists():
+        return  # no run to protect: loading it says what is missing
+    source, where, here = source_folder(policy).resolve(), out.resolve(), Path.cwd().resolve()
+    if where == source or where in source.parents:
+        fail(f"--out {out} holds the policy it would export ({source}); choose a folder outside it")
+    if source in where.parents and where != default_out(policy).resolve():
+        fail(f"--out {out} lies inside the run folder {source}; export writes there only to its default "
+             f"{default_out(policy)}; choose a folder outside it")
+    if where == here or where in here.parents:
+        fail(f"--out {out} is the working directory or holds it; choose a folder of its own")
+    if not (out.exists() or out.is_symlink()):
+        return
+    if out.is_symlink() or not out.is_dir():
+        fail(f"--out {out} is not a folder; export replaces only a folder it wrote")
+    held = sorted(p.name for p in out.iterdir())
+    if not held:
+        return
+    if not force:
+        fail(f"{out} already exists; choose another --out or pass --force to replace it")
+    foreign = [name for name in held if name not in EXPORTED_FILES or not _regular(out / name)]
+    if foreign:
+        fail(f"--out {out} holds files export does not write ({', '.join(foreign[:5])}); --force replaces only "
+             "an exported folder: choose another --out")
+
+
+def _regular(path: Path) -> bool:
+    return path.is_file() and not path.is_symlink()
+
+
 def export(
     policy: Annotated[Path, typer.Argument(help="Run folder, policy .zip or checkpoint to export.")],
     out: Annotated[Path | None, typer.Option(help="Folder to write (default: export/ beside the policy).")] = None,
-    force: Annotated[bool, typer.Option(help="Replace an existing folder at --out.")] = False,
+    force: Annotated[bool, typer.Option(help="Replace the export at --out (a folder that holds only what "
+                                                  "export writes; anything else is refused).")] = False,
     as_json: JsonOption = False,
 ) -> None:
     """Export a policy: policy.onnx, its contract (policy.json) and a NOTE, checked against the original.
@@ -40,14 +84,15 @@ def export(
         pivotctl export runs/position-part1-seed0/best.zip --out exported/best
         pivotctl deploy examples/policy-deploy/export --target 20
     """
-    from pivotctl.export import export_policy
-    from pivotctl.policy import EXPORTED_CONTRACT, EXPORTED_MODEL, load_policy
+    from pivotctl.export import EXPORTED_FILES, export_policy
+    from pivotctl.policy import load_policy
 
     out = out or default_out(policy)
+    check_out(policy, out, force)
     with bad_input():
         learned = load_policy(policy)
-        record = export_policy(learned, out, force=force)
-    report = {"policy": str(learned.path), "out": str(out), "files": [EXPORTED_MODEL, EXPORTED_CONTRACT, "NOTE.md"],
+        record = export_policy(learned, out)
+    report = {"policy": str(learned.path), "out": str(out), "files": list(EXPORTED_FILES),
               "observation_size": record["contract"]["observation_size"], "check": record["check"]}
     if as_json:
         typer.echo(jsonout.dumps(report))

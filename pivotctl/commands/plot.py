@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import math
 import reprlib
 from collections.abc import Callable
@@ -87,8 +86,11 @@ def _error_figure(reports: list[dict], labels: list[str], part: str) -> Callable
 
 def read_results(folder: Path) -> dict:
     """The report in an eval results folder, its cells checked to be plottable (missing values as NaN)."""
+    from pivotctl import files
+    from pivotctl.errors import InputError
+
     try:
-        report = json.loads((folder / RESULTS).read_text())
+        report = files.read_json(folder / RESULTS, caps.RESULTS_BYTES_MAX, "eval result", InputError)
         cells = report["cells"]
         if not isinstance(cells, list) or not all(isinstance(c, dict) for c in cells):
             raise ValueError("its cells are not a list of tables")
@@ -107,5 +109,7 @@ def read_results(folder: Path) -> dict:
                 elif not (number and low <= value <= high):
                     raise ValueError(f"a cell's {key} is {reprlib.repr(value)}, not a number in [{low:g}, {high:g}]")
         return report
+    except InputError as exc:  # not a regular file, past its cap, not JSON: the reader's own line
+        fail(str(exc))
     except (OSError, ValueError, KeyError, TypeError, RecursionError) as exc:
         fail(f"{folder / RESULTS} is not a readable eval result: {exc}")

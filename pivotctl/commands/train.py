@@ -205,8 +205,10 @@ def _train_seeds(jobs: list[SeedRun], executor: str, address: str | None, out: P
 def _report_seeds(report: dict, out: Path | None, as_json: bool) -> None:
     """The summary across seeds: to OUT/summary.json, and as JSON or two lines."""
     if out is not None and report["seeds"]:
+        from pivotctl.folders import atomic_write
+
         out.mkdir(parents=True, exist_ok=True)
-        (out / "summary.json").write_text(jsonout.dumps(report, indent=2))
+        atomic_write(out / "summary.json", lambda tmp: tmp.write_text(jsonout.dumps(report, indent=2)))
     if as_json:
         typer.echo(jsonout.dumps(report))
         return

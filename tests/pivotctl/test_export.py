@@ -122,8 +122,13 @@ def test_an_export_is_not_written_over_unless_forced(tmp_path):
     assert result.exit_code == 2 and "already exists" in result.stderr
     assert (out / "keep.txt").read_text() == "mine"
     result = runner.invoke(app, ["export", str(EXAMPLES / "policy-position-part1"), "--out", str(out), "--force"])
+    assert result.exit_code == 2 and "--force replaces only an exported folder" in result.stderr  # keep.txt is not one
+    assert [p.name for p in out.iterdir()] == ["keep.txt"]
+    (out / "keep.txt").unlink()
+    shutil.copytree(EXAMPLES / "policy-position-part1" / "export", out, dirs_exist_ok=True)
+    result = runner.invoke(app, ["export", str(EXAMPLES / "policy-position-part1"), "--out", str(out), "--force"])
     assert result.exit_code == 0 and sorted(p.name for p in out.iterdir()) == ["NOTE.md", "policy.json", "policy.onnx"]
-    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no staging folder left
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no staging folder left, nor the old one
 
 
 def test_an_export_refuses_an_export(tmp_path):

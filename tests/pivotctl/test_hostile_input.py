@@ -21,9 +21,11 @@ the time limit means exactly that, since the work they ask for would take hours.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import io
 import json
 import math
+import os
 import resource
 import shutil
 import signal
@@ -111,12 +113,27 @@ def snapshot(folder: Path) -> dict[str, tuple[bool, int, int]]:
 
 
 @dataclass(frozen=True)
+class Fifo:
+    """A named pipe to make (``os.mkfifo``) in place of a file: a plain open of it waits for a writer forever."""
+
+
+@dataclass(frozen=True)
+class Link:
+    """A symlink to make in place of a file, to ``target`` (``/dev/zero``: a file that never ends)."""
+
+    target: str
+
+
+Content = str | bytes | None | Fifo | Link
+
+
+@dataclass(frozen=True)
 class Case:
     """One hostile invocation and the input files it needs in the working folder."""
 
     args: tuple[str, ...]
-    files: dict[str, str | bytes | None] = field(default_factory=dict)
-    """Path -> text or bytes to write, or None for a folder."""
+    files: dict[str, Content] = field(default_factory=dict)
+    """Path -> text or bytes to write, None for a folder, or a :class:`Fifo` or :class:`Link` to make."""
     policy: str | None = None
     """Example policy to copy into ``pol/`` first (its run.json and policy.zip, or its export/ folder)."""
     edit: Callable[[dict], object] | None = None
@@ -139,10 +156,14 @@ class Case:
         for name, content in self.files.items():
             path = folder / name
             path.parent.mkdir(parents=True, exist_ok=True)
-            if path.is_file():
+            if path.is_file() or path.is_symlink():
                 path.unlink()
             if content is None:
                 path.mkdir(exist_ok=True)
+            elif isinstance(content, Fifo):
+                os.mkfifo(path)
+            elif isinstance(content, Link):
+                path.symlink_to(content.target)
             elif isinstance(content, bytes):
                 path.write_bytes(content)
             else:
@@ -457,10 +478,10 @@ for name, edit in {"config a string": setter("config", value="x"), "n_envs 1e9":
 ZIP = (EXAMPLES / POSITION / "policy.zip").read_bytes()
 
 
-def zipped(**members: bytes) -> bytes:
+def zipped(compression: int = zipfile.ZIP_STORED, **members: bytes) -> bytes:
     """A zip holding ``members``."""
     buffer = io.BytesIO()
-    with zipfile.ZipFile(buffer, "w") as archive:
+    with zipfile.ZipFile(buffer, "w", compression) as archive:
         for name, content in members.items():
             archive.writestr(name, content)
     return buffer.getvalue()
@@ -485,6 +506,131 @@ for name, member in (("model garbage", "policy.onnx"), ("contract garbage", "pol
     for command in (("eval", "pol"), ("deploy", "pol"), ("rollout", "pol", "--controller", "policy")):
         add(*command, policy=f"{SMOOTHED}/export", files={f"pol/{member}": b"\x00garbage"},
             id=f"{command[0]} exported {name}")
+
+# --- files that are not regular, or past their caps, and crafted ONNX models (issue 25) ----------------------
+SPECIAL = {"a FIFO": Fifo(), "a symlink to /dev/zero": Link("/dev/zero")}
+"""Files that a plain read waits on forever, or reads without end."""
+for name, special in SPECIAL.items():
+    for member in ("policy.onnx", "policy.json"):
+        for command in (("eval", "pol"), ("deploy", "pol"), ("rollout", "pol", "--controller", "policy")):
+            add(*command, policy=f"{SMOOTHED}/export", files={f"pol/{member}": special},
+                id=f"{command[0]} exported {member} {name}")
+    for command in (("eval", "pol"), ("export", "pol", "--out", "exported"), ("train", "--resume", "pol")):
+        add(*command, policy=POSITION, files={"pol/run.json": special}, id=f"{command[0]} run.json {name}")
+    add("eval", "pol", policy=POSITION, files={"pol/policy.zip": special}, id=f"eval policy.zip {name}")
+    add("train", "--resume", "pol", policy=POSITION, files={**CHECKPOINTED, "pol/episodes.csv": special},
+        id=f"train --resume episodes.csv {name}")
+    for log in ("evaluations.csv", "eval_summary.json"):
+        add("export", "pol", "--out", "exported", policy=POSITION, files={f"pol/{log}": special},
+            id=f"export {log} {name}")
+RUN_FILE_PAST_ITS_CAP = '{"format": "pivotctl-run/1"' + " " * 2**21 + "}"
+"""A run file of 2 MiB (its cap is 1 MiB): whitespace, so that only the cap refuses it."""
+for command in (("eval", "pol"), ("deploy", "pol"), ("export", "pol", "--out", "exported"), ("train", "--resume", "pol")):
+    add(*command, policy=POSITION, files={"pol/run.json": RUN_FILE_PAST_ITS_CAP}, id=f"{command[0]} run.json of 2 MiB")
+LISTS = zipped(compression=zipfile.ZIP_DEFLATED, data=b"[" + b"[]," * (2**26 // 3) + b"[]]", **{"policy.pth": b"x"})
+"""A policy zip of some 200 kB whose data member unpacks to 64 MiB of empty lists (1.7 GB once parsed)."""
+for command in (("eval", "pol"), ("export", "pol", "--out", "exported")):
+    add(*command, policy=POSITION, files={"pol/policy.zip": LISTS}, id=f"{command[0]} policy data of 64 MiB of lists")
+HUGE_FIELD = "1" * 200_000
+for name, text in (("a NUL byte", "step,success_rate\n0,\x001\n"),
+                   ("a 200 kB field", f"step,success_rate\n0,{HUGE_FIELD}\n"),
+                   ("a step that is not a number", "step,success_rate\nlots,1.0\n"),
+                   ("a ragged row", "step,success_rate\n0\n"),
+                   ("a rate that is not a number", "step,success_rate\n0,high\n"), ("binary", b"\xff\xfe\x00")):
+    add("export", "pol", "--out", "exported", policy=POSITION, files={"pol/evaluations.csv": text},
+        id=f"export evaluations.csv {name}")
+    add("train", "--resume", "pol", policy=POSITION, files={**CHECKPOINTED, "pol/evaluations.csv": text},
+        id=f"train --resume evaluations.csv {name}")
+add("train", "--resume", "pol", policy=POSITION,
+    files={**CHECKPOINTED, "pol/evaluations.csv": "step,success_rate,mean_abs_error\n0,,1.0\n"},
+    id="train --resume evaluations.csv an evaluation without its success rate")
+for name, text in (("a step that is not a number", "step,return\n1.5e3,2\n"), ("a negative step", "step,return\n-1,2\n"),
+                   ("a 5000-digit step", f"step,return\n{BIG},2\n"), ("a 200 kB field", f"step,return\n1,{HUGE_FIELD}\n")):
+    add("train", "--resume", "pol", policy=POSITION, files={**CHECKPOINTED, "pol/episodes.csv": text},
+        id=f"train --resume episodes.csv {name}")
+for name, text in (("deep", DEEP), ("a list", "[]"), ("nested entries", json.dumps({"overall": {"a": {"b": 1}}})),
+                   ("a huge int", BIG), ("not JSON", "{")):
+    add("export", "pol", "--out", "exported", policy=POSITION, files={"pol/eval_summary.json": text},
+        id=f"export eval_summary.json {name}")
+
+
+def exported(graph: object, external: bool = False) -> dict[str, Content]:
+    """An exported folder's ``policy.onnx`` of ``graph`` (an ONNX GraphProto) and a ``policy.json``
+    whose digest matches it.
+
+    With ``external``, the initializers are saved as external data, to ``weights.bin`` both in the
+    folder and in the working folder (where onnxruntime looks for it when given the model as bytes).
+    """
+    import tempfile
+
+    import onnx
+    from onnx import helper
+
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    files: dict[str, Content] = {}
+    if external:
+        with tempfile.TemporaryDirectory() as folder:
+            onnx.save_model(model, f"{folder}/policy.onnx", save_as_external_data=True, location="weights.bin",
+                            size_threshold=0)
+            data = Path(folder, "policy.onnx").read_bytes()
+            files = {name: Path(folder, "weights.bin").read_bytes() for name in ("pol/weights.bin", "weights.bin")}
+    else:
+        data = model.SerializeToString()
+    record = json.loads((EXAMPLES / SMOOTHED / "export" / "policy.json").read_text())
+    record["onnx"]["sha256"] = hashlib.sha256(data).hexdigest()
+    return files | {"pol/policy.onnx": data, "pol/policy.json": json.dumps(record)}
+
+
+def crafted_models() -> dict[str, dict[str, Content]]:
+    """Crafted exported policies (observations of 8 values, as the smoothed example's), each with its digest."""
+    import numpy as np
+    from onnx import TensorProto, helper, numpy_helper
+
+    def signature(name: str, kind: int, width: int) -> object:
+        return helper.make_tensor_value_info(name, kind, ["N", width])
+
+    def constant(name: str, value: object, kind: object = np.float32) -> object:
+        return numpy_helper.from_array(np.array(value, kind), name)
+
+    def graph(nodes: list, initializers: list, inputs: object = None, outputs: object = None) -> object:
+        return helper.make_graph(nodes, "policy", [inputs or signature("observation", TensorProto.FLOAT, 8)],
+                                 [outputs or signature("action", TensorProto.FLOAT, 2)], initializer=initializers)
+
+    weights = constant("weights", np.zeros((8, 2)))
+    act = helper.make_node("MatMul", ["observation", "weights"], ["a"])
+    ones = helper.make_tensor("one", TensorProto.FLOAT, [1], [1.0])
+    scaled = [helper.make_node("ConstantOfShape", ["shape"], ["ones"], value=ones),
+              helper.make_node("ReduceSum", ["ones"], ["sum"], keepdims=0), act,
+              helper.make_node("Mul", ["a", "sum"], ["action"])]
+    """The action times the sum of a tensor of ones of the shape ``shape``."""
+    sized = [helper.make_node("Abs", ["observation"], ["abs"]), helper.make_node("ReduceMax", ["abs"], ["m"], keepdims=0),
+             helper.make_node("Add", ["m", "1"], ["m1"]), helper.make_node("Mul", ["m1", "4e9"], ["n"]),
+             helper.make_node("Cast", ["n"], ["count"], to=TensorProto.INT64),
+             helper.make_node("Unsqueeze", ["count", "axis"], ["shape"])]
+    """``shape``: at least 4e9, from the observation, so that only a run knows it."""
+    many = graph([], [])
+    many.node.extend([helper.make_node("Relu", ["observation"], ["observation"])] * 600_000)
+    return {
+        "with external data": exported(graph([helper.make_node("MatMul", ["observation", "weights"], ["action"])],
+                                             [weights]), external=True),
+        "of 600 000 nodes": exported(many),
+        "declaring a 4G-element tensor": exported(graph(scaled, [weights, constant("shape", [2**16, 2**16], np.int64)])),
+        "asking for 16 GB as it runs": exported(graph(sized + scaled, [weights, constant("1", 1.0), constant("4e9", 4e9),
+                                                                        constant("axis", [0], np.int64)])),
+        "with a double input": exported(graph([helper.make_node("Cast", ["observation"], ["x"], to=TensorProto.FLOAT),
+                                               helper.make_node("MatMul", ["x", "weights"], ["action"])], [weights],
+                                              inputs=signature("observation", TensorProto.DOUBLE, 8))),
+        "with a string output": exported(graph([act, helper.make_node("Cast", ["a"], ["action"], to=TensorProto.STRING)],
+                                               [weights], outputs=signature("action", TensorProto.STRING, 2))),
+    }
+
+
+for name, files in crafted_models().items():
+    commands = [("eval", "pol", "--targets", "0", "--runs", "1"), ("rollout", "pol", "--controller", "policy")]
+    if name != "asking for 16 GB as it runs":  # a policy that fails as it acts is a fault of deploy's (exit 1)
+        commands.append(("deploy", "pol"))
+    for command in commands:
+        add(*command, policy=f"{SMOOTHED}/export", files=files, id=f"{command[0]} a model {name}")
 
 # The executors, seeds and the tune file (issue 15), and a results folder eval would overwrite.
 TUNE = 'preset = "smoke"\nsteps = 1024\n[search]\nseed = [0, 1]\n'

@@ -1,4 +1,4 @@
-"""pivotctl.runs: the run folder's lock, atomic writes, normalization statistics as JSON, clearing."""
+"""pivotctl.runs: the run folder's lock, atomic writes, normalization statistics as JSON, the logs, clearing."""
 
 import json
 import os
@@ -8,7 +8,7 @@ import textwrap
 
 import pytest
 
-from pivotctl import runs
+from pivotctl import caps, runs
 from pivotctl.runs import RunError, RunLock
 
 
@@ -105,9 +105,44 @@ def test_the_writability_check_creates_nothing(tmp_path):
 
 
 def test_clearing_a_run_folder_removes_what_training_wrote_and_keeps_the_rest(tmp_path):
-    for name in (runs.RUN_FILE, runs.EPISODES, runs.BEST, "policy.zip.tmp", runs.LOCK, "notes.txt"):
+    for name in (runs.RUN_FILE, runs.EPISODES, runs.BEST, "policy.tmp.zip", runs.LOCK, "notes.txt", "notes.tmp"):
         (tmp_path / name).write_text("x")
     for name in (runs.TENSORBOARD, runs.CHECKPOINTS):
         (tmp_path / name / "sub").mkdir(parents=True)
     runs.clear(tmp_path)
-    assert sorted(p.name for p in tmp_path.iterdir()) == [runs.LOCK, "notes.txt"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [runs.LOCK, "notes.tmp", "notes.txt"]
+
+
+def test_statistics_that_are_not_a_regular_file_are_refused_at_once(tmp_path):
+    fifo, zero = tmp_path / "fifo.json", tmp_path / "zero.json"
+    os.mkfifo(fifo)
+    zero.symlink_to("/dev/zero")
+    for path in (fifo, zero):
+        with pytest.raises(RunError, match="is not a regular file"):
+            runs.read_normalization(path)
+
+
+def test_a_run_file_past_its_cap_is_refused_before_it_is_parsed(tmp_path):
+    (tmp_path / runs.RUN_FILE).write_text('{"format": "pivotctl-run/1"' + " " * caps.RUN_FILE_BYTES_MAX + "}")
+    with pytest.raises(RunError, match="is larger than 1 MiB"):
+        runs.read_run_file(tmp_path)
+
+
+def test_a_log_is_cut_back_to_a_step_and_keeps_its_header(tmp_path):
+    log = tmp_path / runs.EPISODES
+    log.write_text("step,return\n100,-1.5\n200,-1.0\n300,nan\n")
+    runs.truncate_log(log, 200)
+    assert log.read_text().splitlines() == ["step,return", "100,-1.5", "200,-1.0"]
+
+
+@pytest.mark.parametrize(("text", "message"), [
+    ("step,return\n1.5,2\n", "step '1.5', not a whole number"), ("step,return\n-1,2\n", "step '-1'"),
+    ("step,return\n" + "9" * 5000 + ",2\n", "not a whole number"), ("step,return\n1,lots\n", "return 'lots', not a number"),
+    ("return,step\n1,2\n", "first column is 'return', not 'step'"), ("step,return\n1\n", "has 1 fields"),
+    ("step,return\n1,\x002\n", "NUL byte"),
+])
+def test_a_log_that_is_not_one_is_refused_before_the_run_is_touched(tmp_path, text, message):
+    (tmp_path / runs.EPISODES).write_text(text)
+    with pytest.raises(RunError, match=message):
+        runs.check_logs(tmp_path)
+    assert (tmp_path / runs.EPISODES).read_text() == text

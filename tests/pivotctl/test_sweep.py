@@ -244,7 +244,10 @@ def test_ctrl_c_during_a_sweep_says_nothing_was_written(tmp_path):
                              "-40:40:1", "--runs", "10", "--out", str(out)], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True,
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # Python's own handler
-    time.sleep(4)
+    deadline = time.time() + 60
+    while not out.is_dir() and time.time() < deadline:  # the folder appears, locked, as the sweep starts
+        time.sleep(0.1)
+    time.sleep(1.0)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err

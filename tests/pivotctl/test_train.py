@@ -371,7 +371,7 @@ def checkpointed(tmp_path_factory):
     def recording_save(self, path, *args, **kwargs):
         path = Path(path)
         writes.saved_to.append(path)
-        final = path.with_name(path.name.removesuffix(".tmp"))
+        final = path.with_name(path.name.removesuffix(".tmp.zip") + ".zip")
         if final.exists() and not zipfile.is_zipfile(final):
             writes.partial.append(final)
         save(self, path, *args, **kwargs)
@@ -531,14 +531,14 @@ def test_after_resume_the_learning_rate_decays_with_the_step_count_as_before(cop
 
 def test_every_checkpoint_is_written_beside_its_place_and_renamed_into_it(checkpointed):
     out = checkpointed.path
-    assert checkpointed.saved_to and all(path.name.endswith(".tmp") for path in checkpointed.saved_to)
+    assert checkpointed.saved_to and all(path.name.endswith(".tmp.zip") for path in checkpointed.saved_to)
     assert not checkpointed.partial
     checkpoints = list((out / runs.CHECKPOINTS).iterdir())
     assert {p.name for p in checkpoints} == {f"pivot_{n}_steps.zip" for n in (512, 1024, 1536, 2048)} | {
         f"pivot_vecnormalize_{n}_steps.json" for n in (512, 1024, 1536, 2048)}
     finals = {*checkpoints, *(out / name for name in (runs.POLICY, runs.BEST, runs.VECNORMALIZE, runs.RUN_FILE))}
     assert finals <= set(checkpointed.atomic)
-    assert not list(out.rglob("*.tmp"))
+    assert not list(out.rglob("*.tmp.*"))
 
 
 def test_a_second_writer_and_a_resume_are_refused_while_a_run_holds_its_folder(copied):
@@ -589,4 +589,4 @@ def test_a_new_run_that_fails_before_its_first_checkpoint_leaves_no_folder(tmp_p
     existing.mkdir()
     (existing / "notes.txt").write_text("mine")
     assert isinstance(train("--out", str(existing)).exception, RuntimeError) and run_files == [True, True]
-    assert sorted(p.name for p in existing.iterdir()) == [runs.LOCK, "notes.txt"]  # what it wrote is gone
+    assert sorted(p.name for p in existing.iterdir()) == ["notes.txt"]  # what it wrote is gone, its lock file too

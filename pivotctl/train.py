@@ -128,9 +128,32 @@ def resume_settings(run_dir: Path) -> tuple[EnvSpec, str, TrainConfig, int]:
         config = TrainConfig(**{key: tuple(v) if isinstance(v, list) else v for key, v in checked.items()})
         spec = runs.env_spec(run)
         _check_names(config, scene_from_dict(spec.scene))
-        return spec, run["preset"], config, int(run["seed"])
     except (KeyError, TypeError, ValueError, SceneError) as exc:
         raise RunError(f"{run_dir}/{runs.RUN_FILE} does not describe a training run: {exc}") from None
+    _check_a_checkpoint_reads(run_dir, config)
+    return spec, run["preset"], config, int(run["seed"])
+
+
+def _check_a_checkpoint_reads(run_dir: Path, config: TrainConfig) -> None:
+    """Refuse a run none of whose checkpoints reads as data (its counters and statistics), before the run is
+    locked, so that a resume that cannot start leaves the folder as it found it. The weights are read once
+    the run is locked (:func:`_resume`), which skips a checkpoint that fails there too."""
+    skipped = []
+    for steps, checkpoint in runs.checkpoints(run_dir):
+        try:
+            _counters(sb3zip.read_data(checkpoint), steps)
+            if config.normalize_reward:
+                _checkpoint_stats(run_dir, steps)
+            return
+        except Exception as exc:  # noqa: BLE001 - a truncated, corrupt or foreign checkpoint, in whatever way it fails
+            skipped.append(_skip_reason(checkpoint, exc))
+    raise RunError(f"cannot resume {run_dir}: no checkpoint of it loads (the newest, {skipped[0]})")
+
+
+def _skip_reason(checkpoint: Path, exc: Exception) -> str:
+    """Why ``checkpoint`` does not load, in one line."""
+    reason = str(exc) if isinstance(exc, ValueError) else f"{type(exc).__name__}: {exc}"
+    return f"{checkpoint.name}: {' '.join(reason.split())[:300]}"
 
 
 def _check_names(config: TrainConfig, scene: Scene) -> None:
@@ -346,8 +369,7 @@ def _resume(spec: EnvSpec, config: TrainConfig, seed: int, run_dir: Path, comman
             model = _load_checkpoint(spec, config, seed + steps, run_dir, steps, checkpoint)
             break
         except Exception as exc:  # noqa: BLE001 - a truncated, corrupt or foreign checkpoint, in whatever way it fails
-            reason = str(exc) if isinstance(exc, ValueError) else f"{type(exc).__name__}: {exc}"
-            skipped.append(f"{checkpoint.name}: {' '.join(reason.split())[:300]}")
+            skipped.append(_skip_reason(checkpoint, exc))
     else:
         newest = f" (the newest, {skipped[0]})" if skipped else ""
         raise RunError(f"cannot resume {run_dir}: no checkpoint of it loads{newest}")

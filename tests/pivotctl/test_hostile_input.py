@@ -531,6 +531,12 @@ LISTS = zipped(compression=zipfile.ZIP_DEFLATED, data=b"[" + b"[]," * (2**26 // 
 """A policy zip of some 200 kB whose data member unpacks to 64 MiB of empty lists (1.7 GB once parsed)."""
 for command in (("eval", "pol"), ("export", "pol", "--out", "exported")):
     add(*command, policy=POSITION, files={"pol/policy.zip": LISTS}, id=f"{command[0]} policy data of 64 MiB of lists")
+add("train", "--resume", "pol", policy=POSITION, files={"pol/checkpoints/pivot_1024_steps.zip": LISTS},
+    id="train --resume a checkpoint whose data is 64 MiB of lists")
+for name, special in SPECIAL.items():
+    add("train", "--resume", "pol", policy=POSITION,
+        files={**CHECKPOINTED, "pol/checkpoints/pivot_vecnormalize_1024_steps.json": special},
+        id=f"train --resume a checkpoint's statistics {name}")
 HUGE_FIELD = "1" * 200_000
 for name, text in (("a NUL byte", "step,success_rate\n0,\x001\n"),
                    ("a 200 kB field", f"step,success_rate\n0,{HUGE_FIELD}\n"),

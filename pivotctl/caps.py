@@ -54,6 +54,7 @@ eval results.json                        16 MiB                          command
 tune experiment.json, its summary        4 MiB                           tune
 policy .zip, policy.onnx                 64 MiB, members 64 MiB          sb3zip, policy
 a policy zip's data member               1 MiB                           sb3zip.read_data
+a policy zip's members                   64                              sb3zip
 policy.json                              4 MiB                           policy.load_exported
 ONNX graph                               10 000 nodes, subgraphs too     policy.check_onnx
 ONNX tensor (declared or inferred)       16 M elements                   policy.check_onnx
@@ -198,6 +199,10 @@ INIT_NOISE_MAX_DEG = 10.0
 POLICY_FILE_BYTES_MAX = 64 * 2**20
 """Largest policy zip or ``policy.onnx`` read, and largest member unpacked from a zip (a cap against
 zip bombs), bytes: the example policies are 30-200 kB."""
+
+POLICY_ZIP_MEMBERS_MAX = 64
+"""Most members a policy zip may list (stable-baselines3 writes five): :mod:`zipfile` reads the whole
+central directory when it opens a zip, and a 44 MB zip of 500 000 empty members took 10 s and 170 MB."""
 
 POLICY_CONTRACT_BYTES_MAX = 4 * 2**20
 """Largest exported ``policy.json`` read, bytes (the examples' are under 10 kB)."""

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import ipaddress
 import os
 import secrets
 import socket
@@ -141,8 +142,21 @@ def check_address(address: str) -> tuple[str, int]:
     if not host or not port.isdigit() or not 0 < int(port) < 2**16:
         raise ClusterError(f"cannot reach the Ray at {address}: give the head node as HOST:PORT")
     host = LOCALHOST if host in LOOPBACK_NAMES else host
+    if host != LOCALHOST and _loopback(host):
+        raise ClusterError(f"cannot reach the Ray at {address}: a Ray on this machine is reached at 127.0.0.1, the "
+                           "one loopback address pivotctl pins Ray to; give 127.0.0.1:PORT")
     _check_speaks_grpc(host, int(port))
     return host, int(port)
+
+
+def _loopback(host: str) -> bool:
+    """Whether ``host`` (an address, or a name as this machine resolves it) is a loopback address: 127.0.0.2,
+    127.1, ::1, or a name mapped to one, which Ray would not keep to loopback as it keeps 127.0.0.1."""
+    try:
+        found = socket.getaddrinfo(host.strip("[]"), None, proto=socket.IPPROTO_TCP)
+    except (OSError, UnicodeError):
+        return False  # not resolved here: the connection check says so
+    return any(ipaddress.ip_address(info[4][0].split("%")[0]).is_loopback for info in found)
 
 
 def _check_speaks_grpc(host: str, port: int, timeout: float = CONNECT_TIMEOUT_S) -> None:

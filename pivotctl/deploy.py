@@ -13,9 +13,9 @@ where it arose and its type, in one line. In every case but a stall the setpoint
 stand-still within the limits, where the robot can still follow them, and the driver is stopped.
 The smoother brakes; if it fails while braking, or if its state has moved past the last setpoint the
 driver took, a jerk-limited brake of the loop's own (no ruckig) continues from the setpoints sent.
-The brake takes at most :data:`BRAKE_TIME`; while it runs (in the main thread), SIGINT and SIGTERM
-are only recorded, so a second Ctrl-C cannot cut it short. During the loop the first of them ends
-the run as Ctrl-C does.
+The brake takes at most :data:`BRAKE_TIME`; while it runs (in the main thread), the stop signals
+(:data:`STOP_SIGNALS`: SIGINT, SIGTERM, SIGHUP, SIGQUIT) are only recorded, so a second Ctrl-C cannot
+cut it short. During the loop the first of them ends the run as Ctrl-C does.
 
 The policy runs in a worker thread (:mod:`pivotctl.deadline`) and the loop waits for its action at most
 half the robot's silence (:data:`POLICY_DEADLINE_SILENCE`; :data:`LOCKSTEP_DEADLINE` in lock-step). On
@@ -61,8 +61,9 @@ Policy = Callable[[np.ndarray], np.ndarray]
 """Maps an observation to an action in [-1, 1]^2."""
 BRAKE_TIME = 2.0
 """Longest the setpoints may take to come to rest at the end, s."""
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
-"""The signals that end a run, and that the brake defers."""
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT)
+"""The signals that end a run, and that the brake defers: Ctrl-C, a kill, a closed terminal or ssh session,
+and Ctrl-\\ (whose default, a core dump, would leave the arm to the controller's silence)."""
 POLICY_DEADLINE_SILENCE = 0.5
 """The longest wait for the policy's action on a robot that runs on the wall clock, as a share of the
 driver's silence: the time scale on which the controller itself gives up on a PC. The stream goes on
@@ -98,7 +99,7 @@ def describe(exc: BaseException) -> str:
 
 
 class _StopSignals:
-    """SIGINT and SIGTERM during a run: while ``armed`` the first ends the loop as Ctrl-C; the rest are only recorded.
+    """The stop signals during a run: while ``armed`` the first ends the loop as Ctrl-C; the rest are only recorded.
 
     Python runs signal handlers in the main thread only; elsewhere the run keeps the process's handlers
     (and a stop signal reaches the main thread, not the loop). Signals the process ignores stay ignored.

@@ -69,8 +69,11 @@ def bad_input() -> Iterator[None]:
 @contextlib.contextmanager
 def progress_bar(*columns: Any, disable: bool = False) -> Iterator[Progress]:
     """A rich progress bar on stderr that is taken down if the work under it fails, so that the error
-    line after it (a refusal, a fault, an interruption) is the only line it leaves."""
-    progress = Progress(*columns, console=Console(stderr=True), disable=disable)
+    line after it (a refusal, a fault, an interruption) is the only line it leaves. On a stderr that is
+    no terminal (a log, a pipe) it shows nothing: rich would print the finished bar there at the end, a
+    line before whatever error comes after the work (a results file that cannot be written)."""
+    stderr = Console(stderr=True)
+    progress = Progress(*columns, console=stderr, disable=disable or not stderr.is_terminal)
     progress.start()
     try:
         yield progress

@@ -73,8 +73,8 @@ def deploy(
     part or a fault (exit 1: a protective stop, a reading that is not finite, a policy or smoother
     that fails, a policy with no action within half the robot's silence (the stream goes on
     toward its last target meanwhile), a loop that ran late past the robot's silence; the reason in
-    one line), or Ctrl-C or SIGTERM (exit 130, even while a policy
-    hangs). In every case the robot brakes to rest within its limits and the driver stops (a
+    one line), or Ctrl-C, SIGTERM, SIGHUP or SIGQUIT (exit 130, even
+    while a policy hangs). In every case the robot brakes to rest within its limits and the driver stops (a
     controller that has itself stopped, or that the loop left silent past its silence, takes no
     brake: it holds the robot); the brake takes at most 2 s and ignores further Ctrl-C. A policy
     whose contract claims looser limits than the robot's is refused.
@@ -116,31 +116,38 @@ def deploy(
             if recording:
                 recording.close()
             raise
+    unwritten = None  # why the recording could not be written (the arm at rest by then, no partial file left)
     try:
         try:
             report = loop.run(target, duration or cell.task.max_steps * cell.sim.control_dt)
         finally:
             close()
             if recording:
-                recording.close()
-    except RecordingError as exc:  # the arm is at rest; only the file could not be written (and none was left)
-        fail(str(exc))
+                try:
+                    recording.close()
+                except RecordingError as exc:
+                    unwritten = str(exc)
     except Exception as exc:  # the loop reports its own faults; anything else is one line too, never a traceback
         typer.echo(f"pivotctl: fault: {describe(exc)}", err=True)
         raise typer.Exit(1) from None
     if spec.smoothing is None and smoothing == "ruckig":
         report.notes.append("the policy was trained without setpoint smoothing")
-    if record:
+    if record and unwritten is None:
         report.notes.append(f"recorded to {record} (open it with: rerun {record})")
     if as_json:
         where = {"plant": plant} if driver == "mock" else load_connections(robot).addresses()
         typer.echo(jsonout.dumps({"policy": str(learned.path), "part": part, "driver": driver} | where
                                  | report.as_dict()
-                                 | ({"recording": str(record)} if record else {})))
+                                 | ({"recording": str(record), "recording_error": unwritten} if record else {})))
     else:
         _print_deploy(report)
-    if report.faults:  # one line: the first fault, then what failed after it while braking
-        typer.echo(f"pivotctl: fault: {'; then '.join(report.faults)}", err=True)
+    faults = f"fault: {'; then '.join(report.faults)}" if report.faults else None  # the first, then any while braking
+    if unwritten is not None:  # a file that could not be written is exit 2, the run's own end said with it
+        typer.echo(f"pivotctl: error: {unwritten}; the run ended {report.outcome}{f' ({faults})' if faults else ''}",
+                   err=True)
+        _exit(report.outcome, loop, code=2)
+    if faults:
+        typer.echo(f"pivotctl: {faults}", err=True)
     _exit(report.outcome, loop)
 
 
@@ -149,11 +156,12 @@ EXIT_GRACE = 0.2
 cancelled run within milliseconds)."""
 
 
-def _exit(outcome: str, loop: DeployLoop) -> None:
-    """End with the outcome's exit code: 0 on success, 130 interrupted, else 1. While a policy call past its
-    deadline still runs in its worker thread after :data:`EXIT_GRACE`, the process exits at once (its report
-    written), not in the interpreter's teardown, which would free the runtime under the call."""
-    code = 130 if outcome == "interrupted" else 0 if outcome == "success" else 1
+def _exit(outcome: str, loop: DeployLoop, code: int | None = None) -> None:
+    """End with ``code``, by default the outcome's: 0 on success, 130 interrupted, else 1. While a policy call
+    past its deadline still runs in its worker thread after :data:`EXIT_GRACE`, the process exits at once (its
+    report written), not in the interpreter's teardown, which would free the runtime under the call."""
+    if code is None:
+        code = 130 if outcome == "interrupted" else 0 if outcome == "success" else 1
     if not loop.policy_settles(EXIT_GRACE):
         sys.stdout.flush()
         sys.stderr.flush()
@@ -242,6 +250,7 @@ def _print_deploy(report: DeployReport) -> None:
     t = report.timing
     if "median_us" in t:
         say(f"compute per cycle: median {t['median_us']:.1f} us, p99 {t['p99_us']:.1f} us, max {t['max_us']:.1f} us "
-            f"(period {t['period_us']:.0f} us); overruns {t['overruns']}, late cycles {t['late_cycles']}")
+            f"(period {t['period_us']:.0f} us); overruns {t['overruns']}, late cycles {t['late_cycles']}"
+            + (f", ignored datagrams {t['ignored_datagrams']}" if t.get("ignored_datagrams") else ""))
     for line in report.notes:
         say(f"note: {line}")

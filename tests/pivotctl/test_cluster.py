@@ -284,3 +284,10 @@ def test_a_ray_that_reports_itself_elsewhere_than_asked_is_refused(host, port, r
 def test_an_address_that_is_not_host_and_port_is_refused_without_a_connection(address, message):
     with pytest.raises(cluster.ClusterError, match=message):
         cluster.check_address(address)
+
+
+@pytest.mark.parametrize("address", ["127.0.0.2:6379", "127.1:6379", "[::1]:6379"])
+def test_a_loopback_address_other_than_127_0_0_1_is_refused_without_a_connection(address):
+    """Ray is pinned to 127.0.0.1 only: another loopback address would leave its processes unpinned."""
+    with pytest.raises(cluster.ClusterError, match="give 127.0.0.1:PORT"):
+        cluster.check_address(address)

@@ -681,7 +681,7 @@ def assert_within_limits(report: dict):
 
 
 @pytest.mark.parametrize(("stop", "seed"), [(signal.SIGTERM, 0), (signal.SIGTERM, 1), (signal.SIGINT, 2),
-                                            (signal.SIGINT, 3)])
+                                            (signal.SIGINT, 3), (signal.SIGHUP, 4), (signal.SIGQUIT, 5)])
 def test_a_stop_signal_at_a_random_moment_brakes_and_ends_the_command_within_the_brakes_bound(stop, seed):
     with deploy_process("--target", "30", "--duration", "10", "--watchdog", str(TOLERANT)) as process:
         time.sleep(np.random.default_rng(seed).uniform(0.0, 1.2))  # within the run: it needs 1.5 s to succeed

@@ -493,6 +493,7 @@ POLICY_FILES: dict[str, dict[str, str | bytes | None]] = {
     "a zip with garbage data": {"pol/policy.zip": zipped(data=b"\xff{", **{"policy.pth": b"x"})},
     "a zip with garbage weights": {"pol/policy.zip": zipped(data=b"{}", **{"policy.pth": b"not torch"})},
     "a folder for the zip": {"pol/policy.zip": None},
+    "a zip of 1 000 members": {"pol/policy.zip": zipped(**{f"member{i}": b"" for i in range(1000)})},
 }
 for name, files in POLICY_FILES.items():
     for command in (("eval", "pol"), ("deploy", "pol"), ("rollout", "pol", "--controller", "policy"),

@@ -240,6 +240,7 @@ class ProgressBar(BaseCallback):
             TextColumn("[bold]train"), BarColumn(bar_width=12), MofNCompleteColumn(), TextColumn("{task.fields[fps]}/s"),
             TextColumn("return {task.fields[reward]}"), TextColumn("eval {task.fields[success]}"),
             TimeElapsedColumn(), console=self.console, transient=False,  # within 80 columns
+            disable=not self.console.is_terminal,  # on a log rich prints the bar once, at its end: a line before an error
         )
         self._progress.start()
         self._task = self._progress.add_task("train", total=self.total, completed=self.num_timesteps,

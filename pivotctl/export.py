@@ -15,15 +15,25 @@ gives the unclipped mean. Before anything is written, onnxruntime's actions are 
 stable-baselines3's on :data:`CHECK_OBSERVATIONS` observations, and the export is refused if any differs
 by more than :data:`TOLERANCE`. The folder is written beside its place and then swapped in
 (:func:`pivotctl.folders.swap_in`): an export there before is replaced whole, or, if writing fails, kept whole.
-Which ``--out`` may be replaced is the command's check (:func:`pivotctl.commands.export.check_out`).
+Which ``--out`` may be replaced is the command's check (:func:`pivotctl.commands.export.check_out`):
+without ``--force``, none; with it, only a folder that is itself an export (:func:`not_an_export`).
+That check is made again at the moment of the swap, on what is there then: a folder that appeared at
+``--out`` meanwhile is never written over, and an export to which a file was added meanwhile is put
+back as it is, the file with it. One export writes an ``--out`` at a time: it holds
+:func:`export_lock`, a lock file beside the folder (not in it, which holds only the export), from
+before it writes until the swap is done.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import logging
+import os
+import re
 import shutil
+import stat
 import tempfile
 import warnings
 from pathlib import Path
@@ -32,7 +42,7 @@ from typing import Any
 import numpy as np
 
 from pivotctl import caps, files, rules, runs
-from pivotctl.folders import missing_folders, remove_made, swap_in
+from pivotctl.folders import Changed, missing_folders, remove_made, swap_in
 from pivotctl.policy import (
     EXPORT_FORMAT,
     EXPORTED_CONTRACT,
@@ -60,6 +70,44 @@ class ExportError(PolicyError):
     """A policy that cannot be exported as asked."""
 
 
+def not_an_export(folder: Path) -> str | None:
+    """Why ``--force`` may not replace the folder ``folder``, or None if it may: it holds exactly what
+    export writes (:data:`EXPORTED_FILES`, all of them, each a regular file, nothing else) and its
+    ``policy.json`` reads, within :data:`pivotctl.caps.POLICY_CONTRACT_BYTES_MAX`, as an export's
+    contract (a JSON object of format :data:`EXPORT_FORMAT`). An empty folder holds nothing to lose: None.
+    """
+    try:
+        if not stat.S_ISDIR(os.lstat(folder).st_mode):
+            return "is not a folder"
+        entries = {entry.name: entry.is_file(follow_symlinks=False) for entry in os.scandir(folder)}
+    except OSError as exc:
+        return f"cannot be read ({exc.strerror or exc})"
+    if not entries:
+        return None
+    foreign = sorted(name for name, regular in entries.items() if name not in EXPORTED_FILES or not regular)
+    if foreign:
+        return f"holds files export does not write ({', '.join(foreign[:5])}{', ...' if len(foreign) > 5 else ''})"
+    missing = [name for name in EXPORTED_FILES if name not in entries]
+    if missing:
+        return f"lacks {', '.join(missing)} of the files an export holds: it is not an export"
+    contract = folder / EXPORTED_CONTRACT
+    try:
+        record = files.read_json(contract, caps.POLICY_CONTRACT_BYTES_MAX, "export contract", ExportError)
+    except ExportError as exc:
+        return f"holds a {EXPORTED_CONTRACT} that is not an export's contract ({exc})"
+    if not isinstance(record, dict) or record.get("format") != EXPORT_FORMAT:
+        return f"holds a {EXPORTED_CONTRACT} that is not an export's contract (no format {EXPORT_FORMAT!r})"
+    return None
+
+
+def export_lock(out: Path) -> runs.RunLock:
+    """The lock that the one export writing ``out`` holds: :class:`pivotctl.runs.RunLock` on
+    ``.NAME.lock`` beside it (its folder must exist), removed by its holder before it is released."""
+    lock = runs.RunLock(out.parent)
+    lock.path = out.parent / f".{out.name}.lock"
+    return lock
+
+
 def check_observations(size: int, count: int = CHECK_OBSERVATIONS, seed: int = 0) -> np.ndarray:
     """Observations to compare two forms of a policy on: half of order one, as the task gives them,
     half spread over the whole clipped range (where tanh units saturate)."""
@@ -70,9 +118,14 @@ def check_observations(size: int, count: int = CHECK_OBSERVATIONS, seed: int = 0
     return np.concatenate([typical, wide]).astype(np.float32)
 
 
-def export_policy(policy: LearnedPolicy, out: Path) -> dict[str, Any]:
-    """Write ``policy`` (a stable-baselines3 one) as an exported folder at ``out``, replacing the export
-    there if any (``out`` checked by the command); its ``policy.json`` record."""
+def export_policy(policy: LearnedPolicy, out: Path, force: bool = False) -> dict[str, Any]:
+    """Write ``policy`` (a stable-baselines3 one) as an exported folder at ``out``; its ``policy.json`` record.
+
+    ``out`` (checked by the command) must be free when the new folder is moved there or, with
+    ``force``, hold an export (:func:`not_an_export`), checked again as it is at that moment; anything
+    else there is kept as it is and the export refused. One export at a time writes ``out``: a second
+    one, while :func:`export_lock` is held, is refused.
+    """
     if policy.form != "sb3":
         raise ExportError(f"{policy.path} is already an exported policy")
     differences = contract_differences(policy.run["contract"], policy.spec.contract())
@@ -83,9 +136,31 @@ def export_policy(policy: LearnedPolicy, out: Path) -> dict[str, Any]:
     made = missing_folders(out.parent)
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
-        staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     except OSError as exc:
         remove_made(made)
+        raise ExportError(f"cannot write to {out.parent}: {exc.strerror or exc}") from None
+    lock = export_lock(out)
+    try:
+        with lock:
+            try:
+                return _export_locked(policy, out, force, evaluation)
+            finally:
+                with contextlib.suppress(OSError):  # removed while held: a waiter that opened it locks it again
+                    lock.path.unlink()
+    except runs.RunError as exc:
+        if "is in use" not in str(exc):
+            raise
+        holder = re.search(r"process (\d+)", str(exc))
+        raise ExportError(f"--out {out} is being written by another export ({holder[0] if holder else 'another process'} "
+                          f"holds {lock.path}); nothing exported") from None
+    finally:
+        remove_made(made)  # each only if empty: after a successful export, out.parent holds it
+
+
+def _export_locked(policy: LearnedPolicy, out: Path, force: bool, evaluation: dict[str, Any] | None) -> dict[str, Any]:
+    try:
+        staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    except OSError as exc:
         raise ExportError(f"cannot write to {out.parent}: {exc.strerror or exc}") from None
     written = False
     try:
@@ -103,15 +178,23 @@ def export_policy(policy: LearnedPolicy, out: Path) -> dict[str, Any]:
         (staging / EXPORTED_CONTRACT).write_text(json.dumps(record, indent=2))
         (staging / NOTE).write_text(_note(record))
         staging.chmod(0o755)  # mkdtemp's folder is private; an exported policy is for sharing
-        swap_in(staging, out, old=EXPORTED_FILES)
+        swap_in(staging, out, _still_an_export if force else None, old=EXPORTED_FILES)
         written = True
+    except Changed as exc:
+        raise ExportError(str(exc)) from None
     except OSError as exc:
         raise ExportError(f"cannot write {out}: {exc.strerror or exc}") from None
     finally:
         if not written:  # the staging folder is this call's own (mkdtemp): nothing else is in it
             shutil.rmtree(staging, ignore_errors=True)
-            remove_made(made)
     return record
+
+
+def _still_an_export(aside: Path) -> str | None:
+    """Why the export that ``--force`` replaces, as it is at the swap (moved aside), may no longer be replaced."""
+    why = not_an_export(aside)
+    return None if why is None else (f"changed while the export was being written: it now {why}; it was put "
+                                     "back as it was, nothing exported")
 
 
 def _deterministic(policy: Any) -> Any:

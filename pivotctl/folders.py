@@ -10,6 +10,7 @@ here: recordings and the commands' checks use it without loading the simulators.
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 from collections.abc import Callable, Iterable
 from pathlib import Path
@@ -54,27 +55,75 @@ def atomic_writes(writes: dict[Path, Callable[[Path], Any]]) -> None:
             temporary(path).unlink(missing_ok=True)
 
 
-def swap_in(staging: Path, out: Path, old: Iterable[str] = ()) -> None:
-    """Move the folder ``staging`` to ``out``; an ``out`` already there, holding only the files named
-    ``old``, is moved aside first and removed once the new one is in place (put back if the move fails).
+class Changed(Exception):
+    """What :func:`swap_in` found at its place is not what it may replace; the place is as it found it."""
 
-    ``staging`` and ``out`` are siblings, so each move is a rename: at every moment ``out`` is the
-    old folder or the new one, and a failure leaves the old one whole.
+
+def swap_in(staging: Path, out: Path, replaceable: Callable[[Path], str | None] | None = None,
+            old: Iterable[str] = ()) -> None:
+    """Move the folder ``staging`` to ``out``, which must be free at that moment, or hold what may be replaced.
+
+    Without ``replaceable``, ``out`` must not be there, or be an empty folder: one that holds anything
+    when the move is made (written since the command checked it) is kept, and :class:`Changed` raised.
+    The move is a rename, which the kernel refuses onto a folder that is not empty, so a folder that
+    appears at ``out`` after that check is never written over either.
+
+    With ``replaceable``, an ``out`` already there is moved aside first (renamed, so that nothing can be
+    added to it at its place any more) and then checked as it is now: ``replaceable(aside)`` says why
+    it may not be replaced, or None. If it may not (a file of the user's own added to it meanwhile),
+    it is put back and :class:`Changed` raised; if it may, the new folder is moved in and the old one's
+    files named ``old`` removed with it. Anything else found in the old folder by then (added in the
+    instant between the check and the removal) is never removed: :class:`Changed` says where it is.
+
+    ``staging`` and ``out`` are siblings, so each move is a rename: at every moment ``out`` is the old
+    folder or the new one, and a failure leaves the old one whole.
     """
-    if not out.exists():
-        staging.replace(out)
+    if replaceable is None or not os.path.lexists(out):
+        _move_to_free(staging, out)
         return
     aside = staging.with_name(staging.name + ".old")
-    out.replace(aside)
+    os.rename(out, aside)
     try:
-        staging.replace(out)
+        reason = replaceable(aside)
+        if reason is not None:
+            raise Changed(f"{out} {reason}")
+        _move_to_free(staging, out)
     except BaseException:
-        aside.replace(out)
+        try:
+            os.rename(aside, out)
+        except OSError:  # something was put at out meanwhile: both are kept, and the message says where
+            raise Changed(f"{out} changed while it was being replaced: what was there is kept in {aside}, "
+                          f"what is there now was not touched") from None
         raise
     for name in old:
-        (aside / name).unlink(missing_ok=True)
-    with contextlib.suppress(OSError):  # something appeared in it meanwhile: kept, beside the new folder
-        aside.rmdir()
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(aside / name)
+    try:
+        os.rmdir(aside)
+    except OSError:
+        raise Changed(f"{out} was replaced, but files were added to the folder it replaced while it was "
+                      f"being removed: they are kept in {aside}") from None
+
+
+def _move_to_free(staging: Path, out: Path) -> None:
+    """Rename ``staging`` to ``out``, which must not be there or be an empty folder; :class:`Changed` otherwise."""
+    taken = f"{out} appeared while the new one was being written; it was not touched, nothing was moved there"
+    try:
+        os.rmdir(out)  # an empty folder only: the kernel refuses one that holds anything, which is kept
+        emptied = True
+    except FileNotFoundError:
+        emptied = False
+    except OSError:
+        raise Changed(taken) from None
+    try:
+        os.rename(staging, out)  # refused onto a folder that is not empty, or onto a file
+    except OSError as exc:
+        if emptied:
+            with contextlib.suppress(OSError):
+                os.mkdir(out)
+        if isinstance(exc, FileExistsError | IsADirectoryError | NotADirectoryError) or exc.errno == errno.ENOTEMPTY:
+            raise Changed(taken) from None
+        raise
 
 
 def missing_folders(path: Path) -> list[Path]:

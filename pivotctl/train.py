@@ -237,7 +237,7 @@ def train(spec: EnvSpec, preset: str, config: TrainConfig, seed: int, run_dir: P
 def phase(console: Console, what: str, total: int) -> Iterator[Callable[[], None]]:
     """A progress bar for one of the phases before PPO's own (``what`` done of ``total``); yields its advance."""
     columns = (TextColumn(f"[bold]{what}"), BarColumn(bar_width=24), MofNCompleteColumn(), TimeElapsedColumn())
-    with Progress(*columns, console=console) as progress:
+    with Progress(*columns, console=console, disable=not console.is_terminal) as progress:  # none on a log, as PPO's
         task = progress.add_task(what, total=total)
         yield lambda: progress.advance(task)
 

@@ -32,8 +32,10 @@ def source_folder(policy: Path) -> Path:
 def check_out(policy: Path, out: Path, force: bool) -> None:
     """Refuse an ``--out`` whose replacement would destroy what export did not write: the run exported
     (or a folder holding it), a folder inside it but its default export, the working directory (or a
-    folder holding it), and, without ``--force``, anything there already; with it, anything but an export."""
-    from pivotctl.export import EXPORTED_FILES
+    folder holding it), and, without ``--force``, anything there already; with it, anything but an export
+    (:func:`pivotctl.export.not_an_export`: exactly the files export writes, its contract among them).
+    What is there is checked again when the export is swapped in (:func:`pivotctl.export.export_policy`)."""
+    from pivotctl.export import not_an_export
 
     if not policy.exists():
         return  # no run to protect: loading it says what is missing
@@ -49,19 +51,14 @@ def check_out(policy: Path, out: Path, force: bool) -> None:
         return
     if out.is_symlink() or not out.is_dir():
         fail(f"--out {out} is not a folder; export replaces only a folder it wrote")
-    held = sorted(p.name for p in out.iterdir())
-    if not held:
-        return
+    if not any(out.iterdir()):
+        return  # an empty folder: nothing in it to lose
     if not force:
         fail(f"{out} already exists; choose another --out or pass --force to replace it")
-    foreign = [name for name in held if name not in EXPORTED_FILES or not _regular(out / name)]
-    if foreign:
-        fail(f"--out {out} holds files export does not write ({', '.join(foreign[:5])}); --force replaces only "
-             "an exported folder: choose another --out")
-
-
-def _regular(path: Path) -> bool:
-    return path.is_file() and not path.is_symlink()
+    why = not_an_export(out)
+    if why is not None:
+        fail(f"--out {out} {why}; --force replaces only an exported folder (exactly what export writes): "
+             "choose another --out")
 
 
 def export(
@@ -91,7 +88,7 @@ def export(
     check_out(policy, out, force)
     with bad_input():
         learned = load_policy(policy)
-        record = export_policy(learned, out)
+        record = export_policy(learned, out, force=force)
     report = {"policy": str(learned.path), "out": str(out), "files": list(EXPORTED_FILES),
               "observation_size": record["contract"]["observation_size"], "check": record["check"]}
     if as_json:

@@ -6,6 +6,8 @@ nothing added. A full disk is a lowered RLIMIT_FSIZE in a child process with SIG
 past the limit fails with EFBIG, as one on a full disk fails with ENOSPC, and needs no privilege.
 """
 
+import json
+import os
 import resource
 import shutil
 import signal
@@ -17,8 +19,11 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from pivotctl import runs
+from pivotctl import export as pivotctl_export
+from pivotctl import folders, runs
+from pivotctl import policy as pivotctl_policy
 from pivotctl.cli import app
+from pivotctl.policy import load_policy
 
 runner = CliRunner()
 EXAMPLES = Path(__file__).parents[2] / "examples"
@@ -114,6 +119,134 @@ def test_export_force_swaps_in_a_new_export_and_a_full_disk_keeps_the_old_one_wh
     assert (out / "policy.json").read_bytes() != before["exported/policy.json"]  # the new export, not the old
     assert sorted(p.name for p in tmp_path.iterdir()) == ["exported", "run"]  # nothing left beside it
     assert tree(run) == {k.removeprefix("run/"): v for k, v in before.items() if k.startswith("run/")}
+
+
+EXPORT = PAPER / "export"
+OTHER = EXAMPLES / "policy-deploy"  # a second run, whose export differs from the paper's
+
+
+def exported_bytes(folder: Path = EXPORT) -> dict[str, bytes]:
+    return {name: (folder / name).read_bytes() for name in ("NOTE.md", "policy.json", "policy.onnx")}
+
+
+@pytest.mark.parametrize("held", [
+    {"NOTE.md": b"mine\n"},
+    {"policy.json": b'{"my": "settings"}'},
+    {"policy.json": b'{"format": "pivotctl-policy/1"}', "NOTE.md": b"mine\n"},  # not all of an export's files
+    {**exported_bytes(), "policy.json": b'{"format": "my-tool/2", "contract": {}}'},
+    {**exported_bytes(), "policy.json": b"not json"},
+    {**exported_bytes(), "policy.json": b"[1, 2]"},
+], ids=["lone-note", "lone-contract", "two-of-three", "other-format", "not-json", "not-an-object"])
+def test_export_force_refuses_a_folder_that_is_not_exactly_an_export(run, tmp_path, held):
+    out = tmp_path / "notes"
+    out.mkdir()
+    for name, data in held.items():
+        (out / name).write_bytes(data)
+    before = tree(tmp_path)
+    result = runner.invoke(app, ["export", str(run), "--out", str(out), "--force"])
+    assert result.exit_code == 2
+    assert "--force replaces only an exported folder" in the_error(result.stderr)
+    assert tree(tmp_path) == before  # byte for byte, nothing added (no staging folder, no lock)
+
+
+def test_two_exports_to_the_same_new_out_at_once_one_succeeds_the_other_is_refused(tmp_path):
+    out = tmp_path / "X"
+    sources = [str(PAPER), str(OTHER)]
+    procs = [subprocess.Popen([sys.executable, "-m", "pivotctl", "export", source, "--out", str(out)],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for source in sources]
+    done = [(source, *proc.communicate(timeout=300), proc.returncode) for source, proc in zip(sources, procs, strict=True)]
+    won = [source for source, _, _, code in done if code == 0]
+    assert len(won) == 1, done
+    (_, _, err, code), = [d for d in done if d[0] not in won]
+    assert code == 2 and the_error(err).startswith("pivotctl: error: "), err
+    assert sorted(p.name for p in out.iterdir()) == ["NOTE.md", "policy.json", "policy.onnx"]
+    exported = load_policy(out)  # whole: its digests match and onnxruntime runs it
+    assert json.loads((out / "policy.json").read_text())["source"]["file"].startswith(won[0])
+    assert exported.form == "onnx"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["X"]  # no staging folder, no lock left
+
+
+def test_an_out_that_appears_while_exporting_is_not_written_over(run, tmp_path, monkeypatch):
+    """Both exports passed the check of --out while it was free; the second to finish is refused."""
+    out = tmp_path / "X"
+    load = pivotctl_policy.load_policy
+
+    def other_export_first(path):
+        other = pivotctl("export", str(OTHER), "--out", str(out))
+        assert other.returncode == 0, other.stderr
+        return load(path)
+
+    monkeypatch.setattr(pivotctl_policy, "load_policy", other_export_first)
+    result = runner.invoke(app, ["export", str(run), "--out", str(out)])
+    assert result.exit_code == 2
+    assert the_error(result.stderr) == (f"pivotctl: error: {out} appeared while the new one was being written; it "
+                                        "was not touched, nothing was moved there")
+    record = json.loads((out / "policy.json").read_text())
+    assert record["source"]["file"] == str(OTHER / "policy.zip")  # the other export, whole
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["X", "run"]
+
+
+@pytest.mark.parametrize("force", [False, True])
+def test_a_second_export_is_refused_while_one_writes_the_same_out(run, tmp_path, monkeypatch, force):
+    out = tmp_path / "X"
+    if force:
+        shutil.copytree(EXPORT, out)
+    write, seen = pivotctl_export._write_onnx, []
+
+    def with_another(policy, path):
+        seen.append(pivotctl("export", str(OTHER), "--out", str(out), *(["--force"] if force else [])))
+        write(policy, path)
+
+    monkeypatch.setattr(pivotctl_export, "_write_onnx", with_another)
+    result = runner.invoke(app, ["export", str(run), "--out", str(out), *(["--force"] if force else [])])
+    assert result.exit_code == 0, result.output
+    (other,) = seen
+    assert other.returncode == 2
+    said = the_error(other.stderr)
+    assert f"--out {out} is being written by another export" in said and f"process {os.getpid()}" in said
+    assert json.loads((out / "policy.json").read_text())["source"]["file"] == str(run / "policy.zip")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["X", "run"]
+
+
+@pytest.mark.parametrize("added", ["mine.txt", "policy.json"])
+def test_a_file_added_to_the_export_while_force_replaces_it_is_kept(run, tmp_path, monkeypatch, added):
+    out = tmp_path / "X"
+    shutil.copytree(EXPORT, out)
+    write = pivotctl_export._write_onnx
+
+    def and_a_users_file(policy, path):
+        write(policy, path)
+        (out / added).write_text('{"mine": true}')  # a file of the user's own, or their own contract over it
+
+    monkeypatch.setattr(pivotctl_export, "_write_onnx", and_a_users_file)
+    result = runner.invoke(app, ["export", str(run), "--out", str(out), "--force"])
+    assert result.exit_code == 2
+    said = the_error(result.stderr)
+    assert said.startswith(f"pivotctl: error: {out} changed while the export was being written: it now ")
+    assert said.endswith("it was put back as it was, nothing exported")
+    assert (out / added).read_text() == '{"mine": true}'
+    assert {p.name: p.read_bytes() for p in out.iterdir() if p.name != added} == {
+        name: data for name, data in exported_bytes().items() if name != added}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["X", "run"]  # nothing hidden beside it
+
+
+def test_a_file_added_to_the_replaced_folder_after_its_check_is_kept_and_said(tmp_path):
+    """The instant between the check of the folder moved aside and its removal: what lands there is kept."""
+    out, staging = tmp_path / "X", tmp_path / ".X.new"
+    out.mkdir()
+    (out / "a").write_text("old")
+    staging.mkdir()
+    (staging / "a").write_text("new")
+
+    def checked_then_added(aside):
+        (aside / "late.txt").write_text("mine")
+        return None
+
+    with pytest.raises(folders.Changed, match="files were added to the folder it replaced") as caught:
+        folders.swap_in(staging, out, checked_then_added, old=["a"])
+    kept = Path(str(caught.value).rsplit("kept in ", 1)[1])
+    assert (out / "a").read_text() == "new" and (kept / "late.txt").read_text() == "mine"
+    assert sorted(p.name for p in kept.iterdir()) == ["late.txt"]
 
 
 # 2. train removes only what it wrote, and never writes over a file of a name it writes.
@@ -220,9 +353,10 @@ def test_eval_on_a_full_disk_fails_in_one_line_and_leaves_the_folder_as_it_was(t
     if existing:  # results of an earlier eval, replaced with --force
         assert runner.invoke(app, [*SCRIPTED_EVAL, "--out", str(out)]).exit_code == 0
     before = tree(tmp_path)
-    result = pivotctl(*SCRIPTED_EVAL, "--seed", "1", "--out", str(out), "--force", file_size=4_000)
+    shown = SCRIPTED_EVAL[:-1]  # without --json: the progress bar runs, and leaves no line before the error
+    result = pivotctl(*shown, "--seed", "1", "--out", str(out), "--force", file_size=4_000)
     assert result.returncode == 2
-    assert the_error(result.stderr) == f"pivotctl: error: cannot write to {out}: File too large"
+    assert result.stderr.strip().splitlines() == [f"pivotctl: error: cannot write to {out}: File too large"]
     assert tree(tmp_path) == before  # no partial results.json or results.csv, no lock
 
 
@@ -237,8 +371,20 @@ def test_a_recording_on_a_full_disk_fails_in_one_line_within_seconds_and_leaves_
     result = pivotctl(*command, "--record", str(tmp_path / "new.rrd"), file_size=20_000, timeout=120)
     assert result.returncode == 2 and time.monotonic() - start < 60
     said = the_error(result.stderr)
-    assert said == f"pivotctl: error: cannot write the recording {tmp_path / 'new.rrd'}: File too large"
+    unwritten = f"pivotctl: error: cannot write the recording {tmp_path / 'new.rrd'}: File too large"
+    assert said == unwritten if command[0] == "rollout" else said.startswith(f"{unwritten}; the run ended ")
     assert tree(tmp_path) == before
+
+
+def test_a_deploy_whose_recording_cannot_be_written_still_reports_its_run(tmp_path):
+    """The run's own end (its outcome, a fault while it ran) is not hidden by the file that failed after it."""
+    result = pivotctl("deploy", str(PAPER / "export"), "--target", "20", "--duration", "1", "--json",
+                      "--record", str(tmp_path / "new.rrd"), file_size=20_000, timeout=120)
+    report = json.loads(result.stdout)
+    assert result.returncode == 2 and report["outcome"] in ("success", "timeout", "dropped")
+    assert report["recording_error"] == f"cannot write the recording {tmp_path / 'new.rrd'}: File too large"
+    assert the_error(result.stderr).endswith(f"; the run ended {report['outcome']}")
+    assert not (tmp_path / "new.rrd").exists()
 
 
 def test_eval_keeps_recordings_of_the_same_cells_unless_forced(tmp_path):

@@ -13,7 +13,7 @@ import pytest
 from typer.testing import CliRunner
 
 from pivotctl.cli import app
-from pivotctl.export import TOLERANCE, check_observations
+from pivotctl.export import TOLERANCE, check_observations, not_an_export
 from pivotctl.policy import PolicyError, load_policy
 from pivotctl.rules import success_band
 
@@ -166,3 +166,31 @@ def test_a_model_that_is_not_onnx_is_refused(copy):
     (copy / "policy.json").write_text(json.dumps(record))
     with pytest.raises(PolicyError, match="not a model onnxruntime can run"):
         load_policy(copy)
+
+
+def test_only_a_folder_that_is_exactly_an_export_is_one_force_may_replace(copy, tmp_path):
+    assert not_an_export(copy) is None
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert not_an_export(empty) is None  # nothing in it to lose
+    (copy / "extra.txt").write_text("mine")
+    assert not_an_export(copy) == "holds files export does not write (extra.txt)"
+    (copy / "extra.txt").unlink()
+    (copy / "NOTE.md").unlink()
+    assert not_an_export(copy) == "lacks NOTE.md of the files an export holds: it is not an export"
+    (copy / "NOTE.md").symlink_to(copy / "policy.json")
+    assert not_an_export(copy) == "holds files export does not write (NOTE.md)"  # a link is not an export's file
+    (copy / "NOTE.md").unlink()
+    (copy / "NOTE.md").write_text("a note")
+    (copy / "policy.json").write_text('{"format": "my-tool/1"}')
+    assert "is not an export's contract (no format 'pivotctl-policy/1')" in not_an_export(copy)
+    (copy / "policy.json").write_text("[" * 100_000)
+    assert "is not an export's contract" in not_an_export(copy)
+    (copy / "policy.json").write_bytes(b" " * (4 * 2**20 + 1))  # past the contract's cap: not parsed
+    assert "is larger than 4 MiB" in not_an_export(copy)
+    (copy / "policy.json").unlink()
+    (copy / "policy.json").symlink_to("/dev/zero")
+    assert not_an_export(copy) == "holds files export does not write (policy.json)"
+    link = tmp_path / "link"
+    link.symlink_to(copy)
+    assert not_an_export(link) == "is not a folder"

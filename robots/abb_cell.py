@@ -38,7 +38,8 @@ class AbbCell(Driver):
 
     A fault raises once where it happens, and what still works goes on, so that the loop can brake: a
     gripper that failed or went silent is left holding its last request (the finger reads where it was
-    last measured) while R streams; a datagram that is not the controller's costs nothing but its count.
+    last measured) while R streams; a datagram that is not the controller's costs nothing but its count (once
+    the controller's first message has come, the kernel discards other senders' before they are read).
     A controller that stopped (:class:`ControllerStopped`) takes no more targets, so every later write and
     wait raises that again. ``part``, the cell's part sensor, is connected with the rest: :meth:`connect`
     waits for its first reading, so that no read of it during the run waits.
@@ -90,7 +91,8 @@ class AbbCell(Driver):
 
     @property
     def ignored_datagrams(self) -> int:
-        """Datagrams on the EGM port ignored: not from the controller, or not an EGM robot message."""
+        """Datagrams on the EGM port read and ignored: not an EGM robot message, or from another sender than the
+        controller before its first message connected the socket to it (the kernel discards any later ones)."""
         return self.arm.endpoint.ignored
 
     def write(self, setpoint: np.ndarray) -> None:

@@ -9,8 +9,11 @@ message came from.
 The messages are abb-robot-client's compiled ones. The socket is this module's own, so that it binds
 where it is told (127.0.0.1 unless a cell says otherwise) and a packet that is not an EGM robot
 message is an :class:`EgmError`, never a crash. The PC's endpoint ignores (and counts) such a packet,
-and any from another address than the controller's, within the bounds of its wait for the controller:
-nothing another program sends can end, hurry or stall a stream, a brake included.
+and any from another address than the controller's, within the bounds of its wait for the controller;
+once the controller's first message has come, its socket is connected to the controller's address, so
+that the kernel itself discards every other sender's datagrams before they take any room in the socket's
+buffer: nothing another program sends, not even a sustained flood, can end, hurry or stall a stream, a
+brake included, nor crowd the controller's messages out.
 """
 
 from __future__ import annotations
@@ -150,9 +153,12 @@ elsewhere costs a bounded share of the cycle, and what is left of it waits in th
 class EgmEndpoint:
     """The PC's side of EGM: receives the controller's messages on ``host:port`` and answers each.
 
-    The first EGM robot message fixes the controller's address. A datagram from any other address, or one
-    that is not an EGM robot message, is ignored and counted in ``ignored``: another program on the network
-    (or a stray sender) must not end a stream, nor cut a brake short. A message from the controller whose
+    The first EGM robot message fixes the controller's address, and the socket is then connected to it: the
+    kernel discards what any other address sends from then on (it is neither read nor counted), so a flood
+    from elsewhere cannot fill the socket's buffer and crowd out the controller's messages. A datagram read
+    that is not from the controller (one that came before the connection) or not an EGM robot message is
+    ignored and counted in ``ignored``: another program on the network (or a stray sender) must not end a
+    stream, nor cut a brake short. A message from the controller whose
     sequence number is not ahead of the newest received (allowing for the wrap at 2**32) is an
     :class:`EgmError`: EGM needs a point-to-point link, and one that reorders or repeats datagrams is not one.
     """
@@ -165,7 +171,8 @@ class EgmEndpoint:
         self.skipped = 0
         """Messages skipped because a newer one was waiting."""
         self.ignored = 0
-        """Datagrams ignored: not from the controller's address, or not an EGM robot message."""
+        """Datagrams read and ignored: not an EGM robot message, or from another address than the controller's
+        (those that came before its first message; the connected socket receives no later ones)."""
 
     @property
     def address(self) -> tuple[str, int]:
@@ -180,7 +187,8 @@ class EgmEndpoint:
         and would keep the PC that many cycles behind the controller from then on. Other datagrams
         neither end the wait early (the cycle keeps the controller's pace) nor prolong it: until a message
         comes the wait ends at ``timeout`` whatever arrives, and after one at most :data:`MAX_READS` more
-        datagrams are read.
+        datagrams are read. An error the connected socket reports (the controller's port was closed, and
+        an answer to it refused) is no message: the wait goes on.
         """
         deadline = time.monotonic() + timeout
         newest, reads, after = None, 0, 0
@@ -198,6 +206,8 @@ class EgmEndpoint:
                 data, sender = self._socket.recvfrom(MAX_PACKET + 1)
             except (TimeoutError, BlockingIOError):
                 return newest
+            except ConnectionRefusedError:  # reported once per refused answer; the next read waits on
+                continue
             feedback = self._take(data, sender)
             if feedback is not None:
                 self.skipped += newest is not None
@@ -217,15 +227,28 @@ class EgmEndpoint:
             return None
         if self._last is not None and not is_ahead(feedback.sequence, self._last):
             raise EgmError(f"EGM messages out of order: sequence {feedback.sequence} came after {self._last}")
-        self._last, self._robot = feedback.sequence, sender
+        self._last = feedback.sequence
+        if self._robot is None:  # the controller's address: from here the kernel discards every other sender's
+            self._socket.connect(sender)
+            self._robot = sender
         return feedback
 
     def send(self, joints: Sequence[float], time_ms: int) -> None:
-        """Answer the controller (at the address of its latest message) with the joint target, degrees."""
+        """Answer the controller (at the address its messages come from) with the joint target, degrees.
+
+        A send that the connected socket fails with the refusal of an earlier answer (the controller's port
+        was closed meanwhile) is tried once more, as that error has then been taken; one refused again is a
+        lost answer, as on an unconnected socket: the controller's silence is what ends the stream.
+        """
         if self._robot is None:
             raise EgmError("no EGM robot message received yet: the controller's address is unknown")
         self._sent += 1
-        self._socket.sendto(encode_sensor(self._sent, time_ms, joints), self._robot)
+        data = encode_sensor(self._sent, time_ms, joints)
+        try:
+            self._socket.send(data)
+        except ConnectionRefusedError:
+            with contextlib.suppress(ConnectionRefusedError):
+                self._socket.send(data)
 
     def close(self) -> None:
         """Stop listening."""

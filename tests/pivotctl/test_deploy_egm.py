@@ -181,14 +181,15 @@ def send_from_another_socket(port: int, datagrams: list[bytes]) -> None:
 
 
 @pytest.mark.parametrize("datagram", [b"\x08\x96\x01garbage", controller_message(0)])
-def test_a_foreign_or_malformed_egm_datagram_mid_run_is_ignored_and_counted(emulate, robot_file, datagram):
+def test_a_foreign_or_malformed_egm_datagram_mid_run_is_discarded(emulate, robot_file, datagram):
     emulator = emulate("--realtime")
     port = tomllib.loads(robot_file.read_text())["egm"]["port"]
     timer = mid_run(robot_file, lambda: send_from_another_socket(port, [datagram]))
     report = emulator.deploy(30.0)
     timer.join()
     assert report["exit_code"] == 0 and report["outcome"] == "success", report
-    assert report["timing"]["ignored_datagrams"] == 1 and "robot stopped" not in emulator.lines[-1]
+    # deploy's socket is connected to the controller: the kernel discarded the datagram, which was never read
+    assert report["timing"]["ignored_datagrams"] == 0 and "robot stopped" not in emulator.lines[-1]
 
 
 @pytest.mark.parametrize(("port", "datagram", "fault"), [
@@ -425,8 +426,100 @@ def test_a_flood_of_foreign_datagrams_during_the_brake_does_not_cut_it_short(tap
     report = finished(deploy[0])
     run = emulator.finish()["runs"][0]
     assert report["outcome"] == "interrupted" and report["faults"] == [], report["faults"]
-    assert 0 < report["timing"]["ignored_datagrams"] <= 200  # read and ignored while braking (the last may come after)
+    assert report["timing"]["ignored_datagrams"] == 0  # discarded by the kernel: deploy's socket is the controller's
     assert_braked_to_rest(report, run, tap)
+
+
+FLOOD = """
+import socket, sys, time
+port, seconds, count = int(sys.argv[1]), float(sys.argv[2]), int(sys.argv[3])
+with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+    sock.bind(("127.0.0.1", 0))
+    print("ready", flush=True)
+    sys.stdin.readline()
+    sent, end = 0, time.monotonic() + seconds
+    while sent < count and time.monotonic() < end:
+        for _ in range(500):
+            try:
+                sock.sendto(b"\\x08\\x01" * 20, ("127.0.0.1", port))
+            except OSError:
+                pass
+        sent += 500
+print(sent, flush=True)
+"""
+
+
+class SustainedFlood:
+    """One socket in a process of its own (so that it holds no lock of this one's) that, once :meth:`start` is
+    called, sends 40-byte datagrams to ``port`` on 127.0.0.1 as fast as it can, for ``seconds`` or ``count``
+    datagrams, whichever ends first."""
+
+    def __init__(self, port: int, seconds: float = 3.0, count: int = 1_500_000) -> None:
+        self.process = subprocess.Popen([sys.executable, "-c", FLOOD, str(port), str(seconds), str(count)],
+                                        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        assert self.process.stdout.readline().strip() == "ready"
+
+    def start(self) -> None:
+        self.process.stdin.write("go\n")
+        self.process.stdin.flush()
+
+    def running(self) -> bool:
+        return self.process.poll() is None
+
+    def sent(self) -> int:
+        """The datagrams sent, once the flood has ended."""
+        stdout, _ = self.process.communicate(timeout=30)
+        return int(stdout)
+
+    def close(self) -> None:
+        if self.process.poll() is None:
+            self.process.kill()
+        self.process.wait(10)
+
+
+def test_a_sustained_flood_of_foreign_datagrams_during_the_brake_does_not_cut_it_short(tapped, cell_ports):
+    deploy: list[subprocess.Popen] = []
+    flood = SustainedFlood(cell_ports["egm"]["port"])
+
+    def terminate_and_flood() -> None:
+        flood.start()
+        time.sleep(0.2)  # the flood fills deploy's socket
+        deploy[0].send_signal(signal.SIGTERM)  # the loop brakes, and meets the flood
+
+    try:
+        emulator, tap, pc_robot = tapped(SPEED / 2, terminate_and_flood)
+        deploy.append(deploy_process(pc_robot))
+        report = finished(deploy[0])
+        run = emulator.finish()["runs"][0]
+        sent = flood.sent()
+    finally:
+        flood.close()
+    print(f"sustained flood during the brake: {sent} datagrams sent, {report['timing']['ignored_datagrams']} ignored, "
+          f"end velocity {run['end_velocity_deg_s']:+.3f} deg/s, stop {run['stop']}")
+    assert sent >= 50_000
+    assert report["outcome"] == "interrupted" and report["faults"] == [], report["faults"]
+    assert_braked_to_rest(report, run, tap)
+
+
+def test_a_sustained_flood_of_foreign_datagrams_mid_run_neither_stalls_nor_stops_it(tapped, cell_ports):
+    flood = SustainedFlood(cell_ports["egm"]["port"])
+    try:
+        emulator, tap, pc_robot = tapped(SPEED / 2, flood.start)
+        report = finished(deploy_process(pc_robot))
+        run = emulator.finish()["runs"][0]
+        sent = flood.sent()
+    finally:
+        flood.close()
+    print(f"sustained flood mid-run: {sent} datagrams sent, {report['timing']['ignored_datagrams']} ignored, "
+          f"{report['timing']['late_cycles']} late cycles, end velocity {run['end_velocity_deg_s']:+.3f} deg/s, "
+          f"stop {run['stop']}")
+    assert sent >= 50_000 and tap.fired is not None  # met mid-motion
+    assert report["exit_code"] == 0 and report["outcome"] == "success" and report["faults"] == [], report
+    for joint in ("R", "finger"):
+        stats = report["setpoints"][joint]
+        for what in ("velocity", "acceleration", "jerk"):
+            assert stats[f"max_{what}"] <= stats[f"limit_{what}"] * (1 + 1e-6), (joint, what, stats)
+    assert run["stop"] is None and abs(run["end_velocity_deg_s"]) <= STILL, run
 
 
 class SilentGripperProxy:

@@ -128,10 +128,12 @@ def test_the_cell_says_the_controllers_silence_and_counts_the_datagrams_it_ignor
     start = driver.connect()
     assert driver.silence == driver.arm.silence == 0.1
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as other:
-        for _ in range(20):
+        for _ in range(20):  # once connected to the controller, the endpoint's socket has the kernel drop these
             other.sendto(b"not egm", driver.arm.endpoint.address)
+        for _ in range(5):  # from the controller's own address: read, ignored and counted
+            controller._socket.sendto(b"not egm", driver.arm.endpoint.address)
         stream(driver, [start.commanded] * 20)
-    assert driver.ignored_datagrams == 20
+    assert driver.ignored_datagrams == 5
 
 
 def test_a_controller_that_stopped_stays_stopped(cell):

@@ -3,6 +3,8 @@
 import dataclasses
 import math
 import socket
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -163,13 +165,15 @@ def test_a_flood_from_another_socket_neither_ends_the_wait_early_nor_hides_the_c
     flood(endpoint, 200)
     begin = time.monotonic()
     assert endpoint.receive(timeout=0.05) is None  # nothing from the controller: the wait is the whole timeout
-    assert 0.05 <= time.monotonic() - begin < 0.5 and endpoint.ignored == 200
+    # the socket is connected to the controller: the kernel discarded the flood, which was never read
+    assert 0.05 <= time.monotonic() - begin < 0.5 and endpoint.ignored == 0
     flood(endpoint, 200)
     controller.sendto(encode_robot(dataclasses.replace(FEEDBACK, sequence=8)), endpoint.address)
-    assert endpoint.receive(timeout=1.0).sequence == 8 and endpoint.ignored == 400  # read through the flood
+    assert endpoint.receive(timeout=1.0).sequence == 8 and endpoint.ignored == 0
 
 
 def test_after_the_controllers_message_a_flood_is_read_a_bounded_batch_per_cycle(link):
+    """A flood that queued up behind the controller's first message, before the socket was connected to it."""
     endpoint, controller = link
     controller.sendto(encode_robot(FEEDBACK), endpoint.address)
     flood(endpoint, 200)
@@ -249,13 +253,44 @@ def test_silence_at_connect_is_one_fault(link):
 def test_a_message_from_another_address_than_the_controllers_is_ignored_and_counted(link):
     endpoint, controller = link
     controller.sendto(encode_robot(FEEDBACK), endpoint.address)
-    assert endpoint.receive(1.0).sequence == FEEDBACK.sequence
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as other:
         other.bind((LOCALHOST, 0))
         other.sendto(encode_robot(dataclasses.replace(FEEDBACK, sequence=8)), endpoint.address)
-        assert endpoint.receive(0.05) is None and endpoint.ignored == 1
+        time.sleep(0.01)
+        assert endpoint.receive(1.0).sequence == FEEDBACK.sequence  # the other's, queued behind it, read and ignored
+        assert endpoint.ignored == 1
+        other.sendto(encode_robot(dataclasses.replace(FEEDBACK, sequence=9)), endpoint.address)
+        assert endpoint.receive(0.05) is None and endpoint.ignored == 1  # one sent after: discarded by the kernel
     endpoint.send([0.0] * 6, 0)  # the answer still goes to the controller
     assert decode_sensor(controller.recvfrom(MAX_PACKET)[0])[0] == 1
+
+
+def test_a_malformed_datagram_from_the_controllers_address_is_still_ignored_and_counted(link):
+    endpoint, controller = link
+    controller.sendto(encode_robot(FEEDBACK), endpoint.address)
+    assert endpoint.receive(1.0).sequence == FEEDBACK.sequence
+    controller.sendto(b"\x08\x96\x01garbage", endpoint.address)
+    controller.sendto(encode_robot(dataclasses.replace(FEEDBACK, sequence=8)), endpoint.address)
+    time.sleep(0.01)
+    assert endpoint.receive(1.0).sequence == 8 and endpoint.ignored == 1
+
+
+def test_a_controller_whose_port_closed_is_silence_and_a_refused_answer_is_sent_again(link):
+    endpoint, controller = link
+    controller.sendto(encode_robot(FEEDBACK), endpoint.address)
+    assert endpoint.receive(1.0).sequence == FEEDBACK.sequence
+    port = controller.getsockname()[1]
+    controller.close()
+    endpoint.send([0.0] * 6, 0)  # refused: the connected socket reports it at its next call
+    time.sleep(0.01)
+    assert endpoint.receive(0.05) is None  # no message, not an error
+    endpoint.send([0.0] * 6, 0)  # refused again
+    time.sleep(0.01)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as again:  # the controller back on its port
+        again.bind((LOCALHOST, port))
+        again.settimeout(1.0)
+        endpoint.send([1.0] * 6, 4)  # fails with the refusal of the last, and is sent again
+        assert decode_sensor(again.recv(MAX_PACKET))[0] == 3
 
 
 def test_a_stream_goes_on_through_a_flood_of_foreign_datagrams(link):
@@ -272,7 +307,8 @@ def test_a_stream_goes_on_through_a_flood_of_foreign_datagrams(link):
                 if k % 40 == 0:
                     stream(arm, 5, 0.1 * k / 200)
         stream(arm, 50, 0.1)
-        assert endpoint.ignored == 200 and arm.measured() == pytest.approx(0.1)
+        # the socket was connected to the controller at its first message: the kernel discarded the flood
+        assert endpoint.ignored == 0 and arm.measured() == pytest.approx(0.1)
     finally:
         controller.stop()
 
@@ -298,3 +334,79 @@ def test_a_controller_whose_egm_motion_stopped_is_a_fault(link):
     controller.sendto(encode_robot(ended), endpoint.address)
     with pytest.raises(ControllerStopped, match="EGM motion has stopped"):
         EgmArm(endpoint).connect(timeout=1.0)
+
+
+FLOOD = """
+import socket, sys, time
+port, seconds, count = int(sys.argv[1]), float(sys.argv[2]), int(sys.argv[3])
+with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+    sock.bind(("127.0.0.1", 0))
+    print("ready", flush=True)
+    sys.stdin.readline()
+    sent, end = 0, time.monotonic() + seconds
+    while sent < count and time.monotonic() < end:
+        for _ in range(500):
+            try:
+                sock.sendto(b"\\x08\\x01" * 20, ("127.0.0.1", port))
+            except OSError:
+                pass
+        sent += 500
+print(sent, flush=True)
+"""
+
+
+class SustainedFlood:
+    """One socket in a process of its own (so that it holds no lock of this one's) that, once :meth:`start` is
+    called, sends 40-byte datagrams to ``port`` on 127.0.0.1 as fast as it can, for ``seconds`` or ``count``
+    datagrams, whichever ends first."""
+
+    def __init__(self, port: int, seconds: float = 2.0, count: int = 1_000_000) -> None:
+        self.process = subprocess.Popen([sys.executable, "-c", FLOOD, str(port), str(seconds), str(count)],
+                                        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        assert self.process.stdout.readline().strip() == "ready"
+
+    def start(self) -> None:
+        self.process.stdin.write("go\n")
+        self.process.stdin.flush()
+
+    def running(self) -> bool:
+        return self.process.poll() is None
+
+    def sent(self) -> int:
+        """The datagrams sent, once the flood has ended."""
+        stdout, _ = self.process.communicate(timeout=30)
+        return int(stdout)
+
+    def close(self) -> None:
+        if self.process.poll() is None:
+            self.process.kill()
+        self.process.wait(10)
+
+
+def test_a_stream_goes_on_through_a_sustained_flood_at_the_controllers_pace(link):
+    endpoint, _ = link
+    controller = Controller(endpoint.address)
+    controller.start()
+    arm = EgmArm(endpoint)
+    try:
+        arm.connect(timeout=2.0)
+        flood = SustainedFlood(endpoint.address[1])
+        flood.start()
+        try:
+            cycles = 0
+            while flood.running() and cycles < 1000:  # 4 s of cycles at most
+                stream(arm, 1, 0.1 * min(cycles, 250) / 250)
+                cycles += 1
+            sent = flood.sent()
+        finally:
+            flood.close()
+        stream(arm, 25, 0.1)
+        print(f"sustained flood: {sent} datagrams sent over {cycles} cycles, {endpoint.ignored} ignored, "
+              f"{arm.lost} lost")
+        assert sent >= 50_000 and cycles >= 100  # a flood, and a stream through it
+        # no ControllerStopped: the kernel discarded the flood, which never crowded the controller out of the socket
+        # (unfixed, 100 ms without a message came within the first half second); the core the flood keeps busy
+        # costs a few late cycles, as any busy process does (0 to 12 in 500 measured, 6 to 29 with the flood)
+        assert arm.lost < cycles // 10 and endpoint.ignored == 0 and arm.measured() == pytest.approx(0.1)
+    finally:
+        controller.stop()

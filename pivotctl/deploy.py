@@ -27,12 +27,15 @@ keep SIGINT and SIGTERM from ending the run. Before every write, while braking t
 wall time since its last write against the driver's :attr:`~pivotctl.robots.driver.Driver.silence`: a
 loop that ran later than that (the process stopped, the machine stalled) has been silent long enough
 for the controller to stop the robot itself, so it streams no motion after the gap, not even a brake:
-it stops the driver and the report says why.
+it stops the driver and the report says why. On the wall clock the loop and the policy's worker keep to
+the core the loop runs on, for the run's length: handing an observation over is then a switch between two
+threads of one core, not the wake-up of an idle core.
 """
 
 from __future__ import annotations
 
 import math
+import os
 import signal
 import sys
 import threading
@@ -300,10 +303,11 @@ class DeployLoop:
         """Pivot to ``target`` (deg) within ``duration`` seconds; whatever fails inside is a fault in the report."""
         self.sent, self._steps, self._error, self._where, self._brake_notes = [], 0, None, "driver", []
         self._last_write, self._stalled, self.late_actions = None, False, 0
-        self._inference = inference = DeadlineCall(self.policy, self.deadline, self.cancel, what="action")
         faults: list[str] = []
         switch = sys.getswitchinterval()
         sys.setswitchinterval(min(switch, SWITCH_INTERVAL_CYCLES * self.limits.period))
+        pinned = _pin_to_this_core() if self.driver.silence is not None else None
+        self._inference = inference = DeadlineCall(self.policy, self.deadline, self.cancel, what="action")
         try:
             with _StopSignals() as signals:
                 try:
@@ -319,6 +323,8 @@ class DeployLoop:
                 faults += self._brake_and_stop(faults)
         finally:
             sys.setswitchinterval(switch)
+            if pinned is not None:
+                os.sched_setaffinity(0, pinned)
             if inference.busy:  # a call the run ended during (a fault, a signal): nothing will wait for it
                 inference.abandon()
             inference.close()  # its thread ends now, or when a call past its deadline returns
@@ -559,6 +565,20 @@ class DeployLoop:
         if self.smoother.rejected:
             notes.append(f"{self.smoother.rejected} non-finite targets rejected")
         return notes
+
+
+def _pin_to_this_core() -> set[int] | None:
+    """Keep the calling thread, and the threads it starts from now on (the policy's worker), on the core it
+    runs on now; the cores it had before, to restore, or None where that cannot be done. On the wall clock
+    the loop hands each observation to the worker and waits for its action: on one core that hand-off is
+    a switch between two threads, on two it wakes an idle core first, which costs more than the policy."""
+    try:
+        before = os.sched_getaffinity(0)
+        core = int(Path("/proc/thread-self/stat").read_text().rsplit(")", 1)[1].split()[36])
+        os.sched_setaffinity(0, {core})
+    except (OSError, ValueError, IndexError, AttributeError):  # not Linux, or a core this thread may not use
+        return None
+    return before
 
 
 def _peak(values: np.ndarray) -> float:

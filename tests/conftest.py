@@ -13,6 +13,8 @@ from __future__ import annotations
 import dataclasses
 import os
 import socket
+import subprocess
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -135,3 +137,56 @@ def cell_ports() -> dict[str, dict[str, int]]:
     """A robot file's connection tables on free 127.0.0.1 ports: EGM and the part stream (UDP), the gripper (TCP)."""
     return {"egm": {"port": _free_port(socket.SOCK_DGRAM)}, "gripper": {"port": _free_port(socket.SOCK_STREAM)},
             "part_sensor": {"port": _free_port(socket.SOCK_DGRAM)}}
+
+
+FLOOD = """
+import socket, sys, time
+port, seconds, count = int(sys.argv[1]), float(sys.argv[2]), int(sys.argv[3])
+with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+    sock.bind(("127.0.0.1", 0))
+    print("ready", flush=True)
+    sys.stdin.readline()
+    sent, end = 0, time.monotonic() + seconds
+    while sent < count and time.monotonic() < end:
+        for _ in range(500):
+            try:
+                sock.sendto(b"\\x08\\x01" * 20, ("127.0.0.1", port))
+            except OSError:
+                pass
+        sent += 500
+print(sent, flush=True)
+"""
+
+
+class SustainedFlood:
+    """One socket in a process of its own (so that it holds no lock of this one's) that, once :meth:`start` is
+    called, sends 40-byte datagrams to ``port`` on 127.0.0.1 as fast as it can, for ``seconds`` or ``count``
+    datagrams, whichever ends first."""
+
+    def __init__(self, port: int, seconds: float = 3.0, count: int = 1_500_000) -> None:
+        self.process = subprocess.Popen([sys.executable, "-c", FLOOD, str(port), str(seconds), str(count)],
+                                        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        assert self.process.stdout.readline().strip() == "ready"
+
+    def start(self) -> None:
+        self.process.stdin.write("go\n")
+        self.process.stdin.flush()
+
+    def running(self) -> bool:
+        return self.process.poll() is None
+
+    def sent(self) -> int:
+        """The datagrams sent, once the flood has ended."""
+        stdout, _ = self.process.communicate(timeout=30)
+        return int(stdout)
+
+    def close(self) -> None:
+        if self.process.poll() is None:
+            self.process.kill()
+        self.process.wait(10)
+
+
+@pytest.fixture
+def sustained_flood() -> type[SustainedFlood]:
+    """What floods a port on 127.0.0.1 from a process of its own (the test closes it)."""
+    return SustainedFlood

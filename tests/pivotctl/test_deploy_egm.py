@@ -430,56 +430,10 @@ def test_a_flood_of_foreign_datagrams_during_the_brake_does_not_cut_it_short(tap
     assert_braked_to_rest(report, run, tap)
 
 
-FLOOD = """
-import socket, sys, time
-port, seconds, count = int(sys.argv[1]), float(sys.argv[2]), int(sys.argv[3])
-with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-    sock.bind(("127.0.0.1", 0))
-    print("ready", flush=True)
-    sys.stdin.readline()
-    sent, end = 0, time.monotonic() + seconds
-    while sent < count and time.monotonic() < end:
-        for _ in range(500):
-            try:
-                sock.sendto(b"\\x08\\x01" * 20, ("127.0.0.1", port))
-            except OSError:
-                pass
-        sent += 500
-print(sent, flush=True)
-"""
-
-
-class SustainedFlood:
-    """One socket in a process of its own (so that it holds no lock of this one's) that, once :meth:`start` is
-    called, sends 40-byte datagrams to ``port`` on 127.0.0.1 as fast as it can, for ``seconds`` or ``count``
-    datagrams, whichever ends first."""
-
-    def __init__(self, port: int, seconds: float = 3.0, count: int = 1_500_000) -> None:
-        self.process = subprocess.Popen([sys.executable, "-c", FLOOD, str(port), str(seconds), str(count)],
-                                        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
-        assert self.process.stdout.readline().strip() == "ready"
-
-    def start(self) -> None:
-        self.process.stdin.write("go\n")
-        self.process.stdin.flush()
-
-    def running(self) -> bool:
-        return self.process.poll() is None
-
-    def sent(self) -> int:
-        """The datagrams sent, once the flood has ended."""
-        stdout, _ = self.process.communicate(timeout=30)
-        return int(stdout)
-
-    def close(self) -> None:
-        if self.process.poll() is None:
-            self.process.kill()
-        self.process.wait(10)
-
-
-def test_a_sustained_flood_of_foreign_datagrams_during_the_brake_does_not_cut_it_short(tapped, cell_ports):
+def test_a_sustained_flood_of_foreign_datagrams_during_the_brake_does_not_cut_it_short(tapped, cell_ports,
+                                                                                        sustained_flood):
     deploy: list[subprocess.Popen] = []
-    flood = SustainedFlood(cell_ports["egm"]["port"])
+    flood = sustained_flood(cell_ports["egm"]["port"])
 
     def terminate_and_flood() -> None:
         flood.start()
@@ -501,8 +455,8 @@ def test_a_sustained_flood_of_foreign_datagrams_during_the_brake_does_not_cut_it
     assert_braked_to_rest(report, run, tap)
 
 
-def test_a_sustained_flood_of_foreign_datagrams_mid_run_neither_stalls_nor_stops_it(tapped, cell_ports):
-    flood = SustainedFlood(cell_ports["egm"]["port"])
+def test_a_sustained_flood_of_foreign_datagrams_mid_run_neither_stalls_nor_stops_it(tapped, cell_ports, sustained_flood):
+    flood = sustained_flood(cell_ports["egm"]["port"])
     try:
         emulator, tap, pc_robot = tapped(SPEED / 2, flood.start)
         report = finished(deploy_process(pc_robot))

@@ -3,8 +3,6 @@
 import dataclasses
 import math
 import socket
-import subprocess
-import sys
 import time
 
 import numpy as np
@@ -336,61 +334,14 @@ def test_a_controller_whose_egm_motion_stopped_is_a_fault(link):
         EgmArm(endpoint).connect(timeout=1.0)
 
 
-FLOOD = """
-import socket, sys, time
-port, seconds, count = int(sys.argv[1]), float(sys.argv[2]), int(sys.argv[3])
-with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-    sock.bind(("127.0.0.1", 0))
-    print("ready", flush=True)
-    sys.stdin.readline()
-    sent, end = 0, time.monotonic() + seconds
-    while sent < count and time.monotonic() < end:
-        for _ in range(500):
-            try:
-                sock.sendto(b"\\x08\\x01" * 20, ("127.0.0.1", port))
-            except OSError:
-                pass
-        sent += 500
-print(sent, flush=True)
-"""
-
-
-class SustainedFlood:
-    """One socket in a process of its own (so that it holds no lock of this one's) that, once :meth:`start` is
-    called, sends 40-byte datagrams to ``port`` on 127.0.0.1 as fast as it can, for ``seconds`` or ``count``
-    datagrams, whichever ends first."""
-
-    def __init__(self, port: int, seconds: float = 2.0, count: int = 1_000_000) -> None:
-        self.process = subprocess.Popen([sys.executable, "-c", FLOOD, str(port), str(seconds), str(count)],
-                                        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
-        assert self.process.stdout.readline().strip() == "ready"
-
-    def start(self) -> None:
-        self.process.stdin.write("go\n")
-        self.process.stdin.flush()
-
-    def running(self) -> bool:
-        return self.process.poll() is None
-
-    def sent(self) -> int:
-        """The datagrams sent, once the flood has ended."""
-        stdout, _ = self.process.communicate(timeout=30)
-        return int(stdout)
-
-    def close(self) -> None:
-        if self.process.poll() is None:
-            self.process.kill()
-        self.process.wait(10)
-
-
-def test_a_stream_goes_on_through_a_sustained_flood_at_the_controllers_pace(link):
+def test_a_stream_goes_on_through_a_sustained_flood_at_the_controllers_pace(link, sustained_flood):
     endpoint, _ = link
     controller = Controller(endpoint.address)
     controller.start()
     arm = EgmArm(endpoint)
     try:
         arm.connect(timeout=2.0)
-        flood = SustainedFlood(endpoint.address[1])
+        flood = sustained_flood(endpoint.address[1], seconds=2.0, count=1_000_000)
         flood.start()
         try:
             cycles = 0

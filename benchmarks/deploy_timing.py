@@ -129,7 +129,7 @@ def main() -> None:
         for way, call in ways.items():  # in turn, so both see the same machine
             deploy.DeadlineCall = call
             loop, robot = mock_deploy(policy, spec.part, MockSetup(realtime=True, watchdog=WATCHDOG, seed=i))
-            report = loop.run(target, args.duration)
+            report = loop.run(target, args.duration, one_core=True)  # as pivotctl deploy runs it
             robot.close()
             limits = loop.limits
             cycle, policy_cycles = per_cycle(loop)

@@ -27,9 +27,9 @@ keep SIGINT and SIGTERM from ending the run. Before every write, while braking t
 wall time since its last write against the driver's :attr:`~pivotctl.robots.driver.Driver.silence`: a
 loop that ran later than that (the process stopped, the machine stalled) has been silent long enough
 for the controller to stop the robot itself, so it streams no motion after the gap, not even a brake:
-it stops the driver and the report says why. On the wall clock the loop and the policy's worker keep to
-the core the loop runs on, for the run's length: handing an observation over is then a switch between two
-threads of one core, not the wake-up of an idle core.
+it stops the driver and the report says why. ``pivotctl deploy`` keeps the loop and the policy's worker
+on the core the loop runs on, on the wall clock (``DeployLoop.run(one_core=True)``): handing an
+observation over is then a switch between two threads of one core, not the wake-up of an idle core.
 """
 
 from __future__ import annotations
@@ -67,6 +67,9 @@ BRAKE_TIME = 2.0
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT)
 """The signals that end a run, and that the brake defers: Ctrl-C, a kill, a closed terminal or ssh session,
 and Ctrl-\\ (whose default, a core dump, would leave the arm to the controller's silence)."""
+REST_HOLD = 0.02
+"""How long the stream holds the setpoint it came to rest at before the driver is stopped, s: a controller that
+lost the brake's last datagram or two (EGM over UDP) still sees the stream end at rest, not moving."""
 POLICY_DEADLINE_SILENCE = 0.5
 """The longest wait for the policy's action on a robot that runs on the wall clock, as a share of the
 driver's silence: the time scale on which the controller itself gives up on a PC. The stream goes on
@@ -299,14 +302,19 @@ class DeployLoop:
         deadline to return."""
         return self._inference is None or self._inference.settle(timeout)
 
-    def run(self, target: float, duration: float) -> DeployReport:
-        """Pivot to ``target`` (deg) within ``duration`` seconds; whatever fails inside is a fault in the report."""
+    def run(self, target: float, duration: float, one_core: bool = False) -> DeployReport:
+        """Pivot to ``target`` (deg) within ``duration`` seconds; whatever fails inside is a fault in the report.
+
+        With ``one_core``, on the wall clock, the loop and the threads it starts keep to the core it runs on
+        for the run (:func:`_pin_to_this_core`). A command whose process is the run's asks for it: threads that a
+        library starts meanwhile (torch's pool, say) keep that core after the run, which a longer-lived process
+        (a test session) would not want."""
         self.sent, self._steps, self._error, self._where, self._brake_notes = [], 0, None, "driver", []
         self._last_write, self._stalled, self.late_actions = None, False, 0
         faults: list[str] = []
         switch = sys.getswitchinterval()
         sys.setswitchinterval(min(switch, SWITCH_INTERVAL_CYCLES * self.limits.period))
-        pinned = _pin_to_this_core() if self.driver.silence is not None else None
+        pinned = _pin_to_this_core() if one_core and self.driver.silence is not None else None
         self._inference = inference = DeadlineCall(self.policy, self.deadline, self.cancel, what="action")
         try:
             with _StopSignals() as signals:
@@ -481,8 +489,12 @@ class DeployLoop:
             if self._stalled:
                 self._brake_notes.append("no brake streamed: the loop ran past the robot's silence, so the controller "
                                          "stops the robot itself; the driver was stopped")
-            elif self.smoother is not None and self.sent and not self._brake(self.smoother, cycles):
-                faults.append(f"brake: not at rest after {BRAKE_TIME:g} s; the driver's stop holds the robot")
+            elif self.smoother is not None and self.sent:
+                if not self._brake(self.smoother, cycles):
+                    faults.append(f"brake: not at rest after {BRAKE_TIME:g} s; the driver's stop holds the robot")
+                elif len(self.sent) > 1:  # a stream that moved and came to rest ends on that setpoint, held
+                    for _ in range(math.ceil(REST_HOLD / self.limits.period - 1e-9)):
+                        self._send(self.sent[-1])
         except Exception as exc:  # the driver failed while braking: all that is left is to stop it
             reason = f"{self._where}: {describe(exc)}"
             faults += [] if reason in known else [f"brake: {reason}"]

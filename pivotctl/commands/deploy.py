@@ -119,7 +119,7 @@ def deploy(
     unwritten = None  # why the recording could not be written (the arm at rest by then, no partial file left)
     try:
         try:
-            report = loop.run(target, duration or cell.task.max_steps * cell.sim.control_dt)
+            report = loop.run(target, duration or cell.task.max_steps * cell.sim.control_dt, one_core=True)
         finally:
             close()
             if recording:

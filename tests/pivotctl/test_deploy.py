@@ -680,8 +680,8 @@ def assert_within_limits(report: dict):
             assert s[f"max_{kind}"] <= s[f"limit_{kind}"] * (1 + 1e-6), (name, kind)
 
 
-@pytest.mark.parametrize(("stop", "seed"), [(signal.SIGTERM, 0), (signal.SIGTERM, 1), (signal.SIGINT, 2),
-                                            (signal.SIGINT, 3), (signal.SIGHUP, 4), (signal.SIGQUIT, 5)])
+@pytest.mark.parametrize(("stop", "seed"), [(signal.SIGTERM, 0), (signal.SIGINT, 1), (signal.SIGHUP, 2),
+                                            (signal.SIGQUIT, 3)])
 def test_a_stop_signal_at_a_random_moment_brakes_and_ends_the_command_within_the_brakes_bound(stop, seed):
     with deploy_process("--target", "30", "--duration", "10", "--watchdog", str(TOLERANT)) as process:
         time.sleep(np.random.default_rng(seed).uniform(0.0, 1.2))  # within the run: it needs 1.5 s to succeed

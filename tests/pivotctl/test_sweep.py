@@ -232,7 +232,9 @@ def test_the_table_gives_success_per_part_and_no_spread_for_single_runs():
     assert len(rows) == 4 and all(row.split("│")[7].strip() == "-" for row in rows)  # the std column
 
 
-def test_a_sweep_shows_its_progress_on_stderr_and_none_with_json():
+def test_a_sweep_shows_its_progress_on_a_terminal_and_none_on_a_log_or_with_json(monkeypatch):
+    assert "2/2" not in invoke(*SCRIPTED_EVAL).stderr  # a log: rich would print the finished bar, a line before any error
+    monkeypatch.setenv("TTY_COMPATIBLE", "1")  # rich's word that stderr is a terminal
     shown = invoke(*SCRIPTED_EVAL)
     assert "cells" in shown.stderr and "2/2" in shown.stderr
     assert "2/2" not in invoke(*SCRIPTED_EVAL, "--json").stderr

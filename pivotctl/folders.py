@@ -26,13 +26,30 @@ def temporary(path: Path) -> Path:
     return path.with_name(f"{path.stem}{TEMPORARY}{path.suffix}")
 
 
+def _unused_temporary(path: Path) -> Path:
+    """:func:`temporary` of ``path``, or, where something is already there (a file of the user's own of that
+    name), one with this process's id and a count added: a write never goes over what it did not make."""
+    tmp, count = temporary(path), 0
+    while os.path.lexists(tmp):
+        count += 1
+        tmp = path.with_name(f"{path.stem}{TEMPORARY}.{os.getpid()}.{count}{path.suffix}")
+    return tmp
+
+
+def with_temporaries(names: Iterable[str]) -> tuple[str, ...]:
+    """``names`` and the names :func:`atomic_write` first writes them under: what a command that writes
+    ``names`` may find of its own in a folder."""
+    names = tuple(names)
+    return names + tuple(temporary(Path(name)).name for name in names)
+
+
 def atomic_write(path: Path, write: Callable[[Path], Any]) -> None:
     """Call ``write`` on a temporary path beside ``path``, then move the result into place.
 
     A reader sees the old file or the new one, never part of one; a failed ``write`` (a full disk
     among others) leaves nothing.
     """
-    tmp = temporary(path)
+    tmp = _unused_temporary(path)
     try:
         write(tmp)
         tmp.replace(path)
@@ -43,16 +60,17 @@ def atomic_write(path: Path, write: Callable[[Path], Any]) -> None:
 def atomic_writes(writes: dict[Path, Callable[[Path], Any]]) -> None:
     """Write every file of ``writes`` as :func:`atomic_write` does, all before any is moved into place:
     one that cannot be written (a full disk) leaves every final name as it was."""
+    temporaries = {path: _unused_temporary(path) for path in writes}
     done: list[Path] = []
     try:
         for path, write in writes.items():
-            write(temporary(path))
+            write(temporaries[path])
             done.append(path)
         for path in done:
-            temporary(path).replace(path)
+            temporaries[path].replace(path)
     finally:
-        for path in writes:
-            temporary(path).unlink(missing_ok=True)
+        for tmp in temporaries.values():
+            tmp.unlink(missing_ok=True)
 
 
 class Changed(Exception):

@@ -413,3 +413,12 @@ def test_a_record_path_that_is_not_a_regular_file_is_refused(tmp_path, command):
     assert result.exit_code == 2
     assert the_error(result.stderr) == f"pivotctl: error: --record {tmp_path / 'full.rrd'} is not a regular file"
     assert [p.name for p in tmp_path.iterdir()] == ["full.rrd"] and (tmp_path / "full.rrd").is_symlink()
+
+
+def test_a_file_of_the_users_own_with_a_temporary_name_is_never_written_over(tmp_path):
+    """Files are written beside their place first; where the name chosen for that is taken, another is."""
+    (tmp_path / "new.tmp.rrd").write_text("mine")
+    result = runner.invoke(app, ["rollout", "--target", "20", "--record", str(tmp_path / "new.rrd")])
+    assert result.exit_code == 0, result.output
+    assert (tmp_path / "new.tmp.rrd").read_text() == "mine"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["new.rrd", "new.tmp.rrd"]

@@ -74,9 +74,13 @@ class DeadlineCall:
         self.submit(argument)
         ready, value = self.result(self.deadline)
         if not ready:
-            self.abandon()
-            raise DeadlineMissed(f"no {self.what} within {self.deadline * 1e3:g} ms")
+            raise self.expire()
         return value
+
+    def expire(self) -> DeadlineMissed:
+        """Give up on the call in flight, its deadline passed (:meth:`abandon`); the error to raise for it."""
+        self.abandon()
+        return DeadlineMissed(f"no {self.what} within {self.deadline * 1e3:g} ms")
 
     def submit(self, argument: Any) -> None:
         """Start the function on ``argument`` in the worker; :meth:`result` gives what it returns."""

@@ -49,7 +49,7 @@ import numpy as np
 
 from pivotctl import rules
 from pivotctl.backends.base import State
-from pivotctl.deadline import DeadlineCall, DeadlineMissed
+from pivotctl.deadline import DeadlineCall
 from pivotctl.policy import LearnedPolicy, PolicyError
 from pivotctl.recording import Pose, RolloutTrace
 from pivotctl.robots.cell import CellJoints
@@ -262,9 +262,10 @@ class DeployLoop:
                  part_pose: Callable[[], Pose] | None = None, part: Part | None = None, deadline: float | None = None,
                  cancel: Callable[[], None] | None = None) -> None:
         self.policy, self.observation, self.scene, self.part = policy, observation, scene, part
+        self._silence = driver.silence
+        """The driver's silence (fixed for a driver), read once: the cycle checks it before every write."""
         if deadline is None:
-            silence = driver.silence
-            deadline = LOCKSTEP_DEADLINE if silence is None else POLICY_DEADLINE_SILENCE * silence
+            deadline = LOCKSTEP_DEADLINE if self._silence is None else POLICY_DEADLINE_SILENCE * self._silence
         self.deadline = deadline
         self.cancel = cancel
         self._inference: DeadlineCall | None = None
@@ -314,7 +315,7 @@ class DeployLoop:
         faults: list[str] = []
         switch = sys.getswitchinterval()
         sys.setswitchinterval(min(switch, SWITCH_INTERVAL_CYCLES * self.limits.period))
-        pinned = _pin_to_this_core() if one_core and self.driver.silence is not None else None
+        pinned = _pin_to_this_core() if one_core and self._silence is not None else None
         self._inference = inference = DeadlineCall(self.policy, self.deadline, self.cancel, what="action")
         try:
             with _StopSignals() as signals:
@@ -427,12 +428,11 @@ class DeployLoop:
             raise ReadingError(f"the observation {obs.tolist()} is not finite")
         self._where = "policy"
         inference.submit(obs)
-        wait = self.deadline if self.driver.silence is None else ACTION_WAIT_CYCLES * self.limits.period
+        wait = self.deadline if self._silence is None else ACTION_WAIT_CYCLES * self.limits.period
         streamed, delay = 0, None
         while not (answer := inference.result(wait))[0]:
-            if time.perf_counter() - begin >= self.deadline or self.driver.silence is None:
-                inference.abandon()
-                raise DeadlineMissed(f"no action within {self.deadline * 1e3:g} ms")
+            if time.perf_counter() - begin >= self.deadline or self._silence is None:
+                raise inference.expire()
             delay = time.perf_counter() - begin if delay is None else delay
             self._cycle()  # the stream goes on toward the last target while the policy computes
             self._where, streamed = "policy", streamed + 1
@@ -465,7 +465,7 @@ class DeployLoop:
 
     def _write(self, setpoint: np.ndarray) -> None:
         """Send ``setpoint``, unless the loop has been silent past the driver's silence (:class:`Stall`)."""
-        now, silence = time.monotonic(), self.driver.silence
+        now, silence = time.monotonic(), self._silence
         if silence is not None and self._last_write is not None and now - self._last_write > silence:
             self._where, self._stalled = "loop", True
             raise Stall(f"the loop ran {(now - self._last_write) * 1e3:.0f} ms late, past the robot's "

@@ -31,7 +31,6 @@ import hashlib
 import json
 import logging
 import os
-import re
 import shutil
 import stat
 import tempfile
@@ -103,9 +102,7 @@ def not_an_export(folder: Path) -> str | None:
 def export_lock(out: Path) -> runs.RunLock:
     """The lock that the one export writing ``out`` holds: :class:`pivotctl.runs.RunLock` on
     ``.NAME.lock`` beside it (its folder must exist), removed by its holder before it is released."""
-    lock = runs.RunLock(out.parent)
-    lock.path = out.parent / f".{out.name}.lock"
-    return lock
+    return runs.RunLock(out.parent, f".{out.name}.lock")
 
 
 def check_observations(size: int, count: int = CHECK_OBSERVATIONS, seed: int = 0) -> np.ndarray:
@@ -140,19 +137,19 @@ def export_policy(policy: LearnedPolicy, out: Path, force: bool = False) -> dict
         remove_made(made)
         raise ExportError(f"cannot write to {out.parent}: {exc.strerror or exc}") from None
     lock = export_lock(out)
+    made_lock = not os.path.lexists(lock.path)
     try:
         with lock:
             try:
                 return _export_locked(policy, out, force, evaluation)
             finally:
-                with contextlib.suppress(OSError):  # removed while held: a waiter that opened it locks it again
-                    lock.path.unlink()
-    except runs.RunError as exc:
-        if "is in use" not in str(exc):
-            raise
-        holder = re.search(r"process (\d+)", str(exc))
-        raise ExportError(f"--out {out} is being written by another export ({holder[0] if holder else 'another process'} "
-                          f"holds {lock.path}); nothing exported") from None
+                if made_lock or lock.took_over is not None:  # ours, or a killed export's: never a file of the user's
+                    with contextlib.suppress(OSError):  # removed while held: a waiter that opened it locks it again
+                        lock.path.unlink()
+    except runs.LockBusy as exc:
+        holder = "another process" if exc.holder is None else f"process {exc.holder}"
+        raise ExportError(f"--out {out} is being written by another export ({holder} holds {lock.path}); "
+                          "nothing exported") from None
     finally:
         remove_made(made)  # each only if empty: after a successful export, out.parent holds it
 
@@ -280,12 +277,12 @@ def _evaluation(run_dir: Path) -> dict[str, Any] | None:
     """
     found: dict[str, Any] = {}
     log = run_dir / runs.EVALUATIONS
-    if log.exists() or log.is_symlink():
+    if os.path.lexists(log):
         header, *rows = runs.log_rows(log)
         if rows:
             found["latest_periodic"] = {k: _number(v) for k, v in zip(header, rows[-1], strict=True)}
     path = run_dir / SUMMARY
-    if path.exists() or path.is_symlink():
+    if os.path.lexists(path):
         summary = files.read_json(path, caps.EVALUATION_LOG_BYTES_MAX, "evaluation summary", ExportError)
         if not isinstance(summary, dict):
             raise ExportError(f"{path} is not an evaluation summary (a JSON object)")

@@ -40,7 +40,7 @@ from pivotctl import backends, caps, files, rules
 from pivotctl.backends import ACTUATORS
 from pivotctl.env import PivotEnv
 from pivotctl.errors import InputError
-from pivotctl.folders import atomic_write, temporary
+from pivotctl.folders import atomic_write, with_temporaries
 from pivotctl.presets import TrainConfig
 from pivotctl.robots.limits import LimitsError, cell_limits
 from pivotctl.scene import Scene, SceneError, scene_from_dict
@@ -78,6 +78,14 @@ _VERSIONED = ("mujoco", "gymnasium", "stable-baselines3", "torch", "numpy")
 
 class RunError(InputError):
     """A folder or file that is not a usable pivotctl run."""
+
+
+class LockBusy(RunError):
+    """Another process holds the folder's lock (:class:`RunLock`): ``holder`` is its PID, where the lock says it."""
+
+    def __init__(self, message: str, holder: int | None) -> None:
+        super().__init__(message)
+        self.holder = holder
 
 
 @dataclass(frozen=True)
@@ -179,7 +187,7 @@ def check_logs(run_dir: Path) -> None:
     and its evaluations rank (:func:`best_score`): what resuming the run reads of them."""
     for name in LOGS:
         path = Path(run_dir) / name
-        if path.exists() or path.is_symlink():
+        if os.path.lexists(path):
             for _ in log_rows(path):
                 pass
     best_score(run_dir)
@@ -189,7 +197,7 @@ def best_score(run_dir: Path) -> tuple[float, float] | None:
     """The best (success rate, minus mean absolute error) of the run's logged evaluations, None if none
     is logged (a resumed run keeps its ``best.zip`` unless an evaluation beats this)."""
     path = Path(run_dir) / EVALUATIONS
-    if not (path.exists() or path.is_symlink()):
+    if not os.path.lexists(path):
         return None
     header, *rows = log_rows(path)
     if not set(SCORE_COLUMNS) <= set(header):
@@ -203,7 +211,7 @@ def best_score(run_dir: Path) -> tuple[float, float] | None:
 
 def truncate_log(path: Path, max_step: int) -> None:
     """Drop the rows of the CSV log at ``path`` whose step is past ``max_step``."""
-    if not (path.exists() or path.is_symlink()):
+    if not os.path.lexists(path):
         return
     rows = log_rows(path)
     kept, dropped = [next(rows)], 0
@@ -222,7 +230,7 @@ def truncate_log(path: Path, max_step: int) -> None:
 def read_run_file(run_dir: Path) -> dict[str, Any]:
     """The run file of ``run_dir``; :class:`RunError` if the folder is not a run."""
     path = Path(run_dir) / RUN_FILE
-    if not (path.exists() or path.is_symlink()):
+    if not os.path.lexists(path):
         raise RunError(f"{run_dir} is not a pivotctl run (no {RUN_FILE})")
     data = files.read_json(path, caps.RUN_FILE_BYTES_MAX, "run file", RunError)
     if not isinstance(data, dict) or data.get("format") != FORMAT:
@@ -332,7 +340,7 @@ def check_writable(run_dir: Path) -> None:
 
 def written_names() -> tuple[str, ...]:
     """Every name training writes in a run folder: :data:`ARTIFACTS` and their temporary names (not the lock)."""
-    return ARTIFACTS + tuple(temporary(Path(name)).name for name in ARTIFACTS)
+    return with_temporaries(ARTIFACTS)
 
 
 def clear(run_dir: Path) -> None:
@@ -357,8 +365,8 @@ class RunLock:
     manager; the folder must exist.
     """
 
-    def __init__(self, run_dir: Path) -> None:
-        self.path = Path(run_dir) / LOCK
+    def __init__(self, run_dir: Path, name: str = LOCK) -> None:
+        self.path = Path(run_dir) / name
         self.took_over: int | None = None
         """The PID in a lock file whose process ended without releasing it, if any."""
         self._fd: int | None = None
@@ -372,7 +380,8 @@ class RunLock:
                 holder = self._pid(fd)
                 os.close(fd)
                 who = f"process {holder}" if holder is not None else "another process"
-                raise RunError(f"{self.path.parent} is in use: {who} is writing to it (holding {self.path})") from None
+                raise LockBusy(f"{self.path.parent} is in use: {who} is writing to it (holding {self.path})",
+                               holder) from None
             if self._current(fd):
                 break
             os.close(fd)  # its holder removed it after we opened it: lock the file now at the path

@@ -33,7 +33,7 @@ from google.protobuf.message import DecodeError
 
 from pivotctl.robots.connections import EGM_PORT, LOCALHOST, MAX_AXES
 from pivotctl.robots.driver import DriverFault
-from pivotctl.robots.udp import SEQUENCE_MOD, is_ahead, listen
+from pivotctl.robots.udp import MAX_READS, SEQUENCE_MOD, is_ahead, listen
 
 MAX_PACKET = 4096
 """Largest datagram taken as an EGM message, bytes: a robot message with every field is a few hundred."""
@@ -144,10 +144,6 @@ def _joints(values: Sequence[float], what: str) -> np.ndarray:
         raise EgmError(f"an EGM message whose {what} joints are not finite: {joints.tolist()}")
     return joints
 
-
-MAX_READS = 64
-"""Most datagrams :meth:`EgmEndpoint.receive` reads once it has the controller's message: a flood from
-elsewhere costs a bounded share of the cycle, and what is left of it waits in the socket."""
 
 
 class EgmEndpoint:

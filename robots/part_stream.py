@@ -34,12 +34,10 @@ from dataclasses import dataclass
 from pivotctl.robots.connections import LOCALHOST, PART_PORT
 from pivotctl.robots.driver import DriverFault
 from pivotctl.robots.sensor import PartReading, PartSensor
-from pivotctl.robots.udp import SEQUENCE_MOD, is_ahead, listen
+from pivotctl.robots.udp import MAX_READS, SEQUENCE_MOD, is_ahead, listen
 
 MAGIC = b"PVA1"
 FORMAT = struct.Struct("!4sIdddB")
-MAX_READS = 64
-"""Most datagrams one read takes; the rest wait in the socket for the next read (a sensor sends one or two a cycle)."""
 
 
 class PartStreamError(DriverFault):

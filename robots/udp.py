@@ -6,6 +6,9 @@ import socket
 
 SEQUENCE_MOD = 2**32
 """Sequence numbers are uint32: they wrap to 0."""
+MAX_READS = 64
+"""Most datagrams one read takes from a socket (the EGM endpoint once it has the controller's message, the
+part sensor each read): a flood costs a bounded share of the cycle, and the rest waits in the socket."""
 
 
 def listen(host: str, port: int, error: type[Exception], what: str) -> socket.socket:

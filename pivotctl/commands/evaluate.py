@@ -312,9 +312,9 @@ def _owned_out(out: Path, force: bool) -> Iterator[None]:
 def _check_replaceable(out: Path, force: bool) -> None:
     """Refuse an ``--out`` that holds results, unless ``force``; and with it, one that holds anything else too."""
     from pivotctl import runs
-    from pivotctl.folders import temporary
+    from pivotctl.folders import with_temporaries
 
-    ours = {*result_files(), *(temporary(out / name).name for name in result_files())}
+    ours = set(with_temporaries(result_files()))
     held = {p.name for p in out.iterdir()} - {runs.LOCK}
     if held & ours:
         if not force:

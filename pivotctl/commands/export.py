@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Annotated
 
@@ -47,7 +48,7 @@ def check_out(policy: Path, out: Path, force: bool) -> None:
              f"{default_out(policy)}; choose a folder outside it")
     if where == here or where in here.parents:
         fail(f"--out {out} is the working directory or holds it; choose a folder of its own")
-    if not (out.exists() or out.is_symlink()):
+    if not os.path.lexists(out):
         return
     if out.is_symlink() or not out.is_dir():
         fail(f"--out {out} is not a folder; export replaces only a folder it wrote")

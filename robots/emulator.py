@@ -24,11 +24,13 @@ starts a new session.
 
 from __future__ import annotations
 
+import contextlib
 import math
+import signal
 import socket
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -334,6 +336,22 @@ class EmulatedCell:
         self._part_socket.close()
 
 
+@contextlib.contextmanager
+def _ctrl_c_deferred() -> Iterator[None]:
+    """Run the block whole: a Ctrl-C during it (main thread only) is raised once it has ended."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    pressed: list[int] = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: pressed.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if pressed:
+        raise KeyboardInterrupt
+
+
 def check_loopback(connections: Connections) -> None:
     """The emulator plays the cell on this machine only: every address in ``connections`` must be 127.0.0.1."""
     for name in TABLES:
@@ -358,11 +376,12 @@ def serve(cell: EmulatedCell, connections: Connections, realtime: bool, jitter: 
         if on_ready is not None:
             on_ready()
         while controller.is_alive() and not should_stop():
-            controller.join(0.05)
+            time.sleep(0.05)  # not join(): a Ctrl-C that interrupts a join marks a running thread ended
     finally:
-        if controller is not None:
-            controller.stop()
-        server.stop()
-        cell.close()
+        with _ctrl_c_deferred():  # a second Ctrl-C must not leave the controller's thread stepping a plant at exit
+            if controller is not None:
+                controller.stop()
+            server.stop()
+            cell.close()
     if controller.error is not None:
         raise controller.error

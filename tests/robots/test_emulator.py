@@ -4,7 +4,9 @@
 """
 
 import math
+import os
 import re
+import signal
 import threading
 import time
 
@@ -14,6 +16,7 @@ import pytest
 from pivotctl.robots.abb_cell import open_abb_cell
 from pivotctl.robots.connections import connections_from
 from pivotctl.robots.driver import DriverFault
+from pivotctl.robots.egm import EgmController
 from pivotctl.robots.emulator import END_SILENCE_S, EmulatedCell, EmulatorError, check_loopback, serve
 from pivotctl.robots.limits import egm_limits
 from pivotctl.scene import load_scene
@@ -209,3 +212,23 @@ def test_a_new_stream_after_a_stop_on_silence_starts_a_session_of_its_own(cell):
     assert "R moving" in cell.runs[0].stop and cell.current.continued
     assert cell.robot.fault is None and cell.current.refused == 0
     assert cell.cycle()[1][5] == pytest.approx(r, abs=1e-6)  # followed, from where the stop held R
+
+
+
+def test_ctrl_c_ends_the_controllers_thread_before_serve_returns(cell_ports, monkeypatch):
+    """A Ctrl-C (here in pytest's main thread) stops the controller's thread and waits for it, as does a second
+    Ctrl-C pressed during that stop: a thread left stepping the plant as the interpreter exits crashes it."""
+    cell = EmulatedCell(SCENE, "1", "mujoco", LIMITS, connections_from(cell_ports), seed=3)
+    stop = EgmController.stop
+
+    def pressed_again(controller: EgmController) -> None:
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.05)
+        stop(controller)
+
+    monkeypatch.setattr(EgmController, "stop", pressed_again)
+    press = threading.Timer(0.3, os.kill, (os.getpid(), signal.SIGINT))
+    with pytest.raises(KeyboardInterrupt):
+        serve(cell, connections_from(cell_ports), False, 0.0, 0.0, 0, lambda: False, on_ready=press.start)
+    press.join()
+    assert [thread.name for thread in threading.enumerate() if thread.name in ("egm-controller", "gripper-server")] == []

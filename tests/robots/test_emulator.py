@@ -228,7 +228,13 @@ def test_ctrl_c_ends_the_controllers_thread_before_serve_returns(cell_ports, mon
 
     monkeypatch.setattr(EgmController, "stop", pressed_again)
     press = threading.Timer(0.3, os.kill, (os.getpid(), signal.SIGINT))
-    with pytest.raises(KeyboardInterrupt):
-        serve(cell, connections_from(cell_ports), False, 0.0, 0.0, 0, lambda: False, on_ready=press.start)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)  # Python's Ctrl-C, whatever ran before
+    give_up = time.monotonic() + 10
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            serve(cell, connections_from(cell_ports), False, 0.0, 0.0, 0, lambda: time.monotonic() > give_up,
+                  on_ready=press.start)
+    finally:
+        signal.signal(signal.SIGINT, previous)
     press.join()
     assert [thread.name for thread in threading.enumerate() if thread.name in ("egm-controller", "gripper-server")] == []

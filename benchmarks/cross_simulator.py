@@ -2,7 +2,7 @@
 
 Runs ``pivotctl eval`` on both backends for each policy given (and the scripted baseline), prints
 the success per backend and the cross-simulator gaps, and draws the paper's Fig. 3 (the policies
-on part 1) and Fig. 4 (the first policy on parts 1-3). The README's cross-simulator table and
+on part 1) and Fig. 4 (the first policy on parts 1-3). The cross-simulator table (docs/research-log/cross-simulator.md) and
 figures come from this script.
 
     python benchmarks/cross_simulator.py [--policy LABEL=PATH ...] [--runs 10] [--out docs]

@@ -4,7 +4,7 @@ For each policy given, runs ``pivotctl eval`` on both backends in three cells: t
 parts 1-3, ``examples/part4.toml`` (a 150 x 90 x 4 mm, 0.45 kg part) and ``examples/held_out.toml``
 (that part and friction 0.6 on every part). Prints success per backend and part, the cross-simulator
 gaps and a markdown table, and draws Fig. 4 for every policy in one figure (a row per policy) for
-the nominal and the held-out cells. The README's generalization table and figures come from here.
+the nominal and the held-out cells. The generalization table and figures (docs/research-log/generalization.md) come from here.
 
     python benchmarks/generalization.py [--policy LABEL=PATH ...] [--runs 10] [--out docs]
 """

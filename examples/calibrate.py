@@ -1,4 +1,4 @@
-"""Print the calibration probes of the gripper for every catalog part (figures quoted in the README).
+"""Print the calibration probes of the gripper for every catalog part (figures quoted in docs/concepts/cell.md).
 
 For each part: the four standard manoeuvres, then a scan of the grip on the loosened swing, which
 shows the window between a grip that holds, one that lets the part turn, and one that drops it.

@@ -110,33 +110,31 @@ PRESETS: dict[str, TrainConfig] = {
 """``paper``: the paper's MLP 32-24-10, gamma 0.99, 8000 steps per rollout, 500 rollouts = 4M steps
 (SpinningUp's lambda 0.97 and early stop on KL). ``default``: tuned for wall time on two cores, and
 to keep what it learns: the policy first imitates 180 noisy scripted episodes, then PPO refines it with
-little exploration (arm 0.05, grip 0.011), so that the stochastic policy PPO improves pivots as the
-evaluated mean does. Three seeds at 600 000 steps end at their best evaluation (benchmarks/drift.py).
-It needs the scripted teacher, so the position actuator. ``scratch``: the same PPO from a random policy
-with the exploration that search needs (arm 0.61, grip 0.37); every training episode of its first
-200 000 steps drops the part, and its evaluation peaks early (100% at 100 000 steps) and then drifts
-(to 22-39% at 600 000); also the preset for ``--actuator torque``, which has no scripted teacher.
+little exploration, so that the stochastic policy PPO improves pivots as the evaluated mean does and
+the evaluation does not drift away from its best. It needs the scripted teacher, so the position
+actuator. ``scratch``: the same PPO from a random policy, with the exploration that a search from
+scratch needs; so wide a noise drops the part in nearly every training episode, and the evaluation
+peaks early and then drifts. It is the preset for ``--actuator torque``, which has no scripted teacher.
 ``smoothed``: for ``--smoothing ruckig``, where the arm cannot flick the part round: the policy
 first imitates 180 noisy scripted episodes, then PPO refines it with little exploration (the grip's
 window between turning and dropping is narrow). ``randomized``: for a scene with ``[randomize]``
 and ``--observation part``: the policy imitates 600 noisy scripted episodes in randomized cells, then
-PPO explores little (arm 0.05, grip 0.011: with more, nearly every training episode dropped the
-part) and imitation steps between its updates hold it near the demonstrations; evaluated on parts
-1-3. ``deploy``: for ``--observation integral --smoothing ruckig --backend mujoco,pybullet``, the policy
-trained as it is deployed: it distils the :data:`~pivotctl.scripted.TILTED` teacher, which knows the
-part each randomized cell holds but believes the nominal friction, as the policy must, and grips and
-tilts so as to hold parts below it. It clones the 4000 demonstrations (half on each simulator) that
-the teacher succeeds in (it times out at the joint limit in about one randomized cell in twelve, and
-those 4000-step episodes were a fifth of the data) in 200 epochs, then PPO fine-tunes it for 50 000
-steps with imitation steps between updates. Two changes to the cloning made it hold across seeds
-(with the plain squared error one seed in three dropped part 2, the lightest, at small targets):
-noise of 0.2 on the observed grip last sent, since a clone that copies it feeds its own error back
-(:func:`~pivotctl.demos.command_noise`), and the grip's error as an expectile of 0.75, since a grip
-a little too loose drops the part and one a little too firm only slows it. The grip's demonstration
-noise is 0.01: part 2 drops in PyBullet once its grip is 0.02 looser than the teacher's. Longer PPO
-cost PyBullet's light part 2 its grip (an earlier recipe: 98.0% of fine off-grid targets after
-50 000 steps, 88.7% after 300 000). Measured in the README, "A deployable learned policy". ``smoke``: a few thousand
-steps with tiny rollouts, to check the whole pipeline in seconds."""
+PPO explores little (with more, the part drops in nearly every training episode) and imitation steps
+between its updates hold it near the demonstrations; evaluated on parts 1-3. ``deploy``: for
+``--observation integral --smoothing ruckig --backend mujoco,pybullet``, the policy trained as it is
+deployed: it distils the :data:`~pivotctl.scripted.TILTED` teacher, which knows the part each
+randomized cell holds but believes the nominal friction, as the policy must, and grips and tilts so as
+to hold parts below it. It clones the 4000 demonstrations (half on each simulator) that the teacher
+succeeds in, in 200 epochs: the teacher's failures are timeouts at the joint limit, long episodes that
+would weigh on the data out of proportion. Then PPO fine-tunes it for 50 000 steps with imitation steps
+between updates; longer PPO loosened the grip on the lightest part. Two changes to the cloning make it
+hold across seeds: noise on the observed grip last sent, since a clone that copies it feeds its own
+error back (:func:`~pivotctl.demos.command_noise`), and the grip's error as an expectile, since a grip a
+little too loose drops the part and one a little too firm only slows it. The grip's demonstration noise
+is small because the lightest part's window between sticking and dropping is a few hundredths of the
+grip. The docs' research log ("A deployable learned policy: the way there") has the measurements
+behind each choice. ``smoke``: a few thousand steps with tiny rollouts, to check the whole pipeline in
+seconds."""
 
 EVAL_TARGETS: tuple[float, ...] = (-40.0, -30.0, -20.0, -10.0, 0.0, 10.0, 20.0, 30.0, 40.0)
 """The fixed target set of the periodic evaluation, deg."""

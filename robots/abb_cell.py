@@ -6,7 +6,7 @@ The gripper cannot hold the cycle up: its Modbus round trips run in a thread of 
 :data:`GRIPPER_WAIT_CYCLES` of a cycle to end. A request, written only when the requested stroke moves
 by one of its 256 positions, goes before the arm's target, and the status is read once a cycle, after
 the controller's message: over loopback each round trip ends well within its wait, so the cycle sees
-what a blocking call would have; a slower one (a real gripper behind a serial gateway, see the README)
+what a blocking call would have; a slower one (a real gripper behind a serial gateway, see docs/howto/abb.md)
 is taken a cycle later. A status older than the gripper's timeout is a fault: a gripper that never
 answers costs each cycle no more than its waits until then, is reported once, and R streams on. The
 joint state is measured once per cycle, and reads of it within the cycle cost nothing.

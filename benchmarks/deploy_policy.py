@@ -17,6 +17,7 @@ cells both controllers succeed in, of those per-cell means x control_dt, not ove
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import platform
 import statistics
@@ -30,7 +31,7 @@ from cross_simulator import EvalError, evaluate  # the same sweep on both backen
 
 from pivotctl.policy import PolicyError, load_policy
 from pivotctl.robots.limits import load_limits
-from pivotctl.scene import load_scene, scene_from_dict, scene_to_dict
+from pivotctl.scene import load_scene
 
 DEFAULT_POLICY = "examples/policy-deploy"
 TARGETS = "-39,-33,-27,-21,-15,-9,-5,-3,-1,1,3,5,9,15,21,27,33,39"
@@ -82,11 +83,10 @@ def setup(policy: str) -> tuple[dict[str, tuple[list[str], float]], list[str]]:
         notes.append("the policy was trained without smoothing: evaluated with --smoothing ruckig, the default limits")
     elif plain(spec.smoothing) != plain(load_limits(None, cell).to_dict()):
         notes.append("the policy's ruckig limits differ from the default ones the oracle runs with")
-    nominal = [{k: v for k, v in plain(scene).items() if k != "randomize"} for scene in (spec.scene, scene_to_dict(cell))]
-    if nominal[0] != nominal[1]:
+    if dataclasses.replace(spec.scene, randomize=cell.randomize) != cell:
         notes.append("the policy's nominal cell differs from the default cell the oracle runs in")
     return {"learned": ([policy] + (["--smoothing", "ruckig"] if spec.smoothing is None else []),
-                        scene_from_dict(spec.scene).sim.control_dt),
+                        spec.scene.sim.control_dt),
             "oracle": (["--controller", "scripted", "--smoothing", "ruckig"], cell.sim.control_dt)}, notes
 
 

@@ -29,7 +29,6 @@ from typing import Any
 from pivotctl import backends
 from pivotctl.deploy import DeployReport, MockSetup, mock_deploy
 from pivotctl.policy import LearnedPolicy, PolicyError, check_contract, load_policy
-from pivotctl.scene import scene_from_dict
 
 DEFAULT_POLICY = Path("examples/policy-deploy")
 TARGETS = "-37,-29,-21,-13,-5,3,11,19,27,35"
@@ -115,7 +114,7 @@ def load(args: argparse.Namespace) -> LearnedPolicy:
     spec = policy.spec
     if spec.actuator != "position":
         sys.exit(f"deploy_sweep: {policy.path} commands joint torques; the mock takes position setpoints")
-    catalog = scene_from_dict(spec.scene).parts
+    catalog = spec.scene.parts
     args.parts = args.parts.split(",") if args.parts else [spec.part]
     if any(p not in catalog for p in args.parts):
         sys.exit(f"deploy_sweep: parts {args.parts}: the policy's catalog has {', '.join(sorted(catalog))}")

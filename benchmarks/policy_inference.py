@@ -30,7 +30,6 @@ from pivotctl.export import check_observations
 from pivotctl.policy import LearnedPolicy, load_policy
 from pivotctl.robots.limits import cell_limits
 from pivotctl.robots.smoother import Smoother
-from pivotctl.scene import scene_from_dict
 
 TARGETS = (-30.0, -10.0, 15.0, 35.0)
 
@@ -49,7 +48,7 @@ def per_call(policy: LearnedPolicy, observations: np.ndarray, batch: int) -> np.
 def loop_compute(policy: LearnedPolicy) -> tuple[np.ndarray, list[str]]:
     """Compute per cycle (s) of the deploy loop in lock-step, and the outcomes, over :data:`TARGETS`."""
     spec = policy.spec
-    scene = scene_from_dict(spec.scene)
+    scene = spec.scene
     limits = cell_limits(scene, spec.smoothing)
     compute, outcomes = [], []
     for i, target in enumerate(TARGETS):

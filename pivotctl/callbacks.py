@@ -23,7 +23,6 @@ from pivotctl.demos import Imitation
 from pivotctl.evaluation import Summary, evaluate
 from pivotctl.recording import Recording, RolloutTrace
 from pivotctl.runs import EnvSpec
-from pivotctl.scene import scene_from_dict
 
 
 class _CsvLog:
@@ -125,7 +124,7 @@ class PeriodicEval(BaseCallback):
             return self.model.predict(obs, deterministic=True)[0]
 
         step, per_target = self.num_timesteps, self.runs_per_target
-        scene = scene_from_dict(self.spec.scene)
+        scene = self.spec.scene
         cells = [(backend, part) for backend in self.backends for part in self.parts]
 
         def entity(backend: str, part: str, target: float) -> str:

@@ -17,8 +17,7 @@ import numpy as np
 import torch
 from stable_baselines3 import PPO
 
-from pivotctl import rules
-from pivotctl.rules import ObservationMode
+from pivotctl import interface
 from pivotctl.runs import EnvSpec
 from pivotctl.scripted import ScriptedController, Tuning
 
@@ -68,7 +67,7 @@ def collect(spec: EnvSpec, episodes: int, seed: int, noise: tuple[float, float] 
     return np.array(observations), np.array(actions)
 
 
-def command_noise(mode: ObservationMode, std: tuple[float, float]) -> np.ndarray | None:
+def command_noise(mode: str, std: tuple[float, float]) -> np.ndarray | None:
     """Noise per element of ``mode``'s observation: ``std`` (arm, grip) on the action last sent, 0 elsewhere;
     None if ``mode`` has no such elements or ``std`` is zero.
 
@@ -78,7 +77,7 @@ def command_noise(mode: ObservationMode, std: tuple[float, float]) -> np.ndarray
     half closed every few steps from the first step of an episode (drops at targets of +-1..3 deg).
     The teacher itself never reads that input, so noise on it leaves its labels right.
     """
-    names = [field["name"] for field in rules.observation_layout(mode)]
+    names = [field["name"] for field in interface.observation_layout(mode)]
     if "grip_command" not in names or not any(std):
         return None
     noise = np.zeros(len(names), dtype=np.float32)

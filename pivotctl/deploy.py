@@ -50,6 +50,7 @@ import numpy as np
 from pivotctl import rules
 from pivotctl.backends.base import State
 from pivotctl.deadline import DeadlineCall
+from pivotctl.interface import PolicyInterface
 from pivotctl.policy import LearnedPolicy, PolicyError
 from pivotctl.recording import Pose, RolloutTrace
 from pivotctl.robots.cell import CellJoints
@@ -58,7 +59,7 @@ from pivotctl.robots.limits import JOINTS, RobotLimits, cycles_in_step, policy_l
 from pivotctl.robots.mock import MockDriver, held_plant
 from pivotctl.robots.sensor import MockPartSensor, PartSensor
 from pivotctl.robots.smoother import REST_VELOCITY, Smoother
-from pivotctl.scene import Part, Scene, scene_from_dict
+from pivotctl.scene import Part, Scene
 
 Policy = Callable[[np.ndarray], np.ndarray]
 """Maps an observation to an action in [-1, 1]^2."""
@@ -202,7 +203,7 @@ def mock_deploy(policy: LearnedPolicy, part: str, setup: MockSetup, robot: Path 
     was trained tighter (:func:`~pivotctl.robots.limits.policy_limits`: a looser contract is refused). The
     caller closes the driver after the run."""
     spec = policy.spec
-    cell = scene_from_dict(spec.scene)
+    cell = spec.scene
     limits = policy_limits(robot, cell, spec.smoothing)
     arm, sensor, joints = mock_robot(cell, part, limits, setup, init_noise=spec.init_noise)
     loop = DeployLoop(policy.act, spec.observation, cell, arm, sensor, joints, Smoother(limits) if smoothing else None,
@@ -222,7 +223,7 @@ def egm_deploy(policy: LearnedPolicy, part: str, robot: Path | None = None, smoo
     from pivotctl.robots.connections import check_timing, load_connections
 
     spec = policy.spec
-    cell = scene_from_dict(spec.scene)
+    cell = spec.scene
     limits = policy_limits(robot, cell, spec.smoothing, egm=True)
     connections = load_connections(robot)
     check_timing(connections, limits.period, str(robot) if robot else "the robot file")
@@ -257,11 +258,13 @@ class DeployLoop:
     :param cancel: stops a policy run in flight once its deadline has passed (``LearnedPolicy.cancel``), or None.
     """
 
-    def __init__(self, policy: Policy, observation: rules.ObservationMode, scene: Scene, driver: Driver,
+    def __init__(self, policy: Policy, observation: str, scene: Scene, driver: Driver,
                  sensor: PartSensor, joints: CellJoints, smoother: Smoother | None, trace: RolloutTrace | None = None,
                  part_pose: Callable[[], Pose] | None = None, part: Part | None = None, deadline: float | None = None,
                  cancel: Callable[[], None] | None = None) -> None:
         self.policy, self.observation, self.scene, self.part = policy, observation, scene, part
+        self.interface = PolicyInterface(observation, scene)
+        """What the policy sees and what its actions command, as in the env it was trained in."""
         self._silence = driver.silence
         """The driver's silence (fixed for a driver), read once: the cycle checks it before every write."""
         if deadline is None:
@@ -274,10 +277,6 @@ class DeployLoop:
         self.limits: RobotLimits = driver.limits
         self._setpoint = np.zeros(len(JOINTS))
         self._target = np.zeros(len(JOINTS))
-        self._command = (0.0, 1.0)
-        """The action last given to the smoother (the ``command`` observation's last two values)."""
-        self._error_integral = 0.0
-        """The observed error summed over the control steps (the ``integral`` observation's last value)."""
         self.sent: list[np.ndarray] = []
         """The setpoints streamed, after the held one the stream started from."""
         self.compute_times: list[float] = []
@@ -356,7 +355,7 @@ class DeployLoop:
     def _control(self, target: float, duration: float, inference: DeadlineCall) -> str:
         """Connect, then run control steps until the run ends, asking ``inference`` for each action; the outcome
         (success, timeout or dropped)."""
-        scene, task = self.scene, self.scene.task
+        scene = self.scene
         self._where = "driver"
         start = self.driver.connect()
         self._last_write = time.monotonic()  # the controller's silence may count from connect
@@ -368,24 +367,21 @@ class DeployLoop:
             self.smoother.reset(start.commanded)  # seeded from the held setpoint once; then it follows itself
         self._setpoint = start.commanded.copy()
         self._target = start.commanded.copy()
-        arm, grip = self.joints.to_command(start.commanded)
-        self._command = (arm / self.scene.arm.joint_limit_deg, 2.0 * grip - 1.0)  # the held setpoint, as an action
-        hold, self._error_integral = 0, 0.0
+        policy = self.interface
+        policy.reset(policy.actions.action(*self.joints.to_command(start.commanded)))  # the held setpoint, as an action
         for step in range(math.ceil(duration / scene.sim.control_dt) + 1):
             state = self._observe()
             self._record(step, state, target)
             self._error = error = rules.angle_error(state.part_angle, target)
             if step > 0:
-                hold = rules.next_hold(hold, error, target) if state.held else 0
+                policy.count(state, error, target)
             if not state.held:
                 return "dropped"
-            if rules.succeeded(hold, task.hold_steps):
+            if policy.succeeded:
                 return "success"
             if step * scene.sim.control_dt >= duration:
                 break
-            self._error_integral = rules.integrate_error(self._error_integral, error, scene.sim.control_dt)
-            streamed = self._act(inference, rules.observation(state, target, self.observation, self.part,
-                                                              command=self._command, error_integral=self._error_integral))
+            streamed = self._act(inference, policy.observe(state, target, self.part))
             for _ in range(cycles_in_step(step, self.limits.period, scene.sim.control_dt) - streamed):
                 self._cycle()
             self._steps = step + 1
@@ -440,9 +436,7 @@ class DeployLoop:
         action = np.asarray(answer[1], dtype=float)
         if action.shape != (2,) or not np.isfinite(action).all():
             raise PolicyError(f"the policy returned {action.tolist()}, not two finite numbers; the robot holds")
-        arm, grip = np.clip(action, -1.0, 1.0)
-        self._command = (float(arm), float(grip))
-        target = self.joints.from_command(arm * self.scene.arm.joint_limit_deg, (grip + 1.0) / 2.0)
+        target = self.joints.from_command(*self.interface.decode(action))
         self._target = target
         if self.smoother is None:
             self._setpoint = target

@@ -2,22 +2,20 @@
 
 from __future__ import annotations
 
-import dataclasses
-import math
-from collections import deque
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
-from pivotctl import ENV_ID, backends, rules
+from pivotctl import ENV_ID, backends, interface, rules
 from pivotctl.backends.base import Actuator, State
 from pivotctl.errors import InputError
-from pivotctl.randomization import draw
+from pivotctl.interface import PolicyInterface
 from pivotctl.robots.cell import CellJoints
 from pivotctl.robots.limits import RobotLimits, cycles_in_step
 from pivotctl.robots.smoother import Smoother
 from pivotctl.scene import Part, Scene, load_scene
+from pivotctl.wrappers import DelayLine, SimEffects
 
 
 class TargetError(InputError):
@@ -31,8 +29,9 @@ class PivotEnv(gym.Env):
     (with ``actuator="torque"``, the motor command instead), and the finger closure, -1 fully open
     to +1 fully closed.
 
-    **Observation** (:func:`pivotctl.rules.observation`): the paper's eq. 2, plus the arm angle, the
-    target and a fine copy of the error in the default ``"full"`` mode.
+    **Observation** (:mod:`pivotctl.interface`): the paper's eq. 2, plus the arm angle, the target and a
+    fine copy of the error in the default ``"full"`` mode; the interface also decodes the actions and
+    counts the hold, as the deploy loop's does on a robot.
 
     **Reward** (eq. 3): ``-|error|/100`` outside the success zone, ``-|error|/200`` inside, +10 when
     the zone has been held ``hold_steps`` consecutive steps (the episode then terminates). A drop
@@ -48,14 +47,14 @@ class PivotEnv(gym.Env):
     :param backend: simulator name (see :func:`backends.names`).
     :param actuator: ``"position"`` (a P servo on R, as on industrial robots) or ``"torque"``.
     :param target_range: (min, max) target in degrees; the scene's task range when None.
-    :param observation: ``"full"`` or the paper's ``"paper"``.
+    :param observation: a registered observation mode (:data:`pivotctl.interface.MODES`).
     :param init_noise: half-width of the uniform perturbation of the initial angles, deg.
     :param smoothing: robot limits to shape the setpoints with, as on the robot (train as you deploy):
         each action becomes a target of :class:`robots.smoother.Smoother`, whose setpoints reach the
         cell once per driver cycle. None (the paper) applies each action at once.
     :param randomize: draw the cell anew at every reset from the scene's ``[randomize]`` ranges
         (part, friction, gains), delay actions by a drawn latency and add noise to the observed
-        angles; for training. Off, the env is the nominal cell.
+        angles (:class:`pivotctl.wrappers.SimEffects`); for training. Off, the env is the nominal cell.
     :param declared_part: the part the ``part`` observation describes, as an operator declares it to
         deploy, where it may differ from the part held (a cell whose parts are not what the catalog
         says); None describes the part held.
@@ -65,7 +64,7 @@ class PivotEnv(gym.Env):
 
     def __init__(self, scene: Scene | None = None, part: str = "1", backend: str = "mujoco",
                  actuator: Actuator = "position", target_range: tuple[float, float] | None = None,
-                 observation: rules.ObservationMode = "full", init_noise: float = 0.5,
+                 observation: str = "full", init_noise: float = 0.5,
                  smoothing: RobotLimits | None = None, randomize: bool = False,
                  declared_part: Part | None = None) -> None:
         self.scene = scene if scene is not None else load_scene()
@@ -74,31 +73,28 @@ class PivotEnv(gym.Env):
         limit = self.scene.arm.joint_limit_deg
         if not -limit <= lo <= hi <= limit:  # lo == hi: a single target
             raise TargetError(f"target range [{lo}, {hi}] must be increasing and within +-{limit} deg")
-        if observation not in rules.OBSERVATION_MODES:
-            raise ValueError(f"unknown observation mode {observation!r}; choose from {rules.OBSERVATION_MODES}")
+        self.interface = PolicyInterface(observation, self.scene, actuator)
+        """What the policy sees and what its actions command."""
         self.target_range = (float(lo), float(hi))
-        self.observation_mode = observation
         self.init_noise = init_noise
         self.sim = backends.make(backend, self.scene, part=part, actuator=actuator)
         self._backend_args = (backend, part, actuator)
         self.part_name = part
         """The catalog name of the part held."""
-        self.randomize = randomize and self.scene.randomize.active
+        self.effects = SimEffects.for_scene(self.scene, part, randomize)
+        """What only the simulation adds: the time limit and, randomizing, the drawn cells, latency and noise."""
         self.part = self.scene.part(part)
         """The part held this episode (drawn when randomizing)."""
         self.declared_part = declared_part
-        self._pending: deque[tuple[float, float]] = deque(maxlen=1)
+        self._pending: DelayLine[tuple[float, float]] = DelayLine(0, (0.0, 1.0))
+        """The arm and grip commands on their way to the cell (the action latency)."""
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
-        n = rules.observation_size(observation)
-        bound = rules.OBSERVATION_BOUND
-        self.observation_space = gym.spaces.Box(-bound, bound, shape=(n,), dtype=np.float32)
-        self._arm_scale = limit if actuator == "position" else 1.0
+        bound = interface.OBSERVATION_BOUND
+        self.observation_space = gym.spaces.Box(-bound, bound, shape=(self.interface.size,), dtype=np.float32)
         self._hold_steps, self._max_steps = task.hold_steps, task.max_steps
         self.target = 0.0
         self._steps = 0
-        self._hold = 0
         self._worst_error = 0.0
-        self._error_integral = 0.0
         self.state: State | None = None
         """The cell's state after the latest reset or step."""
         self.smoother: Smoother | None = None
@@ -116,57 +112,50 @@ class PivotEnv(gym.Env):
         else:
             self.target = float(self.np_random.uniform(*self.target_range))
         arm0, part0 = self.np_random.uniform(-self.init_noise, self.init_noise, size=2)
-        if self.randomize:
-            self._redraw()
+        effects, delay = self.effects, 0
+        if effects.cells is not None:  # drawn after the target and the start, before the first observation's noise
+            self._rebuild(effects.cells.draw(self.np_random))
+        if effects.latency is not None:
+            delay = effects.latency.draw(self.np_random)
         state = self.state = self.sim.reset(arm_angle=float(arm0), part_angle=float(part0), grip=1.0)
-        hold = (float(arm0) / self._arm_scale, 1.0) if self.sim.actuator == "position" else (0.0, 1.0)
-        self._pending.extend([hold] * self._pending.maxlen)  # what the cell holds until the first actions arrive
+        held = self.interface.actions.action(float(arm0), 1.0) if self.sim.actuator == "position" else (0.0, 1.0)
+        self.interface.reset(held)
+        self._pending = DelayLine(delay, self.interface.actions.commands(held))  # held until the first actions arrive
         if self.smoother is not None:
             self.smoother.reset(self._joints.from_command(*self.sim.commanded))
         error = rules.angle_error(state.part_angle, self.target)
-        self._steps, self._hold, self._worst_error, self._error_integral = 0, 0, abs(error), 0.0
+        self._steps, self._worst_error = 0, abs(error)
         return self._observation(state), self._info(state, error)
 
-    def _redraw(self) -> None:
-        """A new cell for this episode: part, friction and gains drawn, and the action latency."""
+    def _rebuild(self, variant: Scene) -> None:
+        """This episode's cell: the backend rebuilt from the drawn ``variant``."""
         backend, part, actuator = self._backend_args
-        variant = draw(self.scene, part, self.np_random)
         self.sim.close()
         self.sim = backends.make(backend, variant, part=part, actuator=actuator)
         self.part = variant.part(part)
-        self._pending = deque(maxlen=int(self.np_random.integers(0, self.scene.randomize.latency_max + 1)) + 1)
 
     @property
     def latency(self) -> int:
         """Control steps by which this episode's actions take effect."""
-        return self._pending.maxlen - 1
+        return self._pending.delay
 
     def _observation(self, state: State) -> np.ndarray:
-        """The observation of ``state``, once per reset or step: it also adds the observed error to the integral."""
-        noise = self.scene.randomize.observation_noise if self.randomize else 0.0
-        if noise:
-            arm, part = self.np_random.normal(0.0, noise, size=2)
-            state = dataclasses.replace(state, arm_angle=state.arm_angle + arm, part_angle=state.part_angle + part)
-        observed = rules.angle_error(state.part_angle, self.target)
-        self._error_integral = rules.integrate_error(self._error_integral, observed, self.scene.sim.control_dt)
-        return rules.observation(state, self.target, self.observation_mode, self.declared_part or self.part,
-                                 command=self._pending[-1], error_integral=self._error_integral)
+        """The observation of ``state`` as the policy observes it (with noise, where randomized), once per reset or step."""
+        if self.effects.noise is not None:
+            state = self.effects.noise.perturb(state, self.np_random)
+        return self.interface.observe(state, self.target, self.declared_part or self.part)
 
     def step(self, action):
-        arm, grip = float(action[0]), float(action[1])
-        if not (math.isfinite(arm) and math.isfinite(grip)):
-            raise ValueError(f"action must be finite, got {action!r}")
-        self._pending.append((min(max(arm, -1.0), 1.0), min(max(grip, -1.0), 1.0)))
-        arm, grip = self._pending[0]  # the action of ``latency`` steps ago
-        state = self.state = self._actuate(arm * self._arm_scale, (grip + 1.0) / 2.0)
+        commands = self._pending.push(self.interface.decode(action))  # those of ``latency`` steps ago
+        state = self.state = self._actuate(*commands)
         self._steps += 1
         error = rules.angle_error(state.part_angle, self.target)
-        self._hold = rules.next_hold(self._hold, error, self.target) if state.held else 0
+        hold = self.interface.count(state, error, self.target)
         self._worst_error = max(self._worst_error, abs(error))
-        reward = rules.reward(error, self.target, self._hold, state.held, self._steps, self._worst_error,
+        reward = rules.reward(error, self.target, hold, state.held, self._steps, self._worst_error,
                               self._hold_steps, self._max_steps)
-        terminated = rules.terminated(self._hold, state.held, self._hold_steps)
-        truncated = not terminated and rules.truncated(self._steps, self._max_steps)
+        terminated = rules.terminated(hold, state.held, self._hold_steps)
+        truncated = self.effects.time_limit.truncated(self._steps, terminated)
         return self._observation(state), reward, terminated, truncated, self._info(state, error)
 
     def _actuate(self, arm: float, grip: float) -> State:
@@ -190,7 +179,7 @@ class PivotEnv(gym.Env):
     def _info(self, state: State, error: float) -> dict[str, Any]:
         return {
             "target": self.target, "error": error, "part_angle": state.part_angle, "arm_angle": state.arm_angle,
-            "hold": self._hold, "success": rules.succeeded(self._hold, self._hold_steps), "dropped": not state.held,
+            "hold": self.interface.hold, "success": self.interface.succeeded, "dropped": not state.held,
         }
 
     def close(self) -> None:

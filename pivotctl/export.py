@@ -40,7 +40,7 @@ from typing import Any
 
 import numpy as np
 
-from pivotctl import caps, files, rules, runs
+from pivotctl import caps, files, interface, runs
 from pivotctl.folders import Changed, missing_folders, remove_made, swap_in
 from pivotctl.policy import (
     EXPORT_FORMAT,
@@ -53,7 +53,6 @@ from pivotctl.policy import (
     contract_differences,
     load_exported,
 )
-from pivotctl.scene import scene_from_dict
 
 CHECK_OBSERVATIONS = 10_000
 """Observations on which an export is checked against stable-baselines3."""
@@ -109,7 +108,7 @@ def check_observations(size: int, count: int = CHECK_OBSERVATIONS, seed: int = 0
     """Observations to compare two forms of a policy on: half of order one, as the task gives them,
     half spread over the whole clipped range (where tanh units saturate)."""
     rng = np.random.default_rng(seed)
-    bound = rules.OBSERVATION_BOUND
+    bound = interface.OBSERVATION_BOUND
     typical = np.clip(rng.normal(0.0, 1.0, (count // 2, size)), -bound, bound)
     wide = rng.uniform(-bound, bound, (count - count // 2, size))
     return np.concatenate([typical, wide]).astype(np.float32)
@@ -243,23 +242,19 @@ def scene_digest(scene: dict[str, Any]) -> str:
 def _record(policy: LearnedPolicy, model: Path, evaluation: dict[str, Any] | None) -> dict[str, Any]:
     run, spec = policy.run, policy.spec
     config = run.get("config", {})
-    limit = spec.scene["arm"]["joint_limit_deg"]
-    arm = (f"setpoint of joint R = action x {limit:g} deg" if spec.actuator == "position"
-           else "motor command of joint R in [-1, 1] (torque actuator)")
+    scene = spec.scene
     return {
         "format": EXPORT_FORMAT,
         "contract": run["contract"],
-        "observation_layout": rules.observation_layout(spec.observation),
-        "action_layout": [{"name": "arm", "range": [-1.0, 1.0], "meaning": arm},
-                          {"name": "grip", "range": [-1.0, 1.0], "meaning": "finger closure (action + 1) / 2: "
-                                                                             "-1 fully open, +1 closed"}],
+        "observation_layout": interface.observation_layout(spec.observation),
+        "action_layout": interface.action_layout(spec.actuator, scene.arm.joint_limit_deg),
         "smoothing": spec.smoothing,
         "env": run["env"],
         "trained": {"part": spec.part, "backends": config.get("train_backends") or [spec.backend],
-                    "randomized_cells": scene_from_dict(spec.scene).randomize.active,
+                    "randomized_cells": scene.randomize.active,
                     "evaluated_parts": config.get("eval_parts") or [spec.part], "preset": run.get("preset"),
                     "seed": run.get("seed"), "steps": run.get("steps_done"), "command": run.get("command")},
-        "scene_sha256": scene_digest(spec.scene),
+        "scene_sha256": scene_digest(run["env"]["scene"]),
         "versions": {"trained_with": run.get("versions"), "exported_with": runs.versions()},
         "evaluation": evaluation,
         "onnx": {"file": EXPORTED_MODEL, "sha256": _digest(model.read_bytes()), "input": ONNX_INPUT,

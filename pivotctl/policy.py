@@ -31,7 +31,7 @@ import numpy as np
 
 from pivotctl import caps, files, runs, sb3zip
 from pivotctl.errors import InputError
-from pivotctl.rules import OBSERVATION_BOUND
+from pivotctl.interface import OBSERVATION_BOUND
 
 EXPORTED_MODEL = "policy.onnx"
 EXPORTED_CONTRACT = "policy.json"

@@ -36,14 +36,13 @@ from pathlib import Path
 from typing import Any
 
 import pivotctl
-from pivotctl import backends, caps, files, rules
-from pivotctl.backends import ACTUATORS
+from pivotctl import caps, files, interface, specs
 from pivotctl.env import PivotEnv
 from pivotctl.errors import InputError
 from pivotctl.folders import atomic_write, with_temporaries
 from pivotctl.presets import TrainConfig
-from pivotctl.robots.limits import LimitsError, cell_limits
-from pivotctl.scene import Scene, SceneError, scene_from_dict
+from pivotctl.robots.limits import cell_limits
+from pivotctl.scene import Scene, scene_from_dict
 
 RUN_FILE = "run.json"
 POLICY = "policy.zip"
@@ -90,9 +89,13 @@ class LockBusy(RunError):
 
 @dataclass(frozen=True)
 class EnvSpec:
-    """The keyword arguments of :class:`PivotEnv` that a run was trained with."""
+    """The keyword arguments of :class:`PivotEnv` that a run was trained with.
 
-    scene: dict[str, Any]
+    Commands get one from :func:`pivotctl.specs.resolve_spec`, run files from :func:`env_spec`; the run
+    file holds it as plain tables (:func:`dataclasses.asdict`).
+    """
+
+    scene: Scene
     part: str = "1"
     backend: str = "mujoco"
     actuator: str = "position"
@@ -102,31 +105,23 @@ class EnvSpec:
     smoothing: dict[str, Any] | None = None
     """The robot limits of the ruckig setpoint smoothing (a limits file's tables), or None for none."""
 
-    def make(self, randomize: bool = False, believed: dict[str, Any] | None = None) -> PivotEnv:
-        """A fresh env as trained on: the nominal cell, or with ``randomize`` as drawn for training.
+    def make(self, randomize: bool = False, believed: Scene | None = None) -> PivotEnv:
+        """A fresh env as trained on: the nominal cell, or with ``randomize`` as drawn for training (the
+        simulation-only effects of :class:`pivotctl.wrappers.SimEffects`).
 
         ``believed`` is the scene the policy is told it acts in: its part of this name is the one the
         ``part`` observation describes (None: the part held).
         """
-        scene = scene_from_dict(self.scene)
+        scene = self.scene
         smoothing = None if self.smoothing is None else cell_limits(scene, self.smoothing)
-        kwargs = dataclasses.asdict(self) | {"scene": scene, "target_range": tuple(self.target_range), "smoothing": smoothing}
-        declared = None if believed is None else scene_from_dict(believed).part(self.part)
+        kwargs = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        kwargs |= {"scene": scene, "target_range": tuple(self.target_range), "smoothing": smoothing}
+        declared = None if believed is None else believed.part(self.part)
         return PivotEnv(**kwargs, randomize=randomize, declared_part=declared)
 
     def contract(self) -> dict[str, Any]:
-        """What a policy trained on this env expects to see and is expected to do."""
-        scene = scene_from_dict(self.scene)
-        return {
-            "observation": self.observation,
-            "observation_size": rules.observation_size(self.observation),  # type: ignore[arg-type]
-            "action": ["arm setpoint / joint limit" if self.actuator == "position" else "arm motor command",
-                       "finger closure (-1 open, +1 closed)"],
-            "actuator": self.actuator,
-            "control_dt": scene.sim.control_dt,
-            "physics_dt": scene.sim.physics_dt,
-            "observation_normalization": "none (fixed scales in pivotctl.rules)",
-        }
+        """What a policy trained on this env expects to see and is expected to do (:func:`pivotctl.interface.contract`)."""
+        return interface.contract(self.observation, self.actuator, self.scene)
 
 
 def versions() -> dict[str, str]:
@@ -239,37 +234,17 @@ def read_run_file(run_dir: Path) -> dict[str, Any]:
 
 
 def env_spec(run: dict[str, Any]) -> EnvSpec:
-    """The env spec recorded in a run file, every field checked (a run file is data from anyone)."""
+    """The env spec recorded in a run file (its scene's tables read into a :class:`Scene`), checked by
+    :func:`pivotctl.specs.check_spec` as every command's env is (a run file is data from anyone)."""
     try:
-        spec = EnvSpec(**run["env"])
-        scene = scene_from_dict(spec.scene)
-        _check_env_fields(spec, scene)
-        if spec.smoothing is not None:
-            if not isinstance(spec.smoothing, dict):
-                raise TypeError(f"smoothing must be a table of robot limits or null, got {spec.smoothing!r}")
-            cell_limits(scene, spec.smoothing)
-    except (KeyError, TypeError, ValueError, SceneError, LimitsError) as exc:
+        env = run["env"]
+        if not isinstance(env, dict):
+            raise TypeError(f"env must be a table, got {type(env).__name__}")
+        spec = EnvSpec(**env | {"scene": scene_from_dict(env["scene"])})
+        specs.check_spec(spec)
+    except (KeyError, TypeError, ValueError) as exc:  # SceneError, LimitsError and SpecError among them
         raise RunError(f"the run file's env is not valid: {' '.join(str(exc).split())}") from None
     return spec
-
-
-def _check_env_fields(spec: EnvSpec, scene: Scene) -> None:
-    """The env's choices and numbers beside the scene: known names, finite numbers in range."""
-    if not isinstance(spec.part, str) or spec.part not in scene.parts:
-        raise ValueError(f"part {spec.part!r} is not in the scene's catalog ({', '.join(sorted(scene.parts))})")
-    for name, value, known in (("backend", spec.backend, backends.names()), ("actuator", spec.actuator, ACTUATORS),
-                               ("observation", spec.observation, rules.OBSERVATION_MODES)):
-        if not isinstance(value, str) or value not in known:
-            raise ValueError(f"{name} {value!r} is not one of {', '.join(known)}")
-    target_range = spec.target_range
-    if (not isinstance(target_range, list | tuple) or len(target_range) != 2
-            or not all(_finite_number(v) for v in target_range)):
-        raise ValueError(f"target_range must be two finite numbers, got {target_range!r}")
-    lo, hi, limit = *target_range, scene.arm.joint_limit_deg
-    if not -limit <= lo <= hi <= limit:
-        raise ValueError(f"target_range [{lo}, {hi}] must be increasing and within +-{limit} deg")
-    if not _finite_number(spec.init_noise) or not 0 <= spec.init_noise <= caps.INIT_NOISE_MAX_DEG:
-        raise ValueError(f"init_noise must be a number in [0, {caps.INIT_NOISE_MAX_DEG:g}] deg, got {spec.init_noise!r}")
 
 
 def _finite_number(value: Any) -> bool:

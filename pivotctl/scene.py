@@ -4,7 +4,7 @@ Every backend generates its own model from a :class:`Scene`; no number here is t
 backend. Values come from the paper (sections 2.1 and 4.2) except where marked *calibrated*: the
 paper's literal gripper (Kp = 80 N/m over 2.5 mm, at most 0.2 N) cannot hold a 0.82 kg part, so
 the gripper gain, the fingertip shape and the joint damping were chosen by the probes recorded in
-the README (section "Calibration").
+the docs (docs/concepts/cell.md, "Calibration").
 
 A scene can be overridden from a TOML file whose tables mirror the dataclasses::
 
@@ -22,16 +22,19 @@ A scene can be overridden from a TOML file whose tables mirror the dataclasses::
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import reprlib
 import tomllib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from pivotctl import caps, files
 from pivotctl.errors import InputError
+
+T = TypeVar("T")
 
 
 class SceneError(InputError):
@@ -357,7 +360,8 @@ def _merge(base: Any, table: Any, where: str) -> Any:
 
 
 def scene_from_dict(data: dict[str, Any], source: str = "scene") -> Scene:
-    """The default scene with the overrides in ``data`` (tables as in a scene TOML file), validated."""
+    """The default scene with the overrides in ``data`` (tables as in a scene TOML file, a run file or
+    JSON), validated."""
     if not isinstance(data, dict):
         raise SceneError(f"{source} must be a table of tables, got {type(data).__name__}")
     scene = Scene()
@@ -396,6 +400,46 @@ def read_toml(path: Path, what: str, error: type[ValueError]) -> dict[str, Any]:
         return tomllib.loads(text)
     except (ValueError, RecursionError) as exc:  # TOMLDecodeError, and the parser's integer and nesting limits
         raise error(f"malformed TOML in {path}: {exc}") from None
+
+
+_PHRASES = {
+    "greater_than_equal": "must be at least {ge:g}", "less_than_equal": "must be at most {le:g}",
+    "greater_than": "must be above {gt:g}", "less_than": "must be below {lt:g}",
+    "int_type": "must be a whole number", "int_from_float": "must be a whole number",
+    "float_type": "must be a finite number", "finite_number": "must be a finite number",
+    "string_type": "must be a string", "tuple_type": "must be a list", "list_type": "must be a list",
+    "too_short": "must list at least {min_length}", "too_long": "must list at most {max_length}",
+}
+"""How a refusal words each kind of pydantic error (its context filled in); any other keeps pydantic's words."""
+
+
+def validated(kind: type[T], tables: Any, source: str, error: type[InputError]) -> T:
+    """``tables`` (a TOML file's, as :func:`read_toml` gives them) as the dataclass ``kind``, each value checked
+    by pydantic against the type and bounds its field declares (``Annotated[float, Strict(), Field(ge=..)]``),
+    and no key but the fields' (``__pydantic_config__ = ConfigDict(extra="forbid")``). ``error`` names the
+    first value that does not fit, in one line. The robot file's tables are read so."""
+    from pydantic import ValidationError
+
+    try:
+        return _adapter(kind).validate_python(tables)
+    except ValidationError as exc:
+        problem = exc.errors(include_url=False)[0]
+    key = "".join(f"[{part}]" if isinstance(part, int) else f".{part}" for part in problem["loc"]).lstrip(".")
+    if problem["type"] in ("unexpected_keyword_argument", "extra_forbidden"):
+        raise error(f"unknown key {key} in {source}")
+    if problem["type"] in ("dataclass_type", "dataclass_args_type", "dict_type"):
+        raise error(f"[{key}] in {source} must be a table")
+    phrase = _PHRASES.get(problem["type"])
+    words = phrase.format(**problem.get("ctx", {})) if phrase else problem["msg"].removeprefix("Value error, ")
+    raise error(f"{key} in {source} {words}, got {reprlib.repr(problem['input'])}")
+
+
+@functools.cache
+def _adapter(kind: type) -> Any:
+    """pydantic's validator of the dataclass ``kind`` (built once: building one takes milliseconds)."""
+    from pydantic import TypeAdapter
+
+    return TypeAdapter(kind)
 
 
 def load_scene(path: str | Path | None = None) -> Scene:

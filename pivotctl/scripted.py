@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from pivotctl import rules
+from pivotctl.interface import Actions, observation_fields
 from pivotctl.scene import Part, Scene
 
 if TYPE_CHECKING:
@@ -46,31 +47,24 @@ class Tuning:
 
 
 JUMPING = Tuning(margin=5.0, integral=0.2, fine_margin=2.0)
-"""Setpoints as the policy gives them: the arm's steps swing the part hard. With margin 2, parts 1 and
-3 slid out at +-30..40 deg; 4 to 6 pivoted parts 1-3 to every target on both simulators (5 is the
-middle). The push then grows 0.2 deg per degree of error each step: a learned policy imitates a
-push that grows this fast far better than one of 0.02 (92-97% against 71-89% of the fixed targets
-after cloning), and the controller still pivots parts 1-3 everywhere on both simulators. Within 2 deg
-of the target the grip loosens to margin 2: at 5, part 3 half a degree off target 0 stuck until the
-arm had tilted 15 deg (170 control steps), a slow ramp that cloned policies did not reproduce; at 2 it
-turns at once."""
+"""Setpoints as the policy gives them, whose steps swing the part hard. The loose grip stays several times
+above the force at which the part slides out, since a grip near it lets the heavier parts slide out at the
+far targets. The push grows fast (0.2 deg per degree of error each step), which a learned policy imitates
+far better than a slow one while the controller still pivots every part. Within 2 deg of the target the grip
+loosens further (margin 2): a grip that stays tight there leaves a part just off the target stuck until the
+arm has tilted far, a slow ramp that cloned policies do not reproduce."""
 SMOOTHED = Tuning(margin=2.0, integral=0.02, fine_margin=2.0)
-"""Ruckig-smoothed setpoints, which turn the part gently: at margin 3 or more the friction left stops
-part 3 short at +-40 deg, where the arm is at its joint limit, and a push growing at 0.2 overshoots
-and drops a third of the parts."""
+"""Ruckig-smoothed setpoints, which turn the part gently: a tighter loose grip leaves friction that stops the
+heaviest part short of the far targets, where the arm is at its joint limit, and a fast-growing push
+overshoots and drops parts."""
 TILTED = Tuning(margin=2.5, integral=0.04, fine_margin=2.5, tilt_from=25.0, release_margin=3.0, clamp_lead=0.03)
 """Ruckig-smoothed setpoints, and a grip that holds below the friction it believes. The margins of
-:data:`SMOOTHED`, set for the true friction, drop parts 2 and 4 in PyBullet at a sliding friction of
-0.6 when the controller believes the nominal 0.85; 2.5 holds them, and a push growing at 0.04 rather
-than 0.02 keeps the pivot as fast as SMOOTHED's. At +-25..40 deg the arm is at or near its joint limit:
-the part can only turn the last degrees towards hanging by gravity, against the torsional friction of
-a grip that must also hold it, and stops short. Tilted with the grip closed and then released, the
-part falls with momentum instead, and is clamped as it passes (30 ms ahead of its speed, since the
-fingers take some to close). Measured 2026-12-16 (``benchmarks/teachers.py``) through ruckig
-believing the nominal friction, 18 off-grid targets across -39..39 deg x 3 runs: parts 1-3 100% on
-both simulators, in 1.81 / 1.76 s (median, MuJoCo / PyBullet) against SMOOTHED's 1.68 / 1.73 s; at a
-sliding friction of 0.6, parts 1-4 100% on both, where SMOOTHED believing the nominal friction drops
-15% / 50% of them and SMOOTHED given the true friction stops short at +-39 deg in PyBullet (93.1%)."""
+:data:`SMOOTHED`, set for the true friction, drop the light parts on a cell whose friction is lower than the
+controller believes; a margin of 2.5 holds them, and a push growing twice as fast keeps the pivot as quick
+as SMOOTHED's. At the far targets (from 25 deg) the arm is at or near its joint limit: the part can only turn
+the last degrees towards hanging by gravity, against the torsional friction of a grip that must also hold
+it, and stops short. Tilted with the grip closed and then released, the part falls with momentum instead,
+and is clamped as it passes (30 ms ahead of its speed, since the fingers take some time to close)."""
 TUNINGS = {"jumping": JUMPING, "smoothed": SMOOTHED, "tilted": TILTED}
 """The tunings by name (a training preset's ``demo_tuning``)."""
 TILT_FRACTION, TILT_SPEED = 0.8, 120.0
@@ -104,6 +98,8 @@ class ScriptedController:
 
     def __init__(self, scene: Scene, part: str | Part = "1", tuning: Tuning = JUMPING, gain: float = 0.3) -> None:
         self.limit = scene.arm.joint_limit_deg
+        self.actions = Actions.for_scene(scene)
+        """What its arm setpoints and grip fractions are as actions (the inverse of the policy interface's decoding)."""
         held = scene.part(part) if isinstance(part, str) else part
         self.tuning = tuning
         self.grip_swing = loose_grip(scene, held, tuning.margin)
@@ -140,7 +136,7 @@ class ScriptedController:
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         """The next action ``[arm, grip]`` in the env's normalized action space."""
-        f = rules.observation_fields(obs)
+        f = observation_fields(obs)
         if "arm_angle" not in f:
             raise ValueError("the scripted controller needs the 'full' observation (with the arm angle)")
         error, band = f["error"], rules.success_band(self.target)
@@ -148,7 +144,7 @@ class ScriptedController:
             goal = float(np.clip(-self.target, -self.limit, self.limit))
             if abs(f["arm_angle"]) < TILT_FRACTION * abs(goal) or abs(f["arm_velocity"]) >= TILT_SPEED:
                 self.last_error = error
-                return np.array([goal / self.limit, 1.0], dtype=np.float32)
+                return np.array(self.actions.action(goal, 1.0), dtype=np.float32)
             self.tilting = False
         if self.clamped_at is None and self._in_clamping_zone(f, band):
             self.clamped_at = f["arm_angle"]
@@ -161,7 +157,7 @@ class ScriptedController:
             arm = float(np.clip(-self.target + self.gain * error + self.push, -self.limit, self.limit))
             grip = self.grip_fine if abs(error) < self.fine_error else self.grip_loose
         self.last_error = error
-        return np.array([arm / self.limit, 2.0 * grip - 1.0], dtype=np.float32)
+        return np.array(self.actions.action(arm, grip), dtype=np.float32)
 
     def _in_clamping_zone(self, f: dict[str, float], band: float) -> bool:
         """Whether to clamp now: the error within half the success band, or with a clamp lead, the

@@ -28,7 +28,7 @@ from pivotctl.policy import load_policy
 from pivotctl.recording import Recording, RolloutTrace
 from pivotctl.rollout import RolloutResult, rollout
 from pivotctl.runs import EnvSpec
-from pivotctl.scene import scene_from_dict
+from pivotctl.scene import Scene
 from pivotctl.scripted import SCRIPTED, ScriptedController
 
 _SEEDS_PER_CELL = 100_000
@@ -87,7 +87,7 @@ class Cell:
     """Folder to record this cell's rollouts to (one ``.rrd`` file per cell), or None."""
     record_every: int = 1
     """Record runs 0, K, 2K, ... of the cell."""
-    believed: dict | None = None
+    believed: Scene | None = None
     """The scene the controller believes (the scripted controller's tuning, and the part a learned
     policy is told it holds), where it differs from the evaluated one; None: the evaluated scene."""
 
@@ -141,7 +141,7 @@ def run_cell(cell: Cell) -> CellResult:
     recording = None
     if cell.record is not None:
         recording = Recording(Path(cell.record) / cell.recording, f"{cell.prefix}/run0")
-    scene = scene_from_dict(cell.spec.scene)
+    scene = cell.spec.scene
 
     def trace(i: int) -> RolloutTrace | None:
         if recording is None or i % cell.record_every:
@@ -151,8 +151,7 @@ def run_cell(cell: Cell) -> CellResult:
     try:
         if cell.policy == SCRIPTED:
             env: PivotEnv = cell.spec.make()
-            believed = None if cell.believed is None else scene_from_dict(cell.believed)
-            controller = ScriptedController.for_env(env, believed)
+            controller = ScriptedController.for_env(env, cell.believed)
             results = [rollout(env, controller, cell.target, seed=cell.seed + i, trace=trace(i)) for i in range(cell.runs)]
             env.close()
         else:
@@ -166,7 +165,7 @@ def run_cell(cell: Cell) -> CellResult:
 
 def cells(policy: str, spec: EnvSpec, backends: Sequence[str], parts: Sequence[str], targets: Sequence[float],
           runs: int, seed: int, record: str | None = None, record_every: int = 1,
-          believed: dict | None = None) -> list[Cell]:
+          believed: Scene | None = None) -> list[Cell]:
     """The sweep's cells: ``spec`` on each backend and part, each cell with seeds of its own; at most
     :data:`pivotctl.caps.CELLS_MAX` of them (:class:`SweepError`, before any is made)."""
     count = len(backends) * len(parts) * len(targets)

@@ -29,7 +29,7 @@ from stable_baselines3.common.callbacks import CallbackList
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
-from pivotctl import backends, demos, runs, sb3zip, settings
+from pivotctl import backends, demos, runs, sb3zip, settings, specs
 from pivotctl.callbacks import (
     Checkpoint,
     DemoAnchor,
@@ -47,7 +47,7 @@ from pivotctl.plots import reward_curves
 from pivotctl.presets import EVAL_TARGETS, TrainConfig
 from pivotctl.recording import RecordingError
 from pivotctl.runs import EnvSpec, RunError
-from pivotctl.scene import Scene, SceneError, scene_from_dict
+from pivotctl.scene import Scene, SceneError
 from pivotctl.scripted import TUNINGS
 
 
@@ -127,7 +127,7 @@ def resume_settings(run_dir: Path) -> tuple[EnvSpec, str, TrainConfig, int]:
         checked = {key: settings.check(f"config.{key}", key, value) for key, value in saved.items()}
         config = TrainConfig(**{key: tuple(v) if isinstance(v, list) else v for key, v in checked.items()})
         spec = runs.env_spec(run)
-        _check_names(config, scene_from_dict(spec.scene))
+        _check_names(config, spec.scene)
     except (KeyError, TypeError, ValueError, SceneError) as exc:
         raise RunError(f"{run_dir}/{runs.RUN_FILE} does not describe a training run: {exc}") from None
     _check_a_checkpoint_reads(run_dir, config)
@@ -189,11 +189,10 @@ def train(spec: EnvSpec, preset: str, config: TrainConfig, seed: int, run_dir: P
     checkpoint removes what it wrote, the lock file if it made it, and the folders it made if they are
     empty by then; nothing else. A file that cannot be written (a full disk) is a :class:`RunError`
     naming the folder, after which a run with a checkpoint can be resumed.
-    A config with demonstrations needs the position actuator, the scripted teacher's (RunError).
+    A config with demonstrations needs the position actuator, the scripted teacher's
+    (:func:`pivotctl.specs.check_demonstrations`).
     """
-    if config.demos and spec.actuator != "position":
-        raise RunError(f"preset {preset!r} starts from scripted demonstrations, and the scripted controller sets "
-                       "positions; for the torque actuator choose a preset without them (scratch or paper)")
+    specs.check_demonstrations(config.demos, spec)
     command = command or ["pivotctl", "train"]
     console = console or Console(stderr=True)
     torch.set_num_threads(1)  # small MLPs: one thread beats contention on two cores

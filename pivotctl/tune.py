@@ -42,9 +42,11 @@ from pivotctl import caps, files, jsonout, settings
 from pivotctl.errors import InputError
 from pivotctl.presets import PRESETS, TrainConfig, too_many_intervals
 from pivotctl.presets import preset as make_preset
+from pivotctl.specs import SpecError, check_demonstrations
 
 if TYPE_CHECKING:
     from pivotctl.evaluation import Summary
+    from pivotctl.runs import EnvSpec
 
 TRIAL_RETRIES = 1
 """Starts of a failed trial (its worker died, or training raised) beyond the first, each continuing
@@ -56,6 +58,8 @@ NAME_MAX = 100
 
 METRIC, TIME = "success_rate", "step"
 EXPERIMENT, TRIALS, STATE, SUMMARY = "experiment.json", "trials", "tune", "summary.json"
+UNSET_ENV_FIELDS = ("target_range", "init_noise")
+"""The env's fields a tune file leaves at their defaults, and ``experiment.json`` leaves out."""
 TOP_KEYS = ("preset", "steps", "env", "train", "scheduler", "search")
 ENV_KEYS = ("part", "backend", "actuator", "observation", "smoothing", "robot", "scene")
 SCHEDULER_KEYS = ("grace_period", "max_t", "reduction_factor")
@@ -92,8 +96,8 @@ class Experiment:
 
     preset: str
     steps: int
-    env: dict[str, Any]
-    """The keyword arguments of :class:`pivotctl.runs.EnvSpec`."""
+    env: EnvSpec
+    """The env every trial trains in."""
     fixed: dict[str, Any]
     """Settings every trial takes (the ``[train]`` table), TOML values (lists for tuples)."""
     search: dict[str, list[Any]]
@@ -125,8 +129,12 @@ class Experiment:
         return config
 
     def to_dict(self) -> dict[str, Any]:
-        """The experiment as JSON data (what ``experiment.json`` holds)."""
-        return json.loads(jsonout.dumps(dataclasses.asdict(self)))
+        """The experiment as JSON data (what ``experiment.json`` holds). Its env leaves out the target range
+        and start noise, which a tune file cannot set, so that a folder written before the env held them
+        still resumes."""
+        data = json.loads(jsonout.dumps(dataclasses.asdict(self)))
+        data["env"] = {key: value for key, value in data["env"].items() if key not in UNSET_ENV_FIELDS}
+        return data
 
 
 def _text(value: Any) -> str:
@@ -142,7 +150,7 @@ def _text(value: Any) -> str:
 
 def load_experiment(path: Path) -> Experiment:
     """The experiment the tune file at ``path`` describes, every key and value checked (TOML read as data)."""
-    from pivotctl.scene import read_toml, scene_from_dict
+    from pivotctl.scene import read_toml
 
     data = read_toml(path, "tune file", TuneConfigError)
     _known(data, TOP_KEYS, f"{path}")
@@ -151,7 +159,7 @@ def load_experiment(path: Path) -> Experiment:
         raise TuneConfigError(f"unknown preset {reprlib.repr(base)} in {path}; choose from {', '.join(PRESETS)}")
     steps = _number("steps", data.get("steps", PRESETS[base].total_steps), int, 1, caps.TRAIN_STEPS_MAX)
     env = _env(_table(data, "env", path), path.parent)
-    parts = scene_from_dict(env["scene"]).parts
+    parts = env.scene.parts
     fixed = {name: _setting(f"[train] {_known_setting(name, '[train]')}", name, value, parts)
              for name, value in _table(data, "train", path).items()}
     search = _search(data.get("search"), path, parts)
@@ -199,34 +207,20 @@ def _number(where: str, value: Any, kind: type, low: float, high: float) -> Any:
     return float(value) if kind is float else value
 
 
-def _env(table: dict[str, Any], folder: Path) -> dict[str, Any]:
-    """The ``[env]`` table as EnvSpec keyword arguments; scene and robot files are relative to the tune file."""
-    from pivotctl import backends
-    from pivotctl.backends import ACTUATORS
-    from pivotctl.robots.limits import load_limits
-    from pivotctl.rules import OBSERVATION_MODES
-    from pivotctl.scene import load_scene, scene_to_dict
+def _env(table: dict[str, Any], folder: Path) -> EnvSpec:
+    """The env of the ``[env]`` table (:func:`pivotctl.specs.resolve_spec`, smoothing none unless it says);
+    scene and robot files are relative to the tune file."""
+    from pivotctl.specs import Overrides, resolve_spec
 
     _known(table, ENV_KEYS, "[env]")
     for key, value in table.items():
         if not isinstance(value, str) or not value:
             raise TuneConfigError(f"[env] {key} must be a non-empty string, got {reprlib.repr(value)}")
-    env = {"part": "1", "backend": "mujoco", "actuator": "position", "observation": "full", "smoothing": "none"} | table
-    for key, choices in (("backend", backends.names()), ("actuator", ACTUATORS), ("observation", OBSERVATION_MODES),
-                         ("smoothing", ("none", "ruckig"))):
-        if env[key] not in choices:
-            raise TuneConfigError(f"unknown [env] {key} {env[key]!r}; choose from {', '.join(choices)}")
-    scene = load_scene(folder / env["scene"] if "scene" in env else None)
-    if env["part"] not in scene.parts:
-        raise TuneConfigError(f"unknown [env] part {env['part']!r}; the scene has parts {', '.join(sorted(scene.parts))}")
-    if env["smoothing"] == "none" and "robot" in env:
-        raise TuneConfigError("[env] robot sets the limits of smoothing = \"ruckig\"; give both or neither")
-    if env["smoothing"] == "ruckig" and env["actuator"] != "position":
-        raise TuneConfigError("[env] smoothing = \"ruckig\" shapes position setpoints; it needs actuator = \"position\"")
-    robot = folder / env["robot"] if "robot" in env else None
-    smoothing = load_limits(robot, scene).to_dict() if env["smoothing"] == "ruckig" else None
-    return {"scene": scene_to_dict(scene), "part": env["part"], "backend": env["backend"], "actuator": env["actuator"],
-            "observation": env["observation"], "smoothing": smoothing}
+    paths = {key: folder / table[key] for key in ("scene", "robot") if key in table}
+    try:
+        return resolve_spec(None, Overrides(**table | paths | {"smoothing": table.get("smoothing", "none")}))
+    except SpecError as exc:
+        raise TuneConfigError(f"[env] {exc}") from None
 
 
 def _search(table: Any, path: Path, parts: Collection[str]) -> dict[str, list[Any]]:
@@ -287,16 +281,16 @@ def _check_names(where: str, name: str, items: list[str], parts: Collection[str]
             raise TuneConfigError(f"{where} names {kind} {item!r}; choose from {', '.join(known)}")
 
 
-def _check_trial(config: TrainConfig, env: dict[str, Any], path: Path) -> None:
+def _check_trial(config: TrainConfig, env: EnvSpec, path: Path) -> None:
     """What a trial's whole config must satisfy: as many evaluations and checkpoints as ``pivotctl train``
     allows, and demonstrations only with the scripted teacher's position actuator."""
     if (excess := too_many_intervals(config)) is not None:
         name, every = excess
         raise TuneConfigError(f"{name} {every} makes more than {caps.INTERVALS_MAX} of them in {config.total_steps} steps")
-    if config.demos and env["actuator"] != "position":
-        raise TuneConfigError(f"{path}: demos = {config.demos} (the preset's or the file's) need the scripted teacher, "
-                              "which sets positions: give [env] actuator = \"position\", or demos = 0, or a preset "
-                              "without demonstrations (scratch or paper)")
+    try:
+        check_demonstrations(config.demos, env)
+    except SpecError as exc:
+        raise TuneConfigError(f"{path}: {exc}") from None
 
 
 def check_folder(experiment: Experiment, out: Path, resume: bool) -> None:
@@ -473,7 +467,7 @@ def _trial(config: dict[str, Any], experiment: Experiment, out: str, command: li
         for step, success_rate in read_evaluations(run_dir):
             if step <= checkpoint[0]:
                 report(step, success_rate)
-    train(runs.EnvSpec(**experiment.env), experiment.preset, train_config, trial.values[SEED], run_dir,
+    train(experiment.env, experiment.preset, train_config, trial.values[SEED], run_dir,
           resume=checkpoint is not None, console=Console(quiet=True), command=command, on_evaluation=on_evaluation)
     evaluations = read_evaluations(run_dir)
     if evaluations:

@@ -9,13 +9,12 @@ Modbus gateway) serves 502, which its robot file then says.
 
 from __future__ import annotations
 
-import dataclasses
 import ipaddress
-import math
-import reprlib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
+
+from pydantic import AfterValidator, ConfigDict, Field, Strict
 
 from pivotctl.errors import InputError
 
@@ -45,25 +44,56 @@ class ConnectionsError(InputError):
     """A robot file's connection table that cannot be used."""
 
 
+def _ipv4(text: str) -> str:
+    try:
+        return str(ipaddress.IPv4Address(text))
+    except ValueError:
+        raise ValueError("must be an IPv4 address such as \"192.168.125.100\"") from None
+
+
+Host = Annotated[str, Strict(), AfterValidator(_ipv4)]
+Port = Annotated[int, Strict(), Field(ge=1, le=65535)]
+Axis = Annotated[int, Strict(), Field(ge=1, le=MAX_AXES)]
+DeviceId = Annotated[int, Strict(), Field(ge=0, le=247)]
+"""Modbus's device (slave) ids."""
+Byte = Annotated[int, Strict(), Field(ge=0, le=255)]
+"""Modbus's speed and force register bytes."""
+Angle = Annotated[float, Strict(), Field(ge=-360.0, le=360.0, allow_inf_nan=False)]
+"""deg; a whole number is taken too, as every number below."""
+Sign = Annotated[float, Strict(), Field(ge=-1.0, le=1.0, allow_inf_nan=False)]
+Tolerance = Annotated[float, Strict(), Field(ge=0.01, le=10.0, allow_inf_nan=False)]
+Silence = Annotated[float, Strict(), Field(ge=8.0, le=1000.0, allow_inf_nan=False)]
+"""ms: two EGM cycles to a second."""
+ConnectTimeout = Annotated[float, Strict(), Field(ge=0.1, le=60.0, allow_inf_nan=False)]
+"""s: a minute's wait at most."""
+RequestTimeout = Annotated[float, Strict(), Field(ge=10.0, le=5000.0, allow_inf_nan=False)]
+ReadingAge = Annotated[float, Strict(), Field(ge=1.0, le=1000.0, allow_inf_nan=False)]
+Pose = Annotated[tuple[Angle, ...], Field(min_length=1, max_length=MAX_AXES)]
+_TABLE = ConfigDict(extra="forbid")
+"""A table of the robot file: no key but its fields'."""
+
+
 @dataclass(frozen=True)
 class EgmSettings:
     """The PC's EGM endpoint and the axis that is joint R (``axis angle = sign * R + offset``)."""
 
-    host: str = LOCALHOST
+    __pydantic_config__ = _TABLE
+
+    host: Host = LOCALHOST
     """The PC's address the controller sends to (the UC device's remote address); deploy listens there."""
-    port: int = EGM_PORT
+    port: Port = EGM_PORT
     """The PC's UDP port (the UC device's remote port)."""
-    axis: int = 6
+    axis: Axis = 6
     """The robot axis that is joint R, 1-based as ABB numbers them."""
-    sign: float = 1.0
-    offset_deg: float = 0.0
-    pose_deg: tuple[float, ...] | None = None
+    sign: Sign = 1.0
+    offset_deg: Angle = 0.0
+    pose_deg: Pose | None = None
     """Every axis of the pose the robot pivots in, deg; the axes other than R are held there. Deploy refuses
     to stream unless the robot is within ``pose_tolerance_deg`` of it (None: hold wherever the robot is)."""
-    pose_tolerance_deg: float = 1.0
-    silence_ms: float = 100.0
+    pose_tolerance_deg: Tolerance = 1.0
+    silence_ms: Silence = 100.0
     """How long the controller may stay silent before deploy stops with a fault."""
-    connect_timeout_s: float = 5.0
+    connect_timeout_s: ConnectTimeout = 5.0
     """How long deploy waits for the controller's first message."""
 
 
@@ -71,12 +101,14 @@ class EgmSettings:
 class GripperSettings:
     """The gripper's Modbus TCP server, and the speed and force of every request (0-255)."""
 
-    host: str = LOCALHOST
-    port: int = GRIPPER_PORT
-    device_id: int = DEVICE_ID
-    speed: int = 255
-    force: int = 255
-    timeout_ms: float = 500.0
+    __pydantic_config__ = _TABLE
+
+    host: Host = LOCALHOST
+    port: Port = GRIPPER_PORT
+    device_id: DeviceId = DEVICE_ID
+    speed: Byte = 255
+    force: Byte = 255
+    timeout_ms: RequestTimeout = 500.0
     """How long one Modbus request may take before the gripper counts as unreachable."""
 
 
@@ -84,15 +116,19 @@ class GripperSettings:
 class PartSensorSettings:
     """Where deploy receives the part-angle datagrams (``robots.part_stream``)."""
 
-    host: str = LOCALHOST
-    port: int = PART_PORT
-    max_age_ms: float = 50.0
+    __pydantic_config__ = _TABLE
+
+    host: Host = LOCALHOST
+    port: Port = PART_PORT
+    max_age_ms: ReadingAge = 50.0
     """The oldest a reading may be when the policy reads it."""
 
 
 @dataclass(frozen=True)
 class Connections:
     """The three connections of a real cell."""
+
+    __pydantic_config__ = ConfigDict(extra="ignore")  # the robot file's other keys are its limits
 
     egm: EgmSettings = EgmSettings()
     gripper: GripperSettings = GripperSettings()
@@ -111,35 +147,18 @@ class Connections:
         return {name: f"{getattr(self, name).host}:{getattr(self, name).port}" for name in TABLES}
 
 
-_RANGES: dict[str, tuple[float, float]] = {
-    "port": (1, 65535), "axis": (1, MAX_AXES), "offset_deg": (-360.0, 360.0), "pose_tolerance_deg": (0.01, 10.0),
-    "silence_ms": (8.0, 1000.0), "connect_timeout_s": (0.1, 60.0), "device_id": (0, 247), "speed": (0, 255),
-    "force": (0, 255), "timeout_ms": (10.0, 5000.0), "max_age_ms": (1.0, 1000.0),
-}
-"""The range of each number: two EGM cycles to a second of silence, a minute's wait at most to connect,
-Modbus's device ids and register bytes."""
-
-
 def connections_from(tables: dict[str, Any], source: str = "robot file") -> Connections:
-    """The connections in a robot file's tables (other keys are the limits', ignored here), validated."""
-    found = {}
-    for name, kind in (("egm", EgmSettings), ("gripper", GripperSettings), ("part_sensor", PartSensorSettings)):
-        table = tables.get(name, {})
-        if not isinstance(table, dict):
-            raise ConnectionsError(f"[{name}] in {source} must be a table")
-        fields = {f.name: f for f in dataclasses.fields(kind)}
-        values = {}
-        for key, value in table.items():
-            if key not in fields:
-                raise ConnectionsError(f"unknown key {name}.{key} in {source} (known: {', '.join(fields)})")
-            values[key] = _value(value, fields[key].default, f"{name}.{key}", source)
-        found[name] = kind(**values)
-    egm = found["egm"]
+    """The connections in a robot file's tables (other keys are the limits', ignored here), validated
+    (:func:`pivotctl.scene.validated`: each value against its field's type and range)."""
+    from pivotctl.scene import validated
+
+    found = validated(Connections, tables, source, ConnectionsError)
+    egm = found.egm
     if egm.sign not in (1.0, -1.0):
         raise ConnectionsError(f"egm.sign in {source} must be 1 or -1, got {egm.sign:g}")
     if egm.pose_deg is not None and not egm.axis <= len(egm.pose_deg):
         raise ConnectionsError(f"egm.pose_deg in {source} has {len(egm.pose_deg)} axes; egm.axis {egm.axis} is not one")
-    return Connections(**found)
+    return found
 
 
 def load_connections(path: str | Path | None) -> Connections:
@@ -149,35 +168,6 @@ def load_connections(path: str | Path | None) -> Connections:
     from pivotctl.scene import read_toml
 
     return connections_from(read_toml(Path(path), "robot file", ConnectionsError), str(path))
-
-
-def _value(value: Any, default: Any, key: str, source: str) -> Any:
-    """``value`` checked as the kind of value ``key`` takes (that of its default) and within its range."""
-    name = key.split(".")[1]
-    if name == "host":
-        try:
-            return str(ipaddress.IPv4Address(value if isinstance(value, str) else ""))
-        except ValueError:
-            raise ConnectionsError(f"{key} in {source} must be an IPv4 address such as \"192.168.125.100\", got "
-                                   f"{reprlib.repr(value)}") from None
-    if name == "pose_deg":
-        if not (isinstance(value, list) and 1 <= len(value) <= MAX_AXES):
-            raise ConnectionsError(f"{key} in {source} must be a list of 1 to {MAX_AXES} angles, deg")
-        return tuple(_number(v, False, key, source, (-360.0, 360.0)) for v in value)
-    if name == "sign":
-        return _number(value, False, key, source, (-1.0, 1.0))
-    return _number(value, isinstance(default, int), key, source, _RANGES[name])
-
-
-def _number(value: Any, integer: bool, key: str, source: str, bounds: tuple[float, float]) -> float | int:
-    is_number = isinstance(value, int if integer else (int, float)) and not isinstance(value, bool)
-    if not is_number or (isinstance(value, float) and not math.isfinite(value)):
-        kind = "a whole number" if integer else "a finite number"
-        raise ConnectionsError(f"{key} in {source} must be {kind}, got {reprlib.repr(value)}")
-    low, high = bounds
-    if not low <= value <= high:
-        raise ConnectionsError(f"{key} in {source} must be between {low:g} and {high:g}, got {reprlib.repr(value)}")
-    return value if integer else float(value)
 
 
 def check_egm_period(period: float, source: str = "the robot limits") -> None:

@@ -20,17 +20,17 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import reprlib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
+from pydantic import ConfigDict, Field, Strict
 
 from pivotctl import caps
 from pivotctl.errors import InputError
 from pivotctl.robots.connections import EGM_PERIOD, TABLES, check_egm_period
-from pivotctl.scene import Scene, read_toml
+from pivotctl.scene import Scene, read_toml, validated
 
 JOINTS = ("R", "finger")
 """The streamed joints, in setpoint order."""
@@ -79,33 +79,73 @@ class RobotLimits:
         return {"period": self.period} | {name: dataclasses.asdict(j) for name, j in self.joints.items()}
 
 
+_WRIST_MAX, _FINGER_MAX = caps.JOINT_POSITION_MAX["R"], caps.JOINT_POSITION_MAX["finger"]
+Period = Annotated[float, Strict(), Field(ge=caps.DRIVER_PERIOD_S[0], le=caps.DRIVER_PERIOD_S[1], allow_inf_nan=False)]
+"""s; a whole number is taken too, as every number of the file (:mod:`pivotctl.caps` says why each range)."""
+Velocity = Annotated[float, Strict(), Field(ge=caps.VELOCITY[0], le=caps.VELOCITY[1], allow_inf_nan=False)]
+"""The joint's unit per s (its acceleration per s^2, its jerk per s^3)."""
+Acceleration = Annotated[float, Strict(), Field(ge=caps.ACCELERATION[0], le=caps.ACCELERATION[1], allow_inf_nan=False)]
+Jerk = Annotated[float, Strict(), Field(ge=caps.JERK[0], le=caps.JERK[1], allow_inf_nan=False)]
+WristPosition = Annotated[float, Strict(), Field(ge=-_WRIST_MAX, le=_WRIST_MAX, allow_inf_nan=False)]
+FingerPosition = Annotated[float, Strict(), Field(ge=-_FINGER_MAX, le=_FINGER_MAX, allow_inf_nan=False)]
+_TABLE = ConfigDict(extra="forbid")
+"""No key but the fields' (a robot file's connection tables are taken out first: :func:`load_limits`)."""
+
+
+@dataclass(frozen=True)
+class _Rates:
+    """What a limits file may set of a joint's rates (None: the default)."""
+
+    __pydantic_config__ = _TABLE
+
+    max_velocity: Velocity | None = None
+    max_acceleration: Acceleration | None = None
+    max_jerk: Jerk | None = None
+
+
+@dataclass(frozen=True)
+class _WristTable(_Rates):
+    """``[R]``: joint R's rates and range, rad (None: the default, the scene's +-joint limit)."""
+
+    lower: WristPosition | None = None
+    upper: WristPosition | None = None
+
+
+@dataclass(frozen=True)
+class _FingerTable(_Rates):
+    """``[finger]``: the finger's rates and range, m (None: the default, the scene's travel)."""
+
+    lower: FingerPosition | None = None
+    upper: FingerPosition | None = None
+
+
+@dataclass(frozen=True)
+class _LimitsTables:
+    """The tables of a limits file, each value within its range."""
+
+    __pydantic_config__ = _TABLE
+
+    period: Period = DEFAULT_PERIOD
+    R: _WristTable = _WristTable()
+    finger: _FingerTable = _FingerTable()
+
+
 def cell_limits(scene: Scene, overrides: dict[str, Any] | None = None, source: str = "limits") -> RobotLimits:
     """The default limits for ``scene``'s cell with ``overrides`` (tables as in a limits file), validated."""
     if not isinstance(overrides, dict | None):
         raise LimitsError(f"{source} must be a table of limits, got {type(overrides).__name__}")
-    overrides = dict(overrides or {})
-    unknown = sorted(set(overrides) - {"period", *JOINTS})
-    if unknown:
-        raise LimitsError(f"unknown key {unknown[0]!r} in {source} (known: period, {', '.join(JOINTS)}, "
-                          f"and a robot file's {', '.join(TABLES)})")
-    period = _number(overrides.get("period", DEFAULT_PERIOD), "period", source, bounds=_BOUNDS["period"])
+    tables = validated(_LimitsTables, overrides or {}, source, LimitsError)
     ranges = {"R": (-math.radians(scene.arm.joint_limit_deg), math.radians(scene.arm.joint_limit_deg)),
               "finger": (0.0, scene.gripper.travel)}
     joints = {}
     for name in JOINTS:
-        values = {"lower": ranges[name][0], "upper": ranges[name][1]} | _DEFAULT_RATES[name]
-        table = overrides.get(name, {})
-        if not isinstance(table, dict):
-            raise LimitsError(f"[{name}] in {source} must be a table")
-        for key, value in table.items():
-            if key not in values:
-                raise LimitsError(f"unknown key {name}.{key} in {source} (known: {', '.join(values)})")
-            values[key] = _number(value, f"{name}.{key}", source, bounds=_BOUNDS.get(key, _position_bounds(name)))
+        given = {key: value for key, value in dataclasses.asdict(getattr(tables, name)).items() if value is not None}
+        values = {"lower": ranges[name][0], "upper": ranges[name][1]} | _DEFAULT_RATES[name] | given
         if not values["lower"] < values["upper"]:
             raise LimitsError(f"{name}.lower must be below {name}.upper in {source}")
         joints[name] = JointLimits(**values)
-    _check_period(period, scene, source)
-    return RobotLimits(period=period, joints=joints)
+    _check_period(tables.period, scene, source)
+    return RobotLimits(period=tables.period, joints=joints)
 
 
 def load_limits(path: str | Path | None, scene: Scene, defaults: dict[str, Any] | None = None) -> RobotLimits:
@@ -174,32 +214,6 @@ def _unit(joint: str, key: str) -> str:
     """The unit of ``joint``'s limit ``key``."""
     order = {"max_velocity": 1, "max_acceleration": 2, "max_jerk": 3}.get(key, 0)
     return UNITS[joint] + (f"/s^{order}" if order > 1 else "/s" if order else "")
-
-
-_BOUNDS = {"period": caps.DRIVER_PERIOD_S, "max_velocity": caps.VELOCITY, "max_acceleration": caps.ACCELERATION,
-           "max_jerk": caps.JERK}
-"""The range of the period (s) and of each rate limit (the joint's unit per s^k); :mod:`pivotctl.caps` says why."""
-
-
-def _position_bounds(joint: str) -> tuple[float, float]:
-    """The range a position limit of ``joint`` may lie in."""
-    return -caps.JOINT_POSITION_MAX[joint], caps.JOINT_POSITION_MAX[joint]
-
-
-def _number(value: Any, key: str, source: str, bounds: tuple[float, float]) -> float:
-    """``value`` as a float within ``bounds`` (positive where the lower bound is), or :class:`LimitsError`."""
-    try:
-        number = float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else math.nan
-    except OverflowError:  # an integer beyond the floats' range
-        number = math.inf
-    if not math.isfinite(number):
-        raise LimitsError(f"{key} in {source} must be a finite number, got {reprlib.repr(value)}")
-    low, high = bounds
-    if low > 0 and number <= 0:
-        raise LimitsError(f"{key} in {source} must be positive, got {number:g}")
-    if not low <= number <= high:
-        raise LimitsError(f"{key} in {source} must be between {low:g} and {high:g}, got {number:g}")
-    return number
 
 
 def _check_period(period: float, scene: Scene, source: str) -> None:

@@ -23,14 +23,14 @@ if TYPE_CHECKING:
     from pivotctl.scene import Scene
 
 console = Console()
-SMOOTHINGS = ("none", "ruckig")
 RESULTS = "results.json"
 """The report in a folder that ``pivotctl eval --out`` wrote (``pivotctl plot`` reads it)."""
 
 JsonOption = Annotated[bool, typer.Option("--json", help="Print one JSON object instead of a table.")]
 SceneOption = Annotated[Path | None, typer.Option("--scene", help="TOML file overriding the default cell.")]
 RobotOption = Annotated[Path | None, typer.Option("--robot", help="TOML robot limits (default: the built-in wrist "
-                                                                   "and gripper at 500 Hz; README: Robot limits).")]
+                                                                   "and gripper at 500 Hz; see "
+                                                                   "docs/concepts/deploying-safely.md).")]
 SmoothingOption = Annotated[str, typer.Option(help="Setpoint shaping: none (each action at once, as in the paper) "
                                                   "or ruckig (as on the robot).")]
 BelievedOption = Annotated[Path | None, typer.Option("--controller-scene", help="TOML file: the cell the controller "
@@ -158,18 +158,6 @@ def check_rrd(path: Path | None) -> None:
     if path.suffix != ".rrd":
         fail(f"--record must name a .rrd file, got {path}")
     check_creatable("--record", path, folder=False)
-
-
-def smoothing_limits(choice: str, robot: Path | None, scene: Scene) -> dict | None:
-    """The robot limits of ``--smoothing ruckig`` as run-file tables, or None for ``none``."""
-    from pivotctl.robots.limits import load_limits
-
-    check_choice("smoothing", choice, SMOOTHINGS)
-    if choice == "none":
-        if robot is not None:
-            fail("--robot sets the limits of --smoothing ruckig; give both or neither")
-        return None
-    return load_limits(robot, scene).to_dict()
 
 
 def believed_scene(path: Path | None, parts: list[str]) -> Scene | None:

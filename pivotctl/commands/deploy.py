@@ -12,7 +12,6 @@ from rich.table import Table
 
 from pivotctl import caps, jsonout
 from pivotctl.commands.common import (
-    SMOOTHINGS,
     JsonOption,
     RecordOption,
     bad_input,
@@ -28,6 +27,7 @@ from pivotctl.commands.common import (
     warn_contract,
 )
 from pivotctl.robots import DRIVERS
+from pivotctl.specs import SMOOTHINGS, Overrides, backend_names
 
 if TYPE_CHECKING:
     from collections.abc import Callable
@@ -45,12 +45,13 @@ def deploy(
     duration: Annotated[float | None, typer.Option(help="Give up after this many seconds (default: the episode "
                                                          "length the policy was trained with).")] = None,
     part: Annotated[str | None, typer.Option(help="Catalog part held (default: the policy's).")] = None,
-    smoothing: Annotated[str, typer.Option(help="ruckig, or none to stream the policy's setpoints unshaped "
-                                                "(a real controller refuses them).")] = "ruckig",
+    smoothing: Annotated[str, typer.Option(help=f"{' or '.join(SMOOTHINGS)}: none streams the policy's setpoints "
+                                                "unshaped (a real controller refuses them).")] = "ruckig",
     robot: Annotated[Path | None, typer.Option("--robot", help="TOML robot file: limits (default: those the policy "
                                                                 "was trained with, else the built-in ones) and, "
                                                                 "for egm, the connections.")] = None,
-    plant: Annotated[str, typer.Option(help="Mock: the backend that simulates the robot and part.")] = "mujoco",
+    plant: Annotated[str, typer.Option(help=f"Mock: the backend that simulates the robot and part "
+                                            f"({', '.join(backend_names())}).")] = "mujoco",
     realtime: Annotated[bool, typer.Option(help="Mock: run on the wall clock instead of in lock-step.")] = False,
     latency: Annotated[int, typer.Option(help="Mock: cycles from a setpoint to its effect.")] = 0,
     joint_noise: Annotated[float, typer.Option(help="Mock: noise of the measured arm angle (std, deg).")] = 0.0,
@@ -173,20 +174,17 @@ def _exit(outcome: str, loop: DeployLoop, code: int | None = None) -> None:
 def _load(policy: Path, target: float, part: str | None, ignore_contract: bool) -> tuple[LearnedPolicy, Scene, str]:
     """The policy, its cell and the part held, refused in one line unless the policy can pivot it to ``target``."""
     from pivotctl.policy import check_contract, load_policy
-    from pivotctl.scene import scene_from_dict
+    from pivotctl.specs import resolve_spec
 
     learned = load_policy(policy)
-    spec = learned.spec
-    warn_contract(check_contract(learned, spec, go_on=ignore_contract))
-    if spec.actuator != "position":
+    warn_contract(check_contract(learned, learned.spec, go_on=ignore_contract))
+    if learned.spec.actuator != "position":
         fail(f"{learned.path} commands joint torques; a position-streaming robot takes position setpoints")
-    cell = scene_from_dict(spec.scene)
-    part = part or spec.part
-    cell.part(part)
+    spec = resolve_spec(learned.spec, Overrides(part=part))
     lo, hi = spec.target_range
     if not lo <= target <= hi:
         fail(f"target {target} deg is outside the policy's target range [{lo}, {hi}] deg")
-    return learned, cell, part
+    return learned, spec.scene, spec.part
 
 
 def _open(driver: str, learned: LearnedPolicy, part: str, setup: MockSetup, robot: Path | None, smoothing: bool,

@@ -18,6 +18,7 @@ from pivotctl.commands.common import (
     check_seed,
     fail,
 )
+from pivotctl.specs import backend_names
 
 if TYPE_CHECKING:
     from pivotctl.robots.emulator import RunReport
@@ -31,7 +32,8 @@ def egm(
     policy: Annotated[Path | None, typer.Option("--policy", help="Emulate the cell this policy was trained on: its "
                                                                  "scene, part and robot limits, as deploy takes "
                                                                  "them (default: the built-in cell).")] = None,
-    plant: Annotated[str, typer.Option(help="The backend that simulates the robot and part.")] = "mujoco",
+    plant: Annotated[str, typer.Option(help=f"The backend that simulates the robot and part "
+                                            f"({', '.join(backend_names())}).")] = "mujoco",
     part: Annotated[str | None, typer.Option(help="Catalog part in the gripper (default: the policy's, else "
                                                   "1).")] = None,
     scene: SceneOption = None,
@@ -78,7 +80,7 @@ def egm(
     from pivotctl.robots.driver import DriverFault
     from pivotctl.robots.emulator import EmulatedCell, check_loopback, serve
     from pivotctl.robots.limits import policy_limits
-    from pivotctl.scene import load_scene
+    from pivotctl.specs import Overrides, resolve_spec
 
     check_backend(plant, "plant")
     check_named("--part", part)
@@ -92,15 +94,12 @@ def egm(
         trained = None
         if policy is not None:
             from pivotctl.policy import load_policy
-            from pivotctl.scene import scene_from_dict
 
-            spec = load_policy(policy).spec
-            cell_scene, part, trained = scene_from_dict(spec.scene), part or spec.part, spec.smoothing
-        else:
-            cell_scene, part = load_scene(scene), part or "1"
-        cell_scene.part(part)
+            trained = load_policy(policy).spec
+        spec = resolve_spec(trained, Overrides(scene=scene, part=part))
+        cell_scene, part = spec.scene, spec.part
         connections = load_connections(robot)
-        limits = policy_limits(robot, cell_scene, trained, egm=True)
+        limits = policy_limits(robot, cell_scene, spec.smoothing, egm=True)
         check_loopback(connections)
     if not 0 <= jitter < limits.period * 1000 or not math.isfinite(jitter):
         fail(f"--jitter must be at least 0 and below the {limits.period * 1000:g} ms cycle, got {jitter}")

@@ -30,11 +30,11 @@ from pivotctl.commands.common import (
     fail,
     progress_bar,
     say,
-    smoothing_limits,
     split,
     warn_contract,
 )
 from pivotctl.scripted import SCRIPTED
+from pivotctl.specs import SMOOTHINGS, Overrides, actuators, backend_names, observation_modes
 
 if TYPE_CHECKING:
     from pivotctl.runs import EnvSpec
@@ -48,7 +48,7 @@ def eval_command(
     policy: Annotated[Path | None, typer.Argument(help="Run folder, policy .zip or exported folder (omit with "
                                                                "--controller scripted).")] = None,
     controller: Annotated[str, typer.Option(help="policy (the POLICY given) or scripted.")] = "policy",
-    backend: Annotated[str, typer.Option(help="mujoco, pybullet or all.")] = "mujoco",
+    backend: Annotated[str, typer.Option(help=f"{', '.join(backend_names())} or all.")] = "mujoco",
     parts: Annotated[str, typer.Option(help="Comma-separated catalog parts.")] = "1",
     targets: Annotated[str, typer.Option(help="start:stop:step or a comma-separated list, deg.")] = "-40:40:10",
     runs: Annotated[int, typer.Option(help="Seeded runs per target x part x backend.")] = 10,
@@ -59,10 +59,11 @@ def eval_command(
     address: Annotated[str | None, typer.Option(help="With --executor ray: the cluster's HOST:PORT (default: a "
                                                      "local Ray on 127.0.0.1, started for the sweep).")] = None,
     scene: Annotated[Path | None, typer.Option(help="TOML file: the cell to evaluate in (default: the policy's own).")] = None,
-    actuator: Annotated[str | None, typer.Option(help="position or torque (default: the policy's own).")] = None,
-    observation: Annotated[str | None, typer.Option(help="paper, full, part, command or integral (default: the "
+    actuator: Annotated[str | None, typer.Option(help=f"{' or '.join(actuators())} (default: the policy's own).")] = None,
+    observation: Annotated[str | None, typer.Option(help=f"{', '.join(observation_modes())} (default: the "
                                                          "policy's own).")] = None,
-    smoothing: Annotated[str | None, typer.Option(help="none or ruckig setpoint shaping (default: the policy's own).")] = None,
+    smoothing: Annotated[str | None, typer.Option(help=f"{' or '.join(SMOOTHINGS)} setpoint shaping (default: the "
+                                                       "policy's own).")] = None,
     robot: RobotOption = None,
     ignore_contract: Annotated[bool, typer.Option(help="Go on when the setup does not match the policy's contract.")] = False,
     controller_scene: BelievedOption = None,
@@ -94,20 +95,22 @@ def eval_command(
         pivotctl eval examples/policy-deploy/export --backend all --parts 1,2,3 --executor ray --address 10.0.0.5:6379
     """
     from pivotctl import backends, sweep
-    from pivotctl.scene import scene_to_dict
 
     check_choice("controller", controller, ("policy", SCRIPTED))
     chosen = backends.names() if backend == "all" else [check_backend(backend)]
     _check_options(runs, workers, record_every, seed, min_success, parts)
     _check_executor(executor, workers, address)
+    wanted = split(parts) or ()
     with bad_input(), contextlib.ExitStack() as owned:
-        name, spec = _setup(policy, controller, scene, actuator, observation, ignore_contract, smoothing, robot)
-        wanted, grid = _parts_and_targets(spec, parts, targets)
-        believed = believed_scene(controller_scene, wanted)
+        name, spec = _setup(policy, controller, Overrides(scene=scene, actuator=actuator, observation=observation,
+                                                          smoothing=smoothing, robot=robot, parts=wanted),
+                            ignore_contract)
+        grid = _targets(spec, targets)
+        believed = believed_scene(controller_scene, list(wanted))
         if record is not None:
             check_creatable("--record", record, folder=True)
         todo = sweep.cells(name, spec, chosen, wanted, grid, runs, seed, record=None if record is None else str(record),
-                           record_every=record_every, believed=None if believed is None else scene_to_dict(believed))
+                           record_every=record_every, believed=believed)
         if record is not None and not force and (taken := [c.recording for c in todo if (record / c.recording).exists()]):
             fail(f"--record {record} already holds {taken[0]}{f' and {len(taken) - 1} more' if len(taken) > 1 else ''} "
                  "of the recordings this sweep writes; give --force to replace them, or choose another --record")
@@ -131,20 +134,15 @@ def eval_command(
         raise typer.Exit(1)
 
 
-def _parts_and_targets(spec: EnvSpec, parts: str, targets: str) -> tuple[list[str], list[float]]:
-    """``--parts`` and ``--targets``, each checked against the scene of ``spec``."""
+def _targets(spec: EnvSpec, targets: str) -> list[float]:
+    """``--targets``, checked against the joint limit of the scene of ``spec``."""
     from pivotctl import sweep
-    from pivotctl.scene import scene_from_dict
 
-    scene = scene_from_dict(spec.scene)
-    wanted = list(split(parts) or ())
-    for p in wanted:
-        if p not in scene.parts:
-            fail(f"unknown part {p!r}; the scene has parts {', '.join(sorted(scene.parts))}")
     grid = sweep.parse_targets(targets)
-    if any(abs(t) > scene.arm.joint_limit_deg for t in grid):
-        fail(f"targets must lie within +-{scene.arm.joint_limit_deg} deg")
-    return wanted, grid
+    limit = spec.scene.arm.joint_limit_deg
+    if any(abs(t) > limit for t in grid):
+        fail(f"targets must lie within +-{limit} deg")
+    return grid
 
 
 def _print_files(out: Path | None, record: Path | None, cells: int) -> None:
@@ -229,43 +227,20 @@ def _check_options(runs: int, workers: int, record_every: int, seed: int, min_su
         fail(f"--parts {parts!r} names no part")
 
 
-def _setup(policy: Path | None, controller: str, scene: Path | None, actuator: str | None, observation: str | None,
-           ignore_contract: bool, smoothing: str | None, robot: Path | None) -> tuple[str, EnvSpec]:
+def _setup(policy: Path | None, controller: str, overrides: Overrides, ignore_contract: bool) -> tuple[str, EnvSpec]:
     """Who acts (a policy's path or ``scripted``) and the env asked for, its contract checked."""
-    from pivotctl.scene import scene_from_dict
-
-    name, spec = _actor(policy, controller, scene, actuator, observation, ignore_contract)
-    if smoothing is not None or robot is not None:
-        spec = dataclasses.replace(spec, smoothing=smoothing_limits(smoothing or "ruckig", robot, scene_from_dict(spec.scene)))
-    if spec.smoothing is not None and spec.actuator != "position":
-        fail("ruckig smoothing shapes position setpoints; this setup uses the torque actuator")
-    return name, spec
-
-
-def _actor(policy: Path | None, controller: str, scene: Path | None, actuator: str | None,
-           observation: str | None, ignore_contract: bool) -> tuple[str, EnvSpec]:
-    """Who acts (a policy's path or ``scripted``) and the env it asks for, its contract checked."""
-    from pivotctl.backends import ACTUATORS
     from pivotctl.policy import check_contract, load_policy
-    from pivotctl.rules import OBSERVATION_MODES
-    from pivotctl.runs import EnvSpec
-    from pivotctl.scene import load_scene, scene_to_dict
+    from pivotctl.specs import resolve_spec
 
     if controller == SCRIPTED:
-        if actuator or observation:
+        if overrides.actuator or overrides.observation:
             fail("--actuator and --observation are for a learned policy; the scripted controller uses "
                  "position setpoints and full observations")
-        return SCRIPTED, EnvSpec(scene=scene_to_dict(load_scene(scene)))
+        return SCRIPTED, resolve_spec(None, overrides)
     if policy is None:
         fail("give a POLICY (run folder or .zip), or --controller scripted")
     learned = load_policy(policy)
-    spec = learned.spec
-    if scene is not None:
-        spec = dataclasses.replace(spec, scene=scene_to_dict(load_scene(scene)))
-    if actuator is not None:
-        spec = dataclasses.replace(spec, actuator=check_choice("actuator", actuator, ACTUATORS))
-    if observation is not None:
-        spec = dataclasses.replace(spec, observation=check_choice("observation", observation, OBSERVATION_MODES))
+    spec = resolve_spec(learned.spec, overrides)
     warn_contract(check_contract(learned, spec, go_on=ignore_contract))
     return str(learned.path), spec
 

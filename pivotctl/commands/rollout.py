@@ -19,7 +19,6 @@ from pivotctl.commands.common import (
     bad_input,
     believed_name,
     believed_scene,
-    check_backend,
     check_choice,
     check_named,
     check_rrd,
@@ -27,9 +26,9 @@ from pivotctl.commands.common import (
     console,
     fail,
     say,
-    smoothing_limits,
 )
 from pivotctl.scripted import SCRIPTED
+from pivotctl.specs import Overrides, backend_names
 
 if TYPE_CHECKING:
     from pivotctl.policy import LearnedPolicy
@@ -44,7 +43,7 @@ def rollout(
     target: Annotated[float, typer.Option(help="Target angle of the part relative to the gripper, deg.")] = 30.0,
     controller: Annotated[str | None, typer.Option(help=f"Who acts: {', '.join(CONTROLLERS)} (default: policy if a "
                                                         "POLICY is given, else scripted).")] = None,
-    backend: Annotated[str, typer.Option(help="Simulator backend.")] = "mujoco",
+    backend: Annotated[str, typer.Option(help=f"Simulator backend: {', '.join(backend_names())}.")] = "mujoco",
     part: Annotated[str | None, typer.Option(help="Catalog part held (1, 2, 3 or one from --scene; default: the "
                                                   "policy's, else 1).")] = None,
     scene: SceneOption = None,
@@ -71,19 +70,18 @@ def rollout(
     """
     from pivotctl import rollout as episodes
     from pivotctl.recording import Recording
-    from pivotctl.scene import scene_from_dict, scene_to_dict
     from pivotctl.scripted import ScriptedController
 
     check_named("--controller", controller)
     controller = check_choice("controller", controller or ("policy" if policy else SCRIPTED), CONTROLLERS)
-    check_backend(backend)
     check_seed(seed)
     check_named("--part", part)
     with bad_input():
-        spec, actor = _setup(policy, controller, scene, part, backend, smoothing, robot)
-        part, cell = spec.part, scene_from_dict(spec.scene)
+        spec, actor = _setup(policy, controller, Overrides(scene=scene, part=part, backend=backend,
+                                                           smoothing=smoothing, robot=robot))
+        part, cell = spec.part, spec.scene
         believed = believed_scene(controller_scene, [part])
-        env = spec.make(believed=None if believed is None else scene_to_dict(believed))
+        env = spec.make(believed=believed)
         env.check_target(target)
         check_rrd(record)
         recording = Recording(record, "rollout") if record else None
@@ -107,28 +105,19 @@ def rollout(
         say(f"recorded to {record} (open it with: rerun {record})")
 
 
-def _setup(policy: Path | None, controller: str, scene: Path | None, part: str | None, backend: str,
-           smoothing: str | None, robot: Path | None) -> tuple[EnvSpec, LearnedPolicy | None]:
-    """The env of ``rollout`` and the learned policy that acts in it (None: the scripted controller)."""
+def _setup(policy: Path | None, controller: str, overrides: Overrides) -> tuple[EnvSpec, LearnedPolicy | None]:
+    """The env of ``rollout`` and the learned policy that acts in it (None: the scripted controller, whose
+    smoothing is none unless asked for)."""
     from pivotctl.policy import check_contract, load_policy
-    from pivotctl.runs import EnvSpec
-    from pivotctl.scene import load_scene, scene_from_dict, scene_to_dict
+    from pivotctl.specs import resolve_spec
 
     if controller == SCRIPTED:
         if policy is not None:
             fail("a POLICY acts with --controller policy; drop it for --controller scripted")
-        cell = load_scene(scene)
-        return EnvSpec(scene=scene_to_dict(cell), part=part or "1", backend=backend,
-                       smoothing=smoothing_limits(smoothing or "none", robot, cell)), None
+        return resolve_spec(None, dataclasses.replace(overrides, smoothing=overrides.smoothing or "none")), None
     if policy is None:
         fail("--controller policy needs a POLICY (run folder, policy .zip or exported folder)")
     learned = load_policy(policy)
-    spec = dataclasses.replace(learned.spec, backend=backend, part=part or learned.spec.part)
-    if scene is not None:
-        spec = dataclasses.replace(spec, scene=scene_to_dict(load_scene(scene)))
-    if smoothing is not None or robot is not None:
-        spec = dataclasses.replace(spec, smoothing=smoothing_limits(smoothing or "ruckig", robot,
-                                                                    scene_from_dict(spec.scene)))
-    scene_from_dict(spec.scene).part(spec.part)
+    spec = resolve_spec(learned.spec, overrides)
     check_contract(learned, spec)
     return spec, learned

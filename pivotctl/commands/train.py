@@ -22,14 +22,13 @@ from pivotctl.commands.common import (
     fail,
     percent,
     say,
-    smoothing_limits,
     split,
 )
 from pivotctl.presets import PRESETS, TrainConfig, too_many_intervals
 from pivotctl.presets import preset as make_preset
+from pivotctl.specs import Overrides, actuators, backend_names, observation_modes
 
 if TYPE_CHECKING:
-    from pivotctl.runs import EnvSpec
     from pivotctl.seeds import SeedRun
 
 FIXED_BY_RUN = ("preset", "actuator", "part", "scene", "backend", "observation", "smoothing", "robot", "envs", "seed",
@@ -40,15 +39,15 @@ FIXED_BY_RUN = ("preset", "actuator", "part", "scene", "backend", "observation",
 def train(
     ctx: typer.Context,
     preset: Annotated[str, typer.Option(help=f"Hyperparameters: {', '.join(PRESETS)}.")] = "default",
-    actuator: Annotated[str, typer.Option(help="Joint R actuation: position (industrial) or torque.")] = "position",
+    actuator: Annotated[str, typer.Option(help=f"Joint R actuation: {' or '.join(actuators())} (position: as "
+                                                "industrial robots take it).")] = "position",
     part: Annotated[str, typer.Option(help="Catalog part to train on.")] = "1",
     scene: SceneOption = None,
-    backend: Annotated[str, typer.Option(help="Simulator backend, or several comma-separated: the training envs "
-                                               "take them in turn, the periodic evaluation takes each.")] = "mujoco",
-    observation: Annotated[str, typer.Option(help="Observation: full, paper (eq. 2 exactly), part (full with the "
-                                                   "part's mass and size, and the error per zone half-width), "
-                                                   "command (part with the action last sent) or integral "
-                                                   "(command with the error's integral).")] = "full",
+    backend: Annotated[str, typer.Option(help=f"Simulator backend ({', '.join(backend_names())}), or several "
+                                               "comma-separated: the training envs take them in turn, the periodic "
+                                               "evaluation takes each.")] = "mujoco",
+    observation: Annotated[str, typer.Option(help=f"Observation mode: {', '.join(observation_modes())} (the values "
+                                                   "of each: policy.json's observation_layout).")] = "full",
     smoothing: SmoothingOption = "none",
     robot: RobotOption = None,
     envs: Annotated[int | None, typer.Option(help="Parallel in-process envs (the preset's by default).")] = None,
@@ -90,6 +89,7 @@ def train(
     """
     from pivotctl import runs
     from pivotctl.seeds import SeedRun
+    from pivotctl.specs import resolve_spec
     from pivotctl.train import resume_settings  # torch and stable-baselines3: only for training
 
     _check_numbers(steps, envs, eval_every, checkpoint_every, eval_runs, seed, stop_at_success, eval_parts)
@@ -114,8 +114,9 @@ def train(
         check_choice("preset", preset, tuple(PRESETS))
         for name in backends_[1:]:
             check_backend(name)
-        spec = _new_spec(scene, part, backends_[0] if backends_ else backend, actuator, observation, smoothing, robot,
-                         overrides["eval_parts"] or ())
+        spec = resolve_spec(None, Overrides(scene=scene, part=part, backend=backends_[0] if backends_ else backend,
+                                            actuator=actuator, observation=observation, smoothing=smoothing,
+                                            robot=robot, parts=overrides["eval_parts"] or ()))
         config = make_preset(preset, **overrides)
         _check_intervals(config)
         shaping = "-ruckig" if spec.smoothing is not None else ""
@@ -263,26 +264,6 @@ def _check_intervals(config: TrainConfig) -> None:
     if (excess := too_many_intervals(config)) is not None:
         name, every = excess
         fail(f"--{name.replace('_', '-')} {every} makes more than {caps.INTERVALS_MAX} of them in {config.total_steps} steps")
-
-
-def _new_spec(scene: Path | None, part: str, backend: str, actuator: str, observation: str, smoothing: str,
-              robot: Path | None, eval_parts: tuple[str, ...]) -> EnvSpec:
-    """The env of a new training run, every choice checked."""
-    from pivotctl.backends import ACTUATORS
-    from pivotctl.rules import OBSERVATION_MODES
-    from pivotctl.runs import EnvSpec
-    from pivotctl.scene import load_scene, scene_to_dict
-
-    check_choice("actuator", actuator, ACTUATORS)
-    check_backend(backend)
-    check_choice("observation", observation, OBSERVATION_MODES)
-    cell = load_scene(scene)
-    for name in (part, *eval_parts):
-        cell.part(name)
-    if smoothing == "ruckig" and actuator != "position":
-        fail("--smoothing ruckig shapes position setpoints; it needs --actuator position")
-    return EnvSpec(scene=scene_to_dict(cell), part=part, backend=backend, actuator=actuator,
-                   observation=observation, smoothing=smoothing_limits(smoothing, robot, cell))
 
 
 def _given(ctx: typer.Context, name: str) -> bool:

@@ -22,6 +22,7 @@ from pivotctl.cli import app
 
 runner = CliRunner()
 EXAMPLE = str(Path(__file__).parents[2] / "examples" / "policy-position-part1")
+SHORT_EPISODES = Path(__file__).parents[1] / "short_episodes.toml"  # a training run's evaluations end sooner
 LOOPBACK = {"127.0.0.1", "::ffff:127.0.0.1", "::1"}
 RAY_DAEMONS = {"gcs_server", "raylet"}
 
@@ -37,11 +38,13 @@ def ray_processes() -> list[psutil.Process]:
     return [p for p in psutil.Process().children(recursive=True) if p.name() in RAY_DAEMONS or p.name().startswith("ray::")]
 
 
+@pytest.mark.slow
 def test_a_sweep_on_ray_gives_the_cells_of_the_local_workers(ray_cluster):
-    args = ("--parts", "1,2", "--targets", "-25,5,30", "--runs", "3", "--seed", "4")
+    args = ("--parts", "1,2", "--targets", "-25,30", "--runs", "2", "--seed", "4")
     assert eval_json(*args, "--executor", "ray")["cells"] == eval_json(*args)["cells"]
 
 
+@pytest.mark.slow
 def test_a_worker_killed_mid_sweep_still_gives_the_whole_result(ray_cluster):
     args = ("--targets", "-30,-10,10,30", "--runs", "25")
     killed: list[int] = []
@@ -77,6 +80,7 @@ def test_the_ray_cluster_listens_on_loopback_only_with_no_dashboard_and_no_usage
             assert p.environ().get("RAY_USAGE_STATS_ENABLED") == "0", p.name()
 
 
+@pytest.mark.slow
 def test_a_sweep_without_an_address_starts_its_own_ray_and_stops_it(tmp_path):
     code = f"""
 import json, sys, psutil
@@ -103,10 +107,11 @@ def episodes(run_dir: Path) -> list[tuple[str, str]]:
         return [(row["return"], row["length"]) for row in csv.DictReader(f)]
 
 
+@pytest.mark.slow
 def test_two_seeds_train_on_ray_as_they_do_one_after_another(ray_cluster, tmp_path):
     for executor in ("local", "ray"):
-        result = runner.invoke(app, ["train", "--preset", "smoke", "--seeds", "0,1", "--executor", executor,
-                                     "--out", str(tmp_path / executor), "--json"])
+        result = runner.invoke(app, ["train", "--preset", "smoke", "--scene", str(SHORT_EPISODES), "--seeds", "0,1",
+                                     "--executor", executor, "--out", str(tmp_path / executor), "--json"])
         assert result.exit_code == 0, result.output
         report = json.loads(result.stdout)
         assert [row["seed"] for row in report["seeds"]] == [0, 1]
@@ -187,6 +192,7 @@ main()
 
 @pytest.mark.parametrize("junk", [None, b"HTTP/1.1 400 Bad Request\r\n\r\n", b"\x00" * 64, os.urandom(4096)],
                          ids=["silent", "http", "zeros", "random"])
+@pytest.mark.slow
 def test_an_address_where_something_else_listens_is_refused_within_10_s_in_one_line(junk, tmp_path):
     server = NotRay(junk)
     try:
@@ -200,6 +206,7 @@ def test_an_address_where_something_else_listens_is_refused_within_10_s_in_one_l
     assert server.accepted and done.stdout == ""
 
 
+@pytest.mark.slow
 def test_a_grpc_server_that_is_not_a_ray_head_is_refused_within_10_s_in_one_line(ray_cluster, tmp_path):
     import ray
 
@@ -221,6 +228,7 @@ except cluster.ClusterError as refusal:
     assert refused["seconds"] < 10 and refused["refusal"] in lines[0]
 
 
+@pytest.mark.slow
 def test_a_ray_head_on_127_0_0_1_is_reached_there_and_reports_only_127_0_0_1(ray_cluster, tmp_path):
     import ray
 

@@ -106,6 +106,7 @@ def test_export_force_replaces_only_a_folder_that_holds_an_export_and_nothing_el
     assert tree(tmp_path) == before
 
 
+@pytest.mark.slow
 def test_export_force_swaps_in_a_new_export_and_a_full_disk_keeps_the_old_one_whole(run, tmp_path):
     out = tmp_path / "exported"
     shutil.copytree(PAPER / "export", out)
@@ -149,6 +150,7 @@ def test_export_force_refuses_a_folder_that_is_not_exactly_an_export(run, tmp_pa
     assert tree(tmp_path) == before  # byte for byte, nothing added (no staging folder, no lock)
 
 
+@pytest.mark.slow
 def test_two_exports_to_the_same_new_out_at_once_one_succeeds_the_other_is_refused(tmp_path):
     out = tmp_path / "X"
     sources = [str(PAPER), str(OTHER)]
@@ -166,6 +168,7 @@ def test_two_exports_to_the_same_new_out_at_once_one_succeeds_the_other_is_refus
     assert sorted(p.name for p in tmp_path.iterdir()) == ["X"]  # no staging folder, no lock left
 
 
+@pytest.mark.slow
 def test_an_out_that_appears_while_exporting_is_not_written_over(run, tmp_path, monkeypatch):
     """Both exports passed the check of --out while it was free; the second to finish is refused."""
     out = tmp_path / "X"
@@ -187,6 +190,7 @@ def test_an_out_that_appears_while_exporting_is_not_written_over(run, tmp_path, 
 
 
 @pytest.mark.parametrize("force", [False, True])
+@pytest.mark.slow
 def test_a_second_export_is_refused_while_one_writes_the_same_out(run, tmp_path, monkeypatch, force):
     out = tmp_path / "X"
     if force:
@@ -209,6 +213,7 @@ def test_a_second_export_is_refused_while_one_writes_the_same_out(run, tmp_path,
 
 
 @pytest.mark.parametrize("added", ["mine.txt", "policy.json"])
+@pytest.mark.slow
 def test_a_file_added_to_the_export_while_force_replaces_it_is_kept(run, tmp_path, monkeypatch, added):
     out = tmp_path / "X"
     shutil.copytree(EXPORT, out)
@@ -275,6 +280,7 @@ def test_a_lock_file_that_is_not_pivotctls_is_refused_not_written_over(tmp_path,
     assert tree(tmp_path) == before
 
 
+@pytest.mark.slow
 def test_train_interrupted_before_it_learns_removes_only_what_it_wrote(tmp_path):
     out = tmp_path / "mine"
     out.mkdir()
@@ -297,6 +303,7 @@ def test_train_interrupted_before_it_learns_removes_only_what_it_wrote(tmp_path)
 
 
 @pytest.mark.parametrize("existing", [True, False])
+@pytest.mark.slow
 def test_train_on_a_full_disk_fails_in_one_line_and_removes_what_it_wrote(tmp_path, existing):
     out = tmp_path / "mine" / "run"
     if existing:
@@ -309,6 +316,7 @@ def test_train_on_a_full_disk_fails_in_one_line_and_removes_what_it_wrote(tmp_pa
     assert tree(tmp_path) == before  # no run file, no lock, no folder it made
 
 
+@pytest.mark.slow
 def test_train_on_a_full_disk_after_a_checkpoint_keeps_a_run_that_resumes(tmp_path):
     out = tmp_path / "run"
     result = pivotctl("train", "--preset", "smoke", "--eval-every", "100000", "--out", str(out), file_size=200_000)
@@ -321,6 +329,7 @@ def test_train_on_a_full_disk_after_a_checkpoint_keeps_a_run_that_resumes(tmp_pa
 
 # 3. eval --out: one writer at a time, and --force replaces only eval's own results.
 
+@pytest.mark.slow
 def test_a_second_eval_into_the_same_out_is_refused_while_the_first_writes(tmp_path):
     out = tmp_path / "ev"
     first = subprocess.Popen([sys.executable, "-m", "pivotctl", *SCRIPTED_EVAL, "--targets", "-40:40:1", "--seed", "1",
@@ -348,6 +357,7 @@ def test_eval_force_refuses_a_folder_with_results_and_files_of_the_users_own(tmp
 
 
 @pytest.mark.parametrize("existing", [True, False])
+@pytest.mark.slow
 def test_eval_on_a_full_disk_fails_in_one_line_and_leaves_the_folder_as_it_was(tmp_path, existing):
     out = tmp_path / "ev"
     if existing:  # results of an earlier eval, replaced with --force
@@ -364,6 +374,7 @@ def test_eval_on_a_full_disk_fails_in_one_line_and_leaves_the_folder_as_it_was(t
 
 @pytest.mark.parametrize("command", [("rollout", "--target", "20"),
                                      ("deploy", str(PAPER / "export"), "--target", "20", "--duration", "1")])
+@pytest.mark.slow
 def test_a_recording_on_a_full_disk_fails_in_one_line_within_seconds_and_leaves_no_file(tmp_path, command):
     (tmp_path / "older.rrd").write_bytes(b"an older recording")
     before = tree(tmp_path)
@@ -376,6 +387,7 @@ def test_a_recording_on_a_full_disk_fails_in_one_line_within_seconds_and_leaves_
     assert tree(tmp_path) == before
 
 
+@pytest.mark.slow
 def test_a_deploy_whose_recording_cannot_be_written_still_reports_its_run(tmp_path):
     """The run's own end (its outcome, a fault while it ran) is not hidden by the file that failed after it."""
     result = pivotctl("deploy", str(PAPER / "export"), "--target", "20", "--duration", "1", "--json",
@@ -387,6 +399,7 @@ def test_a_deploy_whose_recording_cannot_be_written_still_reports_its_run(tmp_pa
     assert not (tmp_path / "new.rrd").exists()
 
 
+@pytest.mark.slow
 def test_eval_keeps_recordings_of_the_same_cells_unless_forced(tmp_path):
     record = tmp_path / "rec"
     record.mkdir()

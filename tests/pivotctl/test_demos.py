@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -9,15 +10,17 @@ import torch
 
 from pivotctl import runs
 from pivotctl.demos import Imitation, collect, command_noise
+from pivotctl.interface import observation_layout
 from pivotctl.presets import PRESETS, preset
 from pivotctl.robots.limits import cell_limits
-from pivotctl.rules import observation_layout
-from pivotctl.scene import load_scene, scene_to_dict
+from pivotctl.scene import load_scene
 from pivotctl.scripted import TILTED, TUNINGS
 from pivotctl.train import _new_model, _vec_env, resume_settings, train
 
 SCENE = load_scene()
-SMOOTHED = runs.EnvSpec(scene=scene_to_dict(SCENE), smoothing=cell_limits(SCENE).to_dict())
+SHORT_EPISODES = load_scene(Path(__file__).parents[1] / "short_episodes.toml")
+"""The cell with episodes of 6 s: a short training run's evaluations end sooner."""
+SMOOTHED = runs.EnvSpec(scene=SCENE, smoothing=cell_limits(SCENE).to_dict())
 
 
 def test_demonstrations_pair_each_observation_with_the_scripted_action():
@@ -50,7 +53,7 @@ def test_the_teacher_tuning_is_the_one_asked_for():
 def test_demonstrations_can_leave_out_the_episodes_the_teacher_fails():
     """In 130 control steps no pivot also holds the zone for its 120: every episode times out."""
     scene = dataclasses.replace(SCENE, task=dataclasses.replace(SCENE.task, max_steps=130))
-    short = dataclasses.replace(SMOOTHED, scene=scene_to_dict(scene))
+    short = dataclasses.replace(SMOOTHED, scene=scene)
     _, every = collect(short, 2, seed=0)
     _, successes = collect(short, 2, seed=0, successes_only=True)
     assert len(every) == 260 and len(successes) == 0
@@ -73,19 +76,21 @@ def test_cloning_fits_the_policy_mean_to_the_demonstrations(tmp_path):
     assert error() < before / 10
 
 
+@pytest.mark.slow
 def test_a_run_with_demonstrations_is_evaluated_before_its_first_step(tmp_path):
     config = dataclasses.replace(preset("smoke"), demos=2, eval_runs=1)
-    spec = runs.EnvSpec(scene=scene_to_dict(SCENE))
+    spec = runs.EnvSpec(scene=SHORT_EPISODES)
     train(spec, "smoke", config, seed=0, run_dir=tmp_path / "run")
     steps = [row.split(",")[0] for row in (tmp_path / "run" / runs.EVALUATIONS).read_text().splitlines()[1:]]
     assert steps[0] == "0" and len(steps) >= 2
     assert json.loads((tmp_path / "run" / runs.RUN_FILE).read_text())["config"]["demos"] == 2
 
 
+@pytest.mark.slow
 def test_a_run_records_its_teacher_and_resumes_with_it(tmp_path):
-    smoothing = cell_limits(SCENE).to_dict()
+    smoothing = cell_limits(SHORT_EPISODES).to_dict()
     config = dataclasses.replace(preset("smoke"), demos=2, eval_runs=1, demo_tuning="tilted", demo_successes_only=True)
-    spec = runs.EnvSpec(scene=scene_to_dict(SCENE), smoothing=smoothing)
+    spec = runs.EnvSpec(scene=SHORT_EPISODES, smoothing=smoothing)
     train(spec, "smoke", config, seed=0, run_dir=tmp_path / "run")
     saved = json.loads((tmp_path / "run" / runs.RUN_FILE).read_text())["config"]
     assert saved["demo_tuning"] == "tilted" and saved["demo_successes_only"] is True
@@ -153,9 +158,10 @@ def test_imitation_steps_between_updates_pull_the_policy_back_to_the_demonstrati
     assert float(np.mean((model.predict(observations, deterministic=True)[0] - actions) ** 2)) < drifted / 2
 
 
+@pytest.mark.slow
 def test_a_run_with_an_imitation_anchor_resumes(tmp_path):
     config = dataclasses.replace(preset("smoke"), demos=2, demo_anchor=2, eval_runs=1)
-    spec = runs.EnvSpec(scene=scene_to_dict(SCENE))
+    spec = runs.EnvSpec(scene=SHORT_EPISODES)
     first = train(spec, "smoke", config, seed=0, run_dir=tmp_path / "run")
     longer = dataclasses.replace(config, total_steps=config.total_steps + 1024)
     resumed = train(spec, "smoke", longer, seed=0, run_dir=tmp_path / "run", resume=True)

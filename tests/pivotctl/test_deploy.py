@@ -23,7 +23,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from typer.testing import CliRunner
 
-from pivotctl import rules
+from pivotctl import interface
 from pivotctl.cli import app
 from pivotctl.deadline import DeadlineCall, DeadlineMissed
 from pivotctl.deploy import BRAKE_TIME, DeployLoop, MockSetup, mock_robot
@@ -37,7 +37,7 @@ from pivotctl.robots.smoother import Smoother
 from pivotctl.rollout import rollout
 from pivotctl.rules import success_band
 from pivotctl.runs import EnvSpec
-from pivotctl.scene import load_scene, scene_to_dict
+from pivotctl.scene import load_scene
 from pivotctl.scripted import SMOOTHED, ScriptedController
 
 runner = CliRunner()
@@ -73,10 +73,41 @@ def scripted(target: float):
 def test_deploy_in_lock_step_is_the_smoothed_env_step_for_step(target, limits):
     deployed, _ = loop(scripted(target), MockSetup(seed=4), limits)
     report = deployed.run(target, duration=40.0)
-    env = EnvSpec(scene=scene_to_dict(SCENE), smoothing=limits.to_dict()).make()
+    env = EnvSpec(scene=SCENE, smoothing=limits.to_dict()).make()
     simulated = rollout(env, ScriptedController.for_env(env), target, seed=4)
     assert report.outcome == "success" and simulated.success
     assert report.control_steps == simulated.steps and report.final_error == pytest.approx(simulated.final_error, abs=1e-9)
+
+
+class Watched:
+    """A policy as a rollout's controller, keeping every observation it is shown."""
+
+    def __init__(self, act: Callable[[np.ndarray], np.ndarray]) -> None:
+        self._act, self.seen = act, []
+
+    def reset(self, target: float) -> None:
+        pass
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        self.seen.append(obs)
+        return self._act(obs)
+
+
+@pytest.mark.parametrize(("target", "part"), [(-20.0, "1"), (30.0, "3")])
+def test_the_exported_policy_deploys_in_lock_step_as_it_acts_in_the_smoothed_env_step_for_step(target, part):
+    """The ONNX policy (read by pivotctl.policy) sees the same observations on the mock robot as in its env, and
+    its actions mean the same there: the same steps to success and the same final error."""
+    policy = load_policy(EXPORTED)
+    env = dataclasses.replace(policy.spec, part=part).make()
+    cell, limits = env.scene, env.smoother.limits
+    deployed, simulated = Watched(policy.act), Watched(policy.act)
+    robot, sensor, joints = mock_robot(cell, part, limits, MockSetup(seed=4), init_noise=policy.spec.init_noise)
+    report = DeployLoop(deployed.act, policy.spec.observation, cell, robot, sensor, joints, Smoother(limits),
+                        part=cell.part(part)).run(target, duration=40.0)
+    result = rollout(env, simulated, target, seed=4)
+    assert report.outcome == "success" and result.success
+    assert report.control_steps == result.steps and report.final_error == pytest.approx(result.final_error, abs=1e-9)
+    assert len(deployed.seen) == result.steps and np.allclose(deployed.seen, simulated.seen, atol=1e-6)
 
 
 def test_a_policy_that_observes_the_part_sees_the_part_declared_held():
@@ -89,7 +120,7 @@ def test_a_policy_that_observes_the_part_sees_the_part_declared_held():
     robot, sensor, joints = mock_robot(SCENE, "3", LIMITS, MockSetup())
     part = SCENE.part("3")
     DeployLoop(policy, "part", SCENE, robot, sensor, joints, Smoother(LIMITS), part=part).run(10.0, duration=0.1)
-    expected = rules.observation(robot.plant.state(), 10.0, "part", part)[-3:]
+    expected = interface.observation(robot.plant.state(), 10.0, "part", part)[-3:]
     assert len(seen) == 10 and all(np.allclose(obs[-3:], expected) for obs in seen)
 
 
@@ -469,7 +500,7 @@ def test_a_policy_that_raises_is_a_fault_and_the_robot_brakes():
 
 def test_a_network_that_cannot_take_the_observation_is_a_fault():
     learned = load_policy(EXAMPLE)  # trained on the full observation; fed the paper's, which is shorter
-    assert rules.observation_size("paper") != rules.observation_size(learned.spec.observation)
+    assert interface.observation_size("paper") != interface.observation_size(learned.spec.observation)
     robot, sensor, joints = mock_robot(SCENE, "1", LIMITS, MockSetup())
     report = DeployLoop(learned.act, "paper", SCENE, robot, sensor, joints, Smoother(LIMITS)).run(30.0, duration=1.0)
     assert report.outcome == "fault" and len(report.faults) == 1 and report.faults[0].startswith("policy: ")
@@ -624,7 +655,7 @@ def test_a_command_observing_policy_sees_the_action_it_last_sent_as_in_training(
     robot, sensor, joints = mock_robot(SCENE, "1", LIMITS, MockSetup(seed=2))
     DeployLoop(replay(deployed), observation, SCENE, robot, sensor, joints, Smoother(LIMITS),
                part=SCENE.part("1")).run(10.0, duration=0.1)
-    env = EnvSpec(scene=scene_to_dict(SCENE), observation=observation, smoothing=LIMITS.to_dict()).make()
+    env = EnvSpec(scene=SCENE, observation=observation, smoothing=LIMITS.to_dict()).make()
     obs, _ = env.reset(seed=2, options={"target": 10.0})
     act = replay(simulated)
     for _ in range(len(deployed)):
@@ -682,6 +713,7 @@ def assert_within_limits(report: dict):
 
 @pytest.mark.parametrize(("stop", "seed"), [(signal.SIGTERM, 0), (signal.SIGINT, 1), (signal.SIGHUP, 2),
                                             (signal.SIGQUIT, 3)])
+@pytest.mark.slow
 def test_a_stop_signal_at_a_random_moment_brakes_and_ends_the_command_within_the_brakes_bound(stop, seed):
     with deploy_process("--target", "30", "--duration", "10", "--watchdog", str(TOLERANT)) as process:
         time.sleep(np.random.default_rng(seed).uniform(0.0, 1.2))  # within the run: it needs 1.5 s to succeed
@@ -695,6 +727,7 @@ def test_a_stop_signal_at_a_random_moment_brakes_and_ends_the_command_within_the
     assert_within_limits(report)
 
 
+@pytest.mark.slow
 def test_a_process_stopped_past_the_robots_silence_reports_the_gap_and_streams_no_motion_after_it():
     with deploy_process("--target", "30", "--duration", "10") as process:
         time.sleep(0.3)
@@ -767,6 +800,7 @@ def looping_model(size: int) -> bytes:
 
 
 @pytest.mark.parametrize("args", [[], ["--realtime", "--watchdog", str(TOLERANT)]], ids=["lock-step", "realtime"])
+@pytest.mark.slow
 def test_an_onnx_graph_that_never_returns_is_cancelled_at_its_deadline_and_deploy_exits(tmp_path, args):
     size = load_policy(EXPORTED).observation_size
     folder = exported_copy(tmp_path, model=looping_model(size))

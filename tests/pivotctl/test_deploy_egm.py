@@ -127,6 +127,7 @@ def mock_deploy(robot: Path, target: float, seed: int, plant: str) -> dict:
 
 
 @pytest.mark.parametrize(("plant", "targets"), [("mujoco", (-30.0, 5.0, 30.0)), ("pybullet", (-20.0, 25.0))])
+@pytest.mark.slow
 def test_the_policy_pivots_over_egm_as_it_does_on_the_in_process_mock(emulate, robot_file, plant, targets):
     emulator = emulate("--plant", plant, "--seed", "3", "--runs", str(len(targets)))
     deployed = [emulator.deploy(target) for target in targets]
@@ -144,6 +145,7 @@ def test_the_policy_pivots_over_egm_as_it_does_on_the_in_process_mock(emulate, r
         assert run["round_trip_ms"]["median"] < 4.0
 
 
+@pytest.mark.slow
 def test_five_percent_loss_and_two_ms_jitter_are_survived(emulate):
     emulator = emulate("--loss", "0.05", "--jitter", "2", "--seed", "1", "--runs", "2")
     reports = [emulator.deploy(target) for target in (20.0, -25.0)]
@@ -155,6 +157,7 @@ def test_five_percent_loss_and_two_ms_jitter_are_survived(emulate):
     assert all(run["stop"] is None and run["held"] for run in served["runs"])
 
 
+@pytest.mark.slow
 def test_the_emulator_killed_mid_run_is_a_fault_a_stop_and_exit_1_in_one_line(emulate, robot_file):
     emulator = emulate("--realtime")
     timer = mid_run(robot_file, emulator.process.kill)
@@ -181,6 +184,7 @@ def send_from_another_socket(port: int, datagrams: list[bytes]) -> None:
 
 
 @pytest.mark.parametrize("datagram", [b"\x08\x96\x01garbage", controller_message(0)])
+@pytest.mark.slow
 def test_a_foreign_or_malformed_egm_datagram_mid_run_is_discarded(emulate, robot_file, datagram):
     emulator = emulate("--realtime")
     port = tomllib.loads(robot_file.read_text())["egm"]["port"]
@@ -196,6 +200,7 @@ def test_a_foreign_or_malformed_egm_datagram_mid_run_is_discarded(emulate, robot
     ("part_sensor", b"garbage", "a part-angle datagram of 7 bytes"),
     ("part_sensor", encode(PartMessage(0, 0.0, 30.0, 0.0, True)), "part-angle readings out of order: sequence 0"),
 ])
+@pytest.mark.slow
 def test_a_malformed_or_out_of_order_datagram_mid_run_is_a_fault(emulate, robot_file, port, datagram, fault):
     emulator = emulate("--realtime")
     time.sleep(0.5)  # the emulator's sequence numbers move on before deploy starts
@@ -215,6 +220,7 @@ def test_a_malformed_or_out_of_order_datagram_mid_run_is_a_fault(emulate, robot_
     assert len(report["stderr"].strip().splitlines()) == 1
 
 
+@pytest.mark.slow
 def test_nothing_listens_on_or_sends_to_any_address_but_loopback(emulate, robot_file):
     emulator = emulate("--realtime", "--runs", "1", "--policy", EXAMPLE)
     deploy = subprocess.Popen([sys.executable, "-m", "pivotctl", "deploy", EXAMPLE, "--driver", "egm", "--robot",
@@ -254,7 +260,7 @@ def test_bad_emulator_and_egm_options_are_one_line_and_exit_2(args, message):
     ('[egm]\nhost = "10.0.0.5"\n', "emulate", r"127.0.0.1 only; the robot file's \[egm\] host is 10.0.0.5"),
     ("period = 0.002\n", "emulate", "EGM's cycle is a multiple of 4 ms"),
     ("period = 0.002\n", "deploy", "EGM's cycle is a multiple of 4 ms"),
-    ("[gripper]\nport = 0\n", "deploy", "gripper.port .* must be between 1 and 65535"),
+    ("[gripper]\nport = 0\n", "deploy", "gripper.port in .* must be at least 1, got 0"),
     ("[egm\n", "deploy", "malformed TOML"),
 ])
 def test_a_bad_robot_file_is_one_line_and_exit_2(tmp_path, text, command, message):
@@ -275,6 +281,7 @@ def test_deploy_with_no_cell_listening_is_one_line_and_exit_1(robot_file):
     assert shown.startswith("fault: ") and "0 cycles" in shown and "streamed setpoints" not in shown
 
 
+@pytest.mark.slow
 def test_ctrl_c_ends_the_emulator_with_the_runs_it_served(emulate):
     emulator = emulate()
     assert emulator.deploy(10.0)["outcome"] == "success"
@@ -413,6 +420,7 @@ def assert_braked_to_rest(report: dict, run: dict, tap: EgmTap) -> None:
     assert run["stop"] is None and abs(run["end_velocity_deg_s"]) <= STILL, run
 
 
+@pytest.mark.slow
 def test_a_flood_of_foreign_datagrams_during_the_brake_does_not_cut_it_short(tapped, cell_ports):
     deploy: list[subprocess.Popen] = []
 
@@ -430,6 +438,7 @@ def test_a_flood_of_foreign_datagrams_during_the_brake_does_not_cut_it_short(tap
     assert_braked_to_rest(report, run, tap)
 
 
+@pytest.mark.slow
 def test_a_sustained_flood_of_foreign_datagrams_during_the_brake_does_not_cut_it_short(tapped, cell_ports,
                                                                                         sustained_flood):
     deploy: list[subprocess.Popen] = []
@@ -455,6 +464,7 @@ def test_a_sustained_flood_of_foreign_datagrams_during_the_brake_does_not_cut_it
     assert_braked_to_rest(report, run, tap)
 
 
+@pytest.mark.slow
 def test_a_sustained_flood_of_foreign_datagrams_mid_run_neither_stalls_nor_stops_it(tapped, cell_ports, sustained_flood):
     flood = sustained_flood(cell_ports["egm"]["port"])
     try:
@@ -505,6 +515,7 @@ class SilentGripperProxy:
         self._thread.join(35)
 
 
+@pytest.mark.slow
 def test_a_gripper_that_falls_silent_mid_motion_is_one_fault_and_the_arm_brakes_over_egm(tapped, cell_ports):
     proxy = SilentGripperProxy(("127.0.0.1", cell_ports["gripper"]["port"]))
     try:
@@ -536,6 +547,7 @@ def assert_stopped_by_the_controller(run: dict, tap: EgmTap, last_velocity: floa
     assert tap.speed / 2 < abs(run["end_velocity_deg_s"]) <= SPEED * (1 + 1e-6)
 
 
+@pytest.mark.slow
 def test_a_deploy_stopped_for_300_ms_mid_motion_is_stopped_by_the_controller_and_never_streams_again(tapped):
     deploy: list[subprocess.Popen] = []
 
@@ -555,6 +567,7 @@ def test_a_deploy_stopped_for_300_ms_mid_motion_is_stopped_by_the_controller_and
     assert run["refused"] == 0 and tap.stream[-1][0] < tap.fired + 0.3  # no target after the gap
 
 
+@pytest.mark.slow
 def test_a_deploy_killed_mid_motion_is_stopped_by_the_controller_which_refuses_the_stream_after(tapped):
     deploy: list[subprocess.Popen] = []
     emulator, tap, pc_robot = tapped(SPEED / 2, lambda: deploy[0].kill())

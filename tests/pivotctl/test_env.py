@@ -7,7 +7,7 @@ from gymnasium.utils.env_checker import check_env as gym_check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import pivotctl
-from pivotctl import rules
+from pivotctl import interface
 from pivotctl.env import PivotEnv, TargetError
 from pivotctl.scene import scene_from_dict
 
@@ -102,7 +102,7 @@ def test_paper_observation_mode_is_eq_2():
     env = PivotEnv(observation="paper")
     obs, info = env.reset(seed=3)
     assert obs.shape == (5,)
-    assert rules.observation_fields(obs)["error"] == pytest.approx(info["error"], abs=1e-4)
+    assert interface.observation_fields(obs)["error"] == pytest.approx(info["error"], abs=1e-4)
 
 
 def test_the_part_observation_describes_the_declared_part_where_it_differs_from_the_one_held():

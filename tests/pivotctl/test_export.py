@@ -31,6 +31,7 @@ def exported(request, tmp_path_factory):
     return load_policy(EXAMPLES / request.param), load_policy(out), json.loads(result.stdout)
 
 
+@pytest.mark.slow
 def test_the_exported_policy_acts_as_stable_baselines3_within_the_tolerance(exported):
     original, onnx, report = exported
     obs = check_observations(original.observation_size, count=10_000, seed=7)
@@ -66,6 +67,7 @@ def test_the_shipped_exports_are_of_the_shipped_policies(name):
     assert np.abs(onnx.act_batch(obs) - original.act_batch(obs)).max() <= TOLERANCE
 
 
+@pytest.mark.slow
 def test_eval_of_the_export_gives_the_zips_results_cell_by_cell():
     """Success and drops agree in every cell. MuJoCo's errors agree to 1e-3 deg; PyBullet's contacts
     amplify the exported actions' float rounding (below 1e-6) into final errors up to a few tenths of
@@ -101,6 +103,7 @@ main()
 """
 
 
+@pytest.mark.slow
 def test_deploying_an_export_imports_neither_torch_nor_stable_baselines3():
     result = subprocess.run([sys.executable, "-c", BLOCKED, "deploy", str(EXAMPLES / "policy-smoothed-part1" / "export"),
                              "--target", "20", "--json"], capture_output=True, text=True, timeout=120)

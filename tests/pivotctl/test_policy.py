@@ -117,6 +117,7 @@ def test_the_rebuilt_network_acts_exactly_as_stable_baselines3_loads_it(example)
     ["deploy", "{policy}", "--target", "20", "--json"],
     ["rollout", "{policy}", "--target", "20", "--json"],
 ])
+@pytest.mark.slow
 def test_commands_given_a_poisoned_policy_run_none_of_it(tmp_path, command):
     marker = tmp_path / "ran"
     folder = poisoned_copy(EXAMPLE, tmp_path / "poisoned", marker)
@@ -341,6 +342,7 @@ def test_an_allocation_past_onnxruntimes_cap_fails_the_call_not_the_machine(tmp_
 
 @pytest.mark.parametrize("command", [["eval", "{policy}", "--targets", "0", "--runs", "1"],
                                      ["rollout", "{policy}", "--controller", "policy"]])
+@pytest.mark.slow
 def test_a_policy_that_fails_as_it_acts_is_one_line_on_stderr_without_onnxruntimes_log_or_a_progress_bar(
         tmp_path, command):
     """In a process of its own, so that what onnxruntime writes to file descriptor 2 itself is seen too."""

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from pivotctl import rules
+from pivotctl import interface, rules
 from pivotctl.env import PivotEnv
 from pivotctl.randomization import draw
 from pivotctl.scene import load_scene, scene_from_dict
@@ -57,7 +57,7 @@ def test_latency_delays_actions_by_whole_control_steps():
 def test_observation_noise_perturbs_what_the_policy_sees_not_the_cell():
     env = PivotEnv(scene_from_dict({"randomize": {"observation_noise": 1.0}}), randomize=True)
     obs, info = env.reset(seed=0, options={"target": 10.0})
-    assert rules.observation_fields(obs)["error"] != pytest.approx(info["error"], abs=1e-3)
+    assert interface.observation_fields(obs)["error"] != pytest.approx(info["error"], abs=1e-3)
     assert info["error"] == pytest.approx(env.state.part_angle - 10.0)
 
 
@@ -67,5 +67,5 @@ def test_the_part_observation_tells_the_policy_what_it_holds():
     part = NOMINAL.part("3")
     assert obs.shape == (12,) == env.observation_space.shape
     assert obs[8:11] == pytest.approx([part.mass, part.length / 0.2, part.width / 0.2])
-    error = rules.observation_fields(obs)["error"]
+    error = interface.observation_fields(obs)["error"]
     assert obs[11] == pytest.approx(max(-3.0, min(3.0, error / rules.success_band(env.target))))

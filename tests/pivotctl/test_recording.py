@@ -14,7 +14,7 @@ from pivotctl import runs
 from pivotctl.cli import app
 from pivotctl.env import PivotEnv
 from pivotctl.presets import preset
-from pivotctl.scene import load_scene, scene_to_dict
+from pivotctl.scene import load_scene
 from pivotctl.scripted import ScriptedController
 from pivotctl.train import train
 
@@ -90,6 +90,7 @@ def test_a_recording_command_says_where_the_file_went(tmp_path, command):
     assert f"recorded to {path} (open it with: rerun {path})" in result.stdout and path.stat().st_size > 0
 
 
+@pytest.mark.slow
 def test_eval_records_one_file_per_cell_with_every_kth_run(tmp_path):
     result = runner.invoke(app, ["eval", PAPER, "--targets", "-10,10", "--runs", "3", "--record", str(tmp_path),
                                  "--record-every", "2"])
@@ -103,9 +104,11 @@ def test_eval_records_one_file_per_cell_with_every_kth_run(tmp_path):
         verify(f)
 
 
+@pytest.mark.slow
 def test_training_records_its_periodic_evaluations(tmp_path):
     config = dataclasses.replace(preset("smoke"), eval_runs=1)
-    train(runs.EnvSpec(scene=scene_to_dict(load_scene())), "smoke", config, seed=0, run_dir=tmp_path / "run")
+    short_episodes = Path(__file__).parents[1] / "short_episodes.toml"  # its evaluations end sooner
+    train(runs.EnvSpec(scene=load_scene(short_episodes)), "smoke", config, seed=0, run_dir=tmp_path / "run")
     recordings = sorted((tmp_path / "run" / runs.RECORDINGS).glob("eval_*.rrd"))
     assert [r.name for r in recordings] == ["eval_1024.rrd", "eval_2048.rrd"]
     targets = {e.split("/")[4] for e in entities(recordings[0]) if e.startswith("/train/step1024/part1/")}

@@ -1,15 +1,11 @@
-"""The task rules against the paper's equations (2)-(4) and the text of section 3."""
+"""The task rules against the paper's equations (3) and (4) and the text of section 3."""
 
-import math
 
-import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
 from pivotctl import rules
-from pivotctl.backends.base import State
-from pivotctl.scene import load_scene
 
 
 @pytest.mark.parametrize(("target", "band"), [
@@ -80,64 +76,10 @@ def test_angle_error_wraps_to_half_a_turn():
     assert rules.angle_error(10.0, 25.0) == pytest.approx(-15.0)
 
 
-def _state(**changes) -> State:
-    values = dict(time=0.0, arm_angle=-12.0, arm_velocity=30.0, finger_opening=0.004, part_angle=5.0,
-                  part_velocity=-40.0, held=True)
-    return State(**(values | changes))
-
-
-def test_paper_observation_is_eq_2():
-    obs = rules.observation(_state(), target=20.0, mode="paper")
-    assert obs.shape == (5,)
-    fields = rules.observation_fields(obs)
-    assert fields["error"] == pytest.approx(-15.0, rel=1e-6)
-    assert fields["finger_opening"] == pytest.approx(0.004, rel=1e-6)
-    assert fields["arm_velocity"] == pytest.approx(30.0, rel=1e-6)
-    assert fields["part_velocity"] == pytest.approx(-40.0, rel=1e-6)
-    assert fields["dropped"] == 0.0 and "arm_angle" not in fields
-
-
-def test_full_observation_adds_arm_angle_target_and_fine_error_and_flags_a_drop():
-    obs = rules.observation(_state(held=False), target=20.0, mode="full")
-    assert obs.shape == (rules.observation_size("full"),)
-    fields = rules.observation_fields(obs)
-    assert fields["arm_angle"] == pytest.approx(-12.0, rel=1e-6)
-    assert fields["target"] == pytest.approx(20.0, rel=1e-6)
-    assert fields["dropped"] == 1.0
-    assert obs[7] == -1.0  # the fine copy of the -15 deg error, clipped at the zone's scale
-    assert rules.observation(_state(part_angle=21.5), target=20.0)[7] == pytest.approx(0.5)
-    assert all(math.isfinite(v) and abs(v) < 5 for v in obs)
-
-
-def test_the_command_observation_is_the_part_observation_and_the_action_last_sent():
-    state = State(time=0.0, arm_angle=12.0, arm_velocity=3.0, finger_opening=0.1, part_angle=-4.0, part_velocity=-2.0,
-                  held=True)
-    part = load_scene().part("2")
-    command = rules.observation(state, 20.0, "command", part, command=(0.25, -0.5))
-    assert np.array_equal(command[:12], rules.observation(state, 20.0, "part", part))
-    assert command[12:].tolist() == [0.25, -0.5] and len(command) == rules.observation_size("command")
-    assert [e["name"] for e in rules.observation_layout("command")][-2:] == ["arm_command", "grip_command"]
-    with pytest.raises(ValueError, match="action last sent"):
-        rules.observation(state, 20.0, "command", part)
-
-
-def test_the_integral_observation_is_the_command_observation_and_the_error_integral_per_22_5_deg_s():
-    state = State(time=0.0, arm_angle=12.0, arm_velocity=3.0, finger_opening=0.1, part_angle=-4.0, part_velocity=-2.0,
-                  held=True)
-    part = load_scene().part("1")
-    obs = rules.observation(state, 20.0, "integral", part, command=(0.25, -0.5), error_integral=-4.5)
-    assert np.array_equal(obs[:14], rules.observation(state, 20.0, "command", part, command=(0.25, -0.5)))
-    assert obs[14] == pytest.approx(-0.2) and len(obs) == rules.observation_size("integral")
-    layout = rules.observation_layout("integral")
-    assert layout[-1]["name"] == "error_integral" and layout[-1]["scale"] == pytest.approx(1 / 22.5)
-    with pytest.raises(ValueError, match="error integral"):
-        rules.observation(state, 20.0, "integral", part, command=(0.25, -0.5))
-
-
 def test_the_error_integral_sums_error_times_step_and_does_not_wind_up_past_its_bound():
-    assert rules.integrate_error(1.0, -20.0, 0.01) == pytest.approx(0.8)
+    assert rules.integrate_error(1.0, -20.0, 0.01, 225.0) == pytest.approx(0.8)
     wound = 0.0
     for _ in range(100_000):
-        wound = rules.integrate_error(wound, 40.0, 0.01)
-    assert wound == rules.INTEGRAL_BOUND  # held at the bound that the observation can show
-    assert rules.integrate_error(wound, -40.0, 0.01) == pytest.approx(rules.INTEGRAL_BOUND - 0.4)  # and unwinds at once
+        wound = rules.integrate_error(wound, 40.0, 0.01, 225.0)
+    assert wound == 225.0  # held at its bound
+    assert rules.integrate_error(wound, -40.0, 0.01, 225.0) == pytest.approx(225.0 - 0.4)  # and unwinds at once

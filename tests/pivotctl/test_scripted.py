@@ -118,6 +118,7 @@ def test_the_tilted_tuning_tilts_far_targets_with_the_grip_closed_and_then_relea
     assert near.act(obs)[1] == pytest.approx(2 * loose_grip(scene, scene.part("1"), TILTED.margin) - 1)
 
 
+@pytest.mark.slow
 def test_believing_the_nominal_friction_the_tilted_tuning_pivots_where_smoothed_stops_short():
     """At +-39 deg the arm is at its joint limit; on friction 0.6 the smoothed grip, even set for the
     true friction, leaves PyBullet's part 2 short of the zone, while the tilted part falls into it."""

@@ -40,6 +40,7 @@ def test_bad_targets_are_refused(text):
         parse_targets(text)
 
 
+@pytest.mark.slow
 def test_results_do_not_depend_on_the_number_of_workers(tmp_path):
     args = ["--parts", "1,2", "--targets", "-30,10", "--runs", "2", "--seed", "7"]
     for workers in ("1", "2"):
@@ -75,6 +76,7 @@ def worker_takes_second(monkeypatch):
     return here
 
 
+@pytest.mark.slow
 def test_each_finished_cell_is_reported_once_and_results_come_in_the_order_of_the_cells(worker_takes_second):
     todo = tiny_sweep()
     seen = {1: [], 2: []}
@@ -85,6 +87,7 @@ def test_each_finished_cell_is_reported_once_and_results_come_in_the_order_of_th
     assert 0 < len(worker_takes_second) < len(todo)  # this process and the worker each ran cells
 
 
+@pytest.mark.slow
 def test_a_workers_error_is_raised_in_the_caller(tmp_path, worker_takes_second):
     todo = tiny_sweep()
     todo[1] = dataclasses.replace(todo[1], policy=str(tmp_path / "missing"))  # the worker takes it
@@ -104,6 +107,7 @@ def test_the_scripted_baseline_across_both_simulators_reports_the_gap():
     assert {"success_rate", "drop_rate", "error_mean", "error_std", "steps_to_success"} <= set(cell)
 
 
+@pytest.mark.slow
 def test_min_success_gates_with_exit_code_1():
     passed = invoke(EXAMPLE, "--targets", "20", "--runs", "2", "--min-success", "0.5")
     failed = invoke(EXAMPLE, "--parts", "2", "--targets", "40", "--runs", "2", "--min-success", "0.5")  # trained on part 1
@@ -240,6 +244,7 @@ def test_a_sweep_shows_its_progress_on_a_terminal_and_none_on_a_log_or_with_json
     assert "2/2" not in invoke(*SCRIPTED_EVAL, "--json").stderr
 
 
+@pytest.mark.slow
 def test_ctrl_c_during_a_sweep_says_nothing_was_written(tmp_path):
     out = tmp_path / "ev"
     proc = subprocess.Popen([sys.executable, "-m", "pivotctl", "eval", EXAMPLE, "--backend", "all", "--targets",

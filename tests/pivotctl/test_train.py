@@ -29,8 +29,13 @@ from pivotctl.train import _vec_env, resume_settings
 runner = CliRunner()
 
 
+SHORT_EPISODES = Path(__file__).parents[1] / "short_episodes.toml"
+
+
 def train(*args):
-    return runner.invoke(app, ["train", "--preset", "smoke", *args])
+    """``pivotctl train --preset smoke`` in a cell whose episodes are short, unless ``args`` give a scene."""
+    scene = [] if "--scene" in args else ["--scene", str(SHORT_EPISODES)]
+    return runner.invoke(app, ["train", "--preset", "smoke", *scene, *args])
 
 
 def episodes(run_dir):
@@ -46,6 +51,7 @@ def run_dir(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_a_short_run_writes_every_artifact(run_dir):
     for name in (runs.RUN_FILE, runs.POLICY, runs.BEST, runs.EPISODES, runs.EVALUATIONS, runs.REWARD_CURVE):
         assert (run_dir / name).is_file(), name
@@ -73,6 +79,7 @@ def test_the_trained_policy_loads_and_acts(run_dir):
     assert load_policy(run_dir / runs.BEST).act(obs).shape == (2,)
 
 
+@pytest.mark.slow
 def test_resume_continues_from_the_saved_step_count(run_dir, tmp_path):
     before = runs.read_run_file(run_dir)["steps_done"]
     with (run_dir / runs.EPISODES).open("a") as f:  # as if the run had logged past its last checkpoint
@@ -120,6 +127,7 @@ def test_resume_refuses_more_evaluations_than_the_cap_before_it_trains(run_dir):
     ("eval_parts", ["1", "9"], "unknown part '9'; the scene has parts"),
     ("train_backends", ["mujoco", "gazebo"], "config.train_backends names backend 'gazebo'; choose from"),
 ])
+@pytest.mark.slow
 def test_resume_refuses_a_run_file_whose_setting_a_tune_file_could_not_give(copied, key, value, message):
     run = runs.read_run_file(copied)
     run["config"][key] = value
@@ -130,6 +138,7 @@ def test_resume_refuses_a_run_file_whose_setting_a_tune_file_could_not_give(copi
     assert "Traceback" not in result.stderr
 
 
+@pytest.mark.slow
 def test_an_error_during_training_checkpoints_and_reports_one_line(tmp_path, monkeypatch):
     from pivotctl.env import PivotEnv
 
@@ -149,6 +158,7 @@ def test_an_error_during_training_checkpoints_and_reports_one_line(tmp_path, mon
     assert run["status"] == "failed" and runs.latest_checkpoint(out)[0] == run["steps_done"] > 0
 
 
+@pytest.mark.slow
 def test_the_same_seed_with_one_env_gives_identical_first_rollouts(tmp_path):
     for name in ("a", "b"):
         assert train("--envs", "1", "--steps", "512", "--seed", "3", "--out", str(tmp_path / name)).exit_code == 0
@@ -159,6 +169,7 @@ def test_the_same_seed_with_one_env_gives_identical_first_rollouts(tmp_path):
     assert all(torch.equal(pa[k], pb[k]) for k in pa)
 
 
+@pytest.mark.slow
 def test_sigint_leaves_a_checkpoint_that_loads_and_resumes(tmp_path):
     out = tmp_path / "interrupted"
     env = os.environ | {"PYTHONUNBUFFERED": "1"}
@@ -180,6 +191,7 @@ def test_sigint_leaves_a_checkpoint_that_loads_and_resumes(tmp_path):
     assert json.loads(result.stdout)["steps_done"] >= steps + 512
 
 
+@pytest.mark.slow
 def test_sigint_while_collecting_demonstrations_says_nothing_was_kept(tmp_path):
     out = tmp_path / "early"
     proc = subprocess.Popen([sys.executable, "-m", "pivotctl", "train", "--steps", "4096", "--out", str(out)],
@@ -201,6 +213,7 @@ def test_sigint_while_collecting_demonstrations_says_nothing_was_kept(tmp_path):
     assert "Traceback" not in err and not out.exists()
 
 
+@pytest.mark.slow
 def test_steps_that_are_not_whole_rollouts_are_announced(tmp_path):
     result = train("--steps", "1000", "--out", str(tmp_path / "r"), "--json")
     assert result.exit_code == 0, result.output
@@ -208,6 +221,7 @@ def test_steps_that_are_not_whole_rollouts_are_announced(tmp_path):
     assert "training runs to 1,024 steps rather than 1,000: PPO collects whole rollouts of 512 env steps" in result.stderr
 
 
+@pytest.mark.slow
 def test_an_early_stop_at_the_success_asked_for_is_announced(tmp_path):
     """The default preset starts from cloned demonstrations, evaluated before the first step."""
     result = runner.invoke(app, ["train", "--steps", "8192", "--eval-runs", "1", "--stop-at-success", "0.5",
@@ -285,6 +299,7 @@ def test_the_committed_example_policy_beats_the_scripted_baseline_on_the_fixed_t
     assert learned.mean_steps_to_success <= baseline.mean_steps_to_success + 2
 
 
+@pytest.mark.slow
 def test_the_periodic_evaluation_can_cover_several_parts(tmp_path):
     out = tmp_path / "run"
     result = train("--out", str(out), "--eval-parts", "1,2", "--json")
@@ -295,6 +310,7 @@ def test_the_periodic_evaluation_can_cover_several_parts(tmp_path):
     assert train("--out", str(tmp_path / "bad"), "--eval-parts", "1,9").exit_code == 2
 
 
+@pytest.mark.slow
 def test_training_across_backends_spreads_the_envs_over_them(tmp_path):
     out = tmp_path / "run"
     result = train("--out", str(out), "--backend", "mujoco,pybullet", "--envs", "4", "--json")
@@ -324,6 +340,7 @@ def test_the_randomized_example_was_made_by_pivotctl_train_with_randomization():
 
 
 @pytest.mark.parametrize(("backend", "part"), [("mujoco", "2"), ("mujoco", "3"), ("pybullet", "2")])
+@pytest.mark.slow
 def test_the_randomized_example_pivots_the_parts_the_paper_faithful_one_fails_on(backend, part):
     """+-30 and +-40 deg, where the policy trained on part 1 alone drops the part or stops short."""
     from pivotctl.evaluation import Summary, evaluate
@@ -336,13 +353,14 @@ def test_the_randomized_example_pivots_the_parts_the_paper_faithful_one_fails_on
     assert success(RANDOMIZED) >= 0.875 > success(EXAMPLE)
 
 
+@pytest.mark.slow
 def test_the_randomized_example_holds_on_a_part_it_never_saw():
     """Part 4 of examples/part4.toml (150 x 90 x 4 mm, 0.45 kg), in MuJoCo, 2 runs per fixed target."""
     from pivotctl.evaluation import Summary, evaluate
     from pivotctl.presets import EVAL_TARGETS
-    from pivotctl.scene import load_scene, scene_to_dict
+    from pivotctl.scene import load_scene
 
-    held_out = scene_to_dict(load_scene(Path(__file__).parents[2] / "examples" / "part4.toml"))
+    held_out = load_scene(Path(__file__).parents[2] / "examples" / "part4.toml")
 
     def success(path: Path) -> float:
         policy = load_policy(path)
@@ -510,6 +528,7 @@ def test_resume_falls_back_past_checkpoints_that_do_not_load(copied):
     assert max(int(r["step"]) for r in episodes(copied)) <= 512  # the log cut back to the checkpoint
 
 
+@pytest.mark.slow
 def test_after_resume_the_learning_rate_decays_with_the_step_count_as_before(copied):
     """A checkpoint is written during a rollout, so it holds the rate of the update after the rollout before."""
     config = resume_settings(copied)[2]
@@ -548,6 +567,7 @@ def test_a_second_writer_and_a_resume_are_refused_while_a_run_holds_its_folder(c
             assert f"in use: process {os.getpid()} is writing to it" in result.stderr
 
 
+@pytest.mark.slow
 def test_a_run_killed_before_its_first_checkpoint_starts_over_in_place(tmp_path):
     out = tmp_path / "killed"
     proc = subprocess.Popen([sys.executable, "-m", "pivotctl", "train", "--preset", "smoke", "--steps", "1000000",

@@ -85,6 +85,7 @@ def demo_grid(ray_cluster, tmp_path_factory):
     return config, folder / "exp", json.loads(result.stdout)
 
 
+@pytest.mark.slow
 def test_each_trial_is_a_training_run_of_its_values_whose_policy_loads(demo_grid):
     _, out, summary = demo_grid
     assert [t["name"] for t in summary["trials"]] == NAMES
@@ -159,6 +160,14 @@ def test_a_folder_that_holds_an_experiment_is_not_started_again(demo_grid):
     assert result.exit_code == 2 and "already holds an experiment" in result.output and "--resume" in result.output
 
 
+def test_the_experiment_record_keeps_the_env_it_held_before_the_typed_spec(tmp_path):
+    """experiment.json's env holds what a tune file sets, as it always did: a folder written before the env
+    spec held the target range and start noise still resumes."""
+    experiment = tuning.load_experiment(tune_file(tmp_path, DEMOS))
+    assert sorted(experiment.to_dict()["env"]) == ["actuator", "backend", "observation", "part", "scene", "smoothing"]
+    assert experiment.env.target_range == runs.EnvSpec.__dataclass_fields__["target_range"].default
+
+
 def test_resume_refuses_a_tune_file_other_than_the_experiments(demo_grid, tmp_path):
     _, out, _ = demo_grid
     other = tune_file(tmp_path, DEMOS.replace("demos = [20, 0]", "demos = [30, 0]"))
@@ -166,6 +175,7 @@ def test_resume_refuses_a_tune_file_other_than_the_experiments(demo_grid, tmp_pa
     assert result.exit_code == 2 and "differs from the experiment" in result.output
 
 
+@pytest.mark.slow
 def test_an_interrupted_experiment_resumes_and_its_cut_trial_goes_on_from_its_checkpoint(ray_cluster, tmp_path):
     import ray
 
@@ -238,8 +248,9 @@ BAD = [
     (f'[search]\nn_epochs = {list(range(1, 12))}\nseed = {list(range(100))}\n', "makes 1,100 trials; at most 1,000"),
     ('steps = 1e9\n[search]\nseed = [0]\n', "steps must be a whole number"),
     ('[train]\neval_every = 1\n[search]\nseed = [0]\n', "eval_every 1 makes more than 1000"),
-    ('preset = "default"\n[env]\nactuator = "torque"\n[search]\nseed = [0]\n', "demos = 180 (the preset's or the file's)"),
-    ('[env]\npart = "9"\n[search]\nseed = [0]\n', "unknown [env] part '9'"),
+    ('preset = "default"\n[env]\nactuator = "torque"\n[search]\nseed = [0]\n',
+     "demos = 180 need the scripted teacher, which sets positions"),
+    ('[env]\npart = "9"\n[search]\nseed = [0]\n', "[env] unknown part '9'; the scene has parts 1, 2, 3"),
     ('[search]\neval_parts = [["1", "9"]]\n', "names part '9'"),
     ('[search]\nlr_schedule = ["cosine"]\n', "choose from constant, linear"),
     ('[scheduler]\ngrace_period = 0\n[search]\nseed = [0]\n', "[scheduler] grace_period must be between 1 and"),
@@ -278,6 +289,7 @@ def test_help_imports_no_ray():
     assert printed.splitlines()[-1] == "False"
 
 
+@pytest.mark.slow
 def test_an_experiment_shows_its_trials_ending_on_stderr(ray_cluster, tmp_path):
     config = tune_file(tmp_path, SMOKE.format(steps=512) + "seed = [0, 1]\n")
     result = tune(config, "--out", tmp_path / "exp")

@@ -104,6 +104,7 @@ def test_a_gripper_fault_is_raised_once_and_r_streams_on_so_that_the_loop_can_br
     assert len(model.commands) == asked and driver.read().position[1] == pytest.approx(start.position[1])
 
 
+@pytest.mark.slow
 def test_a_gripper_that_goes_silent_holds_up_no_cycle_is_one_fault_and_r_streams_on(cell):
     driver, controller, model = cell
     start = driver.connect()

@@ -48,24 +48,28 @@ def test_without_a_pose_the_default_one_puts_r_at_its_offset():
 
 @pytest.mark.parametrize(("tables", "message"), [
     ({"egm": {"host": "localhost"}}, "egm.host .* must be an IPv4 address"),
-    ({"egm": {"host": 127}}, "egm.host .* must be an IPv4 address"),
-    ({"egm": {"port": 0}}, "egm.port .* between 1 and 65535"),
-    ({"egm": {"port": 70000}}, "egm.port .* between 1 and 65535"),
+    ({"egm": {"host": 127}}, "egm.host .* must be a string, got 127"),
+    ({"egm": {"port": 0}}, "egm.port .* must be at least 1, got 0"),
+    ({"egm": {"port": 70000}}, "egm.port .* must be at most 65535, got 70000"),
     ({"egm": {"port": 6510.5}}, "egm.port .* must be a whole number"),
     ({"egm": {"port": True}}, "egm.port .* must be a whole number"),
-    ({"egm": {"axis": 13}}, "egm.axis .* between 1 and 12"),
+    ({"egm": {"axis": 13}}, "egm.axis .* must be at most 12"),
     ({"egm": {"sign": 0.5}}, "egm.sign .* must be 1 or -1"),
     ({"egm": {"offset_deg": float("nan")}}, "egm.offset_deg .* must be a finite number"),
     ({"egm": {"pose_deg": [0, 0, 0]}}, "egm.pose_deg .* has 3 axes; egm.axis 6 is not one"),
-    ({"egm": {"pose_deg": []}}, "egm.pose_deg .* a list of 1 to 12 angles"),
-    ({"egm": {"pose_deg": [0, 0, 0, 0, 0, "x"]}}, "egm.pose_deg .* must be a finite number"),
-    ({"egm": {"silence_ms": 1}}, "egm.silence_ms .* between 8 and 1000"),
+    ({"egm": {"pose_deg": []}}, "egm.pose_deg .* must list at least 1"),
+    ({"egm": {"pose_deg": list(range(13))}}, "egm.pose_deg .* must list at most 12"),
+    ({"egm": {"pose_deg": 90}}, "egm.pose_deg .* must be a list"),
+    ({"egm": {"pose_deg": [0, 0, 0, 0, 0, "x"]}}, r"egm.pose_deg\[5\] .* must be a finite number, got 'x'"),
+    ({"egm": {"silence_ms": 1}}, "egm.silence_ms .* must be at least 8"),
     ({"egm": {"axes": 6}}, "unknown key egm.axes"),
     ({"egm": 6510}, r"\[egm\] .* must be a table"),
-    ({"gripper": {"speed": 256}}, "gripper.speed .* between 0 and 255"),
-    ({"gripper": {"device_id": 300}}, "gripper.device_id .* between 0 and 247"),
-    ({"part_sensor": {"max_age_ms": 0}}, "part_sensor.max_age_ms .* between 1 and 1000"),
-    ({"part_sensor": {"port": 10**400}}, "part_sensor.port .* between 1 and 65535"),
+    ({"gripper": {"speed": 256}}, "gripper.speed .* must be at most 255"),
+    ({"gripper": {"device_id": 300}}, "gripper.device_id .* must be at most 247"),
+    ({"gripper": {"timeout_ms": float("inf")}}, "gripper.timeout_ms .* must be a finite number"),
+    ({"part_sensor": {"max_age_ms": 0}}, "part_sensor.max_age_ms .* must be at least 1"),
+    ({"part_sensor": {"port": 10**400}}, "part_sensor.port .* must be at most 65535"),
+    ({"part_sensor": {"max_age_ms": 10**400}}, "part_sensor.max_age_ms .* must be a finite number"),
 ])
 def test_bad_connections_are_refused_naming_the_key(tables, message):
     with pytest.raises(ConnectionsError, match=message):
@@ -86,7 +90,7 @@ def test_egm_runs_at_250_hz_unless_the_file_sets_a_multiple_of_4_ms(tmp_path):
 def test_an_unknown_table_is_still_refused_by_the_limits(tmp_path):
     path = tmp_path / "robot.toml"
     path.write_text("[egm]\nport = 6510\n[camera]\nport = 1\n")
-    with pytest.raises(LimitsError, match="unknown key 'camera'"):
+    with pytest.raises(LimitsError, match="unknown key camera"):
         load_limits(path, SCENE)
     assert load_connections(path) == Connections(egm=connections_from({"egm": {"port": 6510}}).egm)
 

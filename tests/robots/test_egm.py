@@ -212,6 +212,7 @@ def test_the_arm_streams_r_on_its_axis_and_holds_the_others(link):
         controller.stop()
 
 
+@pytest.mark.slow
 def test_lost_packets_hold_and_are_counted(link):
     endpoint, _ = link
     controller = Controller(endpoint.address, loss=0.05)
@@ -334,6 +335,7 @@ def test_a_controller_whose_egm_motion_stopped_is_a_fault(link):
         EgmArm(endpoint).connect(timeout=1.0)
 
 
+@pytest.mark.slow
 def test_a_stream_goes_on_through_a_sustained_flood_at_the_controllers_pace(link, sustained_flood):
     endpoint, _ = link
     controller = Controller(endpoint.address)

@@ -30,9 +30,12 @@ def test_a_file_overrides_only_the_values_it_names(tmp_path):
 
 @pytest.mark.parametrize(("text", "message"), [
     ("period = ", "malformed TOML"),
-    ("speed = 1", "unknown key 'speed'"),
+    ("speed = 1", "unknown key speed"),
     ("[R]\nmax_speed = 1", "unknown key R.max_speed"),
-    ("[R]\nmax_jerk = -5", "must be positive"),
+    ("[R]\nmax_jerk = -5", r"R.max_jerk in .* must be at least 0.01, got -5"),
+    ("[finger]\nmax_velocity = inf", "finger.max_velocity in .* must be a finite number"),
+    ("[R]\nlower = -1e300", "R.lower in .* must be at least -6.28319"),
+    ("R = 5", r"\[R\] in .* must be a table"),
     ("[finger]\nlower = 0.003", "finger.lower must be below"),
     ("[R]\nmax_velocity = 'fast'", "must be a finite number"),
     ("period = 0.003", "whole multiple of the physics step"),

@@ -15,6 +15,7 @@ from pivotctl.robots.cell import CellJoints
 from pivotctl.robots.limits import RobotLimits, cycles_in_step
 from pivotctl.robots.smoother import Smoother
 from pivotctl.scene import Part, Scene, load_scene
+from pivotctl.specs import check_smoothing
 from pivotctl.wrappers import DelayLine, SimEffects
 
 
@@ -99,8 +100,7 @@ class PivotEnv(gym.Env):
         """The cell's state after the latest reset or step."""
         self.smoother: Smoother | None = None
         if smoothing is not None:
-            if actuator != "position":
-                raise ValueError("setpoint smoothing needs the position actuator")
+            check_smoothing(actuator)
             self.smoother, self._joints = Smoother(smoothing), CellJoints(self.scene, part)
             self._cycle_physics_steps = round(smoothing.period / self.scene.sim.physics_dt)
 

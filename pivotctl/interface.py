@@ -22,16 +22,13 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Literal, Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
 from pivotctl import rules
 from pivotctl.backends.base import State
 from pivotctl.scene import Part, Scene
-
-ObservationMode = Literal["paper", "full", "part", "command", "integral"]
-"""The built-in observation modes' names; :data:`MODES` holds these and any registered since."""
 
 OBSERVATION_BOUND = 10.0
 """Scaled observations are clipped to +- this (2000 deg/s, 450 deg), reached only by a falling part."""
@@ -137,7 +134,8 @@ class Mode:
     def layout(self) -> list[dict[str, object]]:
         """What each element is: name, unit of the raw value, the factor that scales it (element = raw x scale,
         then clipped) and the clip, for whoever feeds a policy outside pivotctl (``policy.json``)."""
-        return [{"name": t.name, "unit": t.unit, "scale": t.scale, "clip": OBSERVATION_BOUND} for t in self.terms]
+        return [{"name": t.name, "unit": t.unit, "scale": t.scale, "clip": float(upper)}
+                for t, upper in zip(self.terms, self._upper, strict=True)]
 
 
 class ErrorIntegral:
@@ -181,8 +179,8 @@ def mode_names() -> tuple[str, ...]:
 
 
 def observation_size(name: str) -> int:
-    """Length of the observation vector in mode ``name``; KeyError for an unknown mode."""
-    return MODES[name].size
+    """Length of the observation vector in mode ``name``; ValueError for an unknown mode."""
+    return find_mode(name).size
 
 
 def observation_layout(name: str) -> list[dict[str, object]]:
@@ -249,22 +247,24 @@ ARM_ACTION = {"position": "arm setpoint / joint limit", "torque": "arm motor com
 GRIP_ACTION = "finger closure (-1 open, +1 closed)"
 OBSERVATION_NORMALIZATION = "none (fixed scales in pivotctl.rules)"
 """How a contract says observations are normalized: these words, which every trained policy's contract holds
-and contracts compare as written."""
+and contracts compare as written. A fixed token: the scales have since moved here from :mod:`pivotctl.rules`,
+and rewording it would refuse every policy trained before."""
 
 
-def observation_fields(obs: Sequence[float] | np.ndarray) -> dict[str, float]:
-    """The physical readings behind an observation vector of any built-in mode (the inverse of its first terms)."""
-    fields = {
-        "error": float(obs[0]) / SCALE_ANGLE,
-        "finger_opening": float(obs[1]) / SCALE_OPENING,
-        "arm_velocity": float(obs[2]) / SCALE_RATE,
-        "part_velocity": float(obs[3]) / SCALE_RATE,
-        "dropped": float(obs[4]),
-    }
-    if len(obs) > 5:
-        fields["arm_angle"] = float(obs[5]) / SCALE_ANGLE
-        fields["target"] = float(obs[6]) / SCALE_ANGLE
-    return fields
+def observation_fields(obs: Sequence[float] | np.ndarray, mode: str | None = None) -> dict[str, float]:
+    """The raw value behind each element of an observation vector (element / scale, as far as clipping left it),
+    by its term's name: the readings a controller acting on observations reads. ``mode`` defaults to the first
+    registered mode of that length (a built-in one where there is one)."""
+    if mode is None:
+        sized = [m for m in MODES.values() if m.size == len(obs)]
+        if not sized:
+            raise ValueError(f"no observation mode has {len(obs)} values")
+        chosen = sized[0]
+    else:
+        chosen = find_mode(mode)
+    if len(obs) != chosen.size:
+        raise ValueError(f"the {chosen.name!r} observation has {chosen.size} values, got {len(obs)}")
+    return {term.name: float(value) / term.scale for term, value in zip(chosen.terms, obs, strict=True)}
 
 
 def observation(state: State, target: float, mode: str = "full", part: Part | None = None,

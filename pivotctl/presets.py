@@ -58,14 +58,13 @@ class TrainConfig:
     """Expectile of the grip in the cloning loss, in (0, 1): above 0.5 a grip looser than the teacher's
     costs more than one as much tighter (:class:`pivotctl.demos.Imitation`); 0.5: mean squared error."""
     demo_anchor: int = 0
-    """Imitation minibatch steps on the demonstrations after each PPO update (0: none). Without them
-    PPO lost a 97% cloned randomized policy within 100 000 steps (to 70%) even at a learning rate of
-    2e-5; with 20 it stayed at 95-97%."""
+    """Imitation minibatch steps on the demonstrations after each PPO update (0: none): they keep PPO from
+    unlearning the cloned policy, which a lower learning rate alone does not."""
     normalize_reward: bool = True
     """Scale rewards by a running estimate of the return's spread (VecNormalize)."""
     total_steps: int = 600_000
-    """Env steps in all. With the linear learning-rate decay this also sets how fast the rate falls:
-    the default reached 95% by 100k steps with 600k in two seeds out of two, but peaked at 69% with 2M."""
+    """Env steps in all. With the linear learning-rate decay this also sets how fast the rate falls, so a
+    longer run is not simply more of a shorter one."""
     eval_every: int = 100_000
     """Env steps between periodic evaluations."""
     eval_runs: int = 2

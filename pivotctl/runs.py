@@ -24,7 +24,6 @@ import csv
 import dataclasses
 import fcntl
 import json
-import math
 import os
 import re
 import shutil
@@ -247,10 +246,6 @@ def env_spec(run: dict[str, Any]) -> EnvSpec:
     return spec
 
 
-def _finite_number(value: Any) -> bool:
-    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
-
-
 def checkpoints(run_dir: Path) -> list[tuple[int, Path]]:
     """The step counts and paths of the checkpoints in ``run_dir``, newest first."""
     found = []
@@ -291,7 +286,7 @@ def read_normalization(path: Path) -> dict[str, float]:
     stats = {}
     for key in NORMALIZATION_FIELDS:
         value = data.get(key)
-        if not _finite_number(value):
+        if not specs.finite_number(value):
             raise RunError(f"{path}: {key} is {value!r}, not a finite number")
         stats[key] = float(value)
     if not (0 < stats["gamma"] <= 1 and stats["epsilon"] > 0 and stats["clip_reward"] > 0

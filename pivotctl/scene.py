@@ -26,6 +26,8 @@ import functools
 import math
 import reprlib
 import tomllib
+import types
+import typing
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -424,14 +426,46 @@ def validated(kind: type[T], tables: Any, source: str, error: type[InputError]) 
         return _adapter(kind).validate_python(tables)
     except ValidationError as exc:
         problem = exc.errors(include_url=False)[0]
-    key = "".join(f"[{part}]" if isinstance(part, int) else f".{part}" for part in problem["loc"]).lstrip(".")
+    loc = problem["loc"]
+    key = "".join(f"[{part}]" if isinstance(part, int) else f".{part}" for part in loc).lstrip(".")
     if problem["type"] in ("unexpected_keyword_argument", "extra_forbidden"):
-        raise error(f"unknown key {key} in {source}")
+        table = _annotation_at(kind, loc[:-1])
+        known = f" (known: {', '.join(f.name for f in dataclasses.fields(table))})" if dataclasses.is_dataclass(table) else ""
+        raise error(f"unknown key {key} in {source}{known}")
     if problem["type"] in ("dataclass_type", "dataclass_args_type", "dict_type"):
         raise error(f"[{key}] in {source} must be a table")
-    phrase = _PHRASES.get(problem["type"])
-    words = phrase.format(**problem.get("ctx", {})) if phrase else problem["msg"].removeprefix("Value error, ")
+    bounds = _bounds(_annotation_at(kind, loc))
+    if problem["type"] in ("greater_than_equal", "less_than_equal") and len(bounds) == 2:
+        words = "must be between {:g} and {:g}".format(*bounds)
+    elif phrase := _PHRASES.get(problem["type"]):
+        words = phrase.format(**problem.get("ctx", {}))
+    else:
+        words = problem["msg"].removeprefix("Value error, ")
     raise error(f"{key} in {source} {words}, got {reprlib.repr(problem['input'])}")
+
+
+def _annotation_at(kind: Any, loc: tuple[Any, ...]) -> Any:
+    """The annotation of the field at ``loc`` (names of nested dataclass fields) under the dataclass ``kind``, with
+    ``| None`` taken off; None where ``loc`` leads out of the dataclasses."""
+    for part in loc:
+        kind = typing.get_type_hints(kind, include_extras=True).get(part) if dataclasses.is_dataclass(kind) else None
+        if kind is None:
+            return None
+        options = [arg for arg in typing.get_args(kind) if arg is not type(None)]
+        if typing.get_origin(kind) in (typing.Union, types.UnionType) and len(options) == 1:
+            kind = options[0]
+    return kind
+
+
+def _bounds(annotation: Any) -> tuple[float, ...]:
+    """The lower and upper bound (``ge``, ``le``) an ``Annotated`` field declares: both, or fewer."""
+    found = {}
+    for meta in getattr(annotation, "__metadata__", ()):
+        for constraint in getattr(meta, "metadata", [meta]):
+            for name in ("ge", "le"):
+                if getattr(constraint, name, None) is not None:
+                    found[name] = getattr(constraint, name)
+    return tuple(found[name] for name in ("ge", "le") if name in found)
 
 
 @functools.cache

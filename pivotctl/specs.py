@@ -118,18 +118,24 @@ def check_spec(spec: EnvSpec) -> None:
     if spec.smoothing is not None:
         if not isinstance(spec.smoothing, dict):
             raise SpecError(f"smoothing must be a table of robot limits or null, got {spec.smoothing!r}")
-        if spec.actuator != "position":
-            raise SpecError("ruckig smoothing shapes position setpoints; it needs the position actuator")
+        check_smoothing(spec.actuator)
         cell_limits(scene, spec.smoothing)
     target_range = spec.target_range
     if (not isinstance(target_range, list | tuple) or len(target_range) != 2
-            or not all(_finite_number(v) for v in target_range)):
+            or not all(finite_number(v) for v in target_range)):
         raise SpecError(f"target_range must be two finite numbers, got {target_range!r}")
     lo, hi, limit = *target_range, scene.arm.joint_limit_deg
     if not -limit <= lo <= hi <= limit:
         raise SpecError(f"target_range [{lo}, {hi}] must be increasing and within +-{limit} deg")
-    if not _finite_number(spec.init_noise) or not 0 <= spec.init_noise <= caps.INIT_NOISE_MAX_DEG:
+    if not finite_number(spec.init_noise) or not 0 <= spec.init_noise <= caps.INIT_NOISE_MAX_DEG:
         raise SpecError(f"init_noise must be a number in [0, {caps.INIT_NOISE_MAX_DEG:g}] deg, got {spec.init_noise!r}")
+
+
+def check_smoothing(actuator: str) -> None:
+    """Ruckig shapes position setpoints: :class:`SpecError` for smoothing with another actuator (the env's own
+    check too)."""
+    if actuator != "position":
+        raise SpecError("ruckig smoothing shapes position setpoints; it needs the position actuator")
 
 
 def check_demonstrations(demos: int, spec: EnvSpec) -> None:
@@ -155,5 +161,6 @@ def _choice(kind: str, value: str, known: tuple[str, ...]) -> None:
         raise SpecError(f"unknown {kind} {value!r}; choose from {', '.join(known)}")
 
 
-def _finite_number(value: Any) -> bool:
+def finite_number(value: Any) -> bool:
+    """Whether ``value`` (a JSON or TOML value) is a finite int or float, not a bool."""
     return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)

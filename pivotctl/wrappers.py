@@ -3,10 +3,11 @@
 A real robot brings its own latency and sensor noise; in simulation they are added on purpose (for training,
 so that a policy meets them before the robot), and so are a cell drawn anew each episode (domain
 randomization) and the time limit of an episode. Each is one small piece here, composed into
-:class:`SimEffects` from a scene; :class:`pivotctl.env.PivotEnv` applies them around the policy interface, and
-the mock robot (:mod:`pivotctl.robots.mock`, :mod:`pivotctl.robots.sensor`) delays and perturbs with the same
-pieces. Every random draw is made from the generator it is given (the env's ``np_random``), in the order the
-env calls them, so that a seed gives the same episodes.
+:class:`SimEffects` from a scene; :class:`pivotctl.env.PivotEnv` applies them around the policy interface. The
+mock robot (:mod:`pivotctl.robots.mock`, :mod:`pivotctl.robots.sensor`) delays and perturbs on its driver cycle
+as these pieces do on the control step, which ``tests/pivotctl/test_wrappers.py`` checks. Every random draw
+is made from the generator it is given (the env's ``np_random``), in the order the env calls them, so that a
+seed gives the same episodes.
 """
 
 from __future__ import annotations
@@ -38,20 +39,6 @@ class DelayLine(Generic[T]):
     @property
     def delay(self) -> int:
         return len(self._items) - 1
-
-    @property
-    def newest(self) -> T:
-        """What went in last."""
-        return self._items[-1]
-
-    @property
-    def due(self) -> T:
-        """What takes effect now: what went in ``delay`` pushes ago."""
-        return self._items[0]
-
-    def fill(self, value: T) -> None:
-        """Hold ``value`` everywhere along the line (what holds until the first pushes arrive)."""
-        self._items.extend([value] * len(self._items))
 
     def push(self, value: T) -> T:
         """Put ``value`` in; what is due now."""

@@ -57,5 +57,5 @@ def on_page_markdown(markdown: str, page: Any, config: Any, files: Any) -> str:
         markdown = markdown.replace(CLI_MARKER, cli_reference())
     if BENCHMARKS_MARKER in markdown:
         depth = len(Path(page.file.src_uri).parts) - 1
-        markdown = markdown.replace(BENCHMARKS_MARKER, benchmarks_latest(depth))
+        markdown = benchmarks_latest(depth)  # the whole page: what follows the marker is for GitHub's reader
     return markdown

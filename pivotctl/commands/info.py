@@ -13,7 +13,7 @@ from pivotctl import jsonout
 from pivotctl.commands.common import JsonOption, SceneOption, bad_input, console
 
 DEPENDENCIES = ("mujoco", "pybullet", "gymnasium", "stable-baselines3", "torch", "onnxruntime", "ruckig", "rerun-sdk",
-                "typer", "rich", "numpy", "matplotlib")
+                "typer", "rich", "numpy", "matplotlib", "pydantic")
 
 
 def versions() -> dict[str, str]:

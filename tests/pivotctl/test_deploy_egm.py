@@ -260,7 +260,7 @@ def test_bad_emulator_and_egm_options_are_one_line_and_exit_2(args, message):
     ('[egm]\nhost = "10.0.0.5"\n', "emulate", r"127.0.0.1 only; the robot file's \[egm\] host is 10.0.0.5"),
     ("period = 0.002\n", "emulate", "EGM's cycle is a multiple of 4 ms"),
     ("period = 0.002\n", "deploy", "EGM's cycle is a multiple of 4 ms"),
-    ("[gripper]\nport = 0\n", "deploy", "gripper.port in .* must be at least 1, got 0"),
+    ("[gripper]\nport = 0\n", "deploy", "gripper.port in .* must be between 1 and 65535, got 0"),
     ("[egm\n", "deploy", "malformed TOML"),
 ])
 def test_a_bad_robot_file_is_one_line_and_exit_2(tmp_path, text, command, message):

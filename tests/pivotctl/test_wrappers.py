@@ -28,9 +28,7 @@ STATE = State(time=0.0, arm_angle=3.0, arm_velocity=1.0, finger_opening=0.002, p
 def test_a_delay_line_gives_back_each_value_delay_pushes_later_and_its_fill_until_then(delay):
     line = DelayLine(delay, "held")
     out = [line.push(i) for i in range(6)]
-    assert out == ["held"] * delay + list(range(6 - delay)) and line.delay == delay and line.newest == 5
-    line.fill("again")
-    assert line.due == line.newest == "again"
+    assert out == ["held"] * delay + list(range(6 - delay)) and line.delay == delay
     with pytest.raises(ValueError, match=">= 0"):
         DelayLine(-1, 0)
 

@@ -58,5 +58,6 @@ nav:
       - The deploy policy: research-log/deploy-policy.md
       - The deploy policy, records: research-log/deploy-policy-records.md
       - Speed and timing: research-log/speed.md
+      - The policy interface, before and after: research-log/policy-interface.md
       - Docstrings' figures: research-log/docstrings.md
   - Development: development.md

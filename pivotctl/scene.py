@@ -395,9 +395,10 @@ def scene_to_dict(scene: Scene) -> dict[str, Any]:
 def read_toml(path: Path, what: str, error: type[ValueError]) -> dict[str, Any]:
     """The tables of the TOML file at ``path``; ``error`` naming ``what`` the file is if it cannot be read.
 
-    Only a regular file of at most :data:`pivotctl.caps.TOML_BYTES_MAX` is read (:mod:`pivotctl.files`).
+    Only a regular file of at most :data:`pivotctl.caps.TOML_BYTES_MAX` is read (:mod:`pivotctl.files`). A
+    leading byte-order mark (as some Windows editors save UTF-8) is dropped: TOML itself does not allow one.
     """
-    text = files.read_text(path, caps.TOML_BYTES_MAX, what, error)
+    text = files.read_text(path, caps.TOML_BYTES_MAX, what, error).removeprefix("\ufeff")
     try:
         return tomllib.loads(text)
     except (ValueError, RecursionError) as exc:  # TOMLDecodeError, and the parser's integer and nesting limits

@@ -66,6 +66,12 @@ def test_bad_toml_is_refused_with_a_message_naming_the_problem(tmp_path, text, m
         load_scene(write(tmp_path, text))
 
 
+def test_a_file_saved_with_a_byte_order_mark_reads_as_without_one(tmp_path):
+    path = tmp_path / "bom.toml"
+    path.write_bytes("\ufeff[gripper]\nkp = 50000\n".encode())
+    assert load_scene(path).gripper.kp == 50000
+
+
 def test_missing_file_and_unknown_part_are_scene_errors(tmp_path):
     with pytest.raises(SceneError, match="does not exist"):
         load_scene(tmp_path / "nope.toml")

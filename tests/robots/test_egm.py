@@ -192,24 +192,29 @@ def Controller(pc: tuple[str, int], **options) -> EgmController:
     return EgmController(pc, FEEDBACK.planned, **options)
 
 
+@pytest.fixture
+def controlled(link):
+    """The endpoint of ``link``, and an emulated controller streaming to it (stopped at the test's end)."""
+    endpoint, _ = link
+    controller = Controller(endpoint.address)
+    controller.start()
+    yield endpoint, controller
+    controller.stop()
+
+
 def stream(arm: EgmArm, cycles: int, r: float) -> None:
     for _ in range(cycles):
         arm.write(r)
         arm.wait()
 
 
-def test_the_arm_streams_r_on_its_axis_and_holds_the_others(link):
-    endpoint, _ = link
-    controller = Controller(endpoint.address)
-    controller.start()
+def test_the_arm_streams_r_on_its_axis_and_holds_the_others(controlled):
+    endpoint, controller = controlled
     arm = EgmArm(endpoint, EgmAxis(index=4, sign=-1.0, offset_deg=10.0))
-    try:
-        assert arm.connect(timeout=2.0) == pytest.approx(math.radians((30.5 - 10.0) / -1.0))
-        stream(arm, 50, math.radians(5.0))
-        assert controller.axes.targets[-1].tolist() == [0.0, 10.0, -5.0, 0.0, 10.0 - 5.0, 12.5]
-        assert arm.measured() == pytest.approx(math.radians(5.0)) and arm.planned() == pytest.approx(math.radians(5.0))
-    finally:
-        controller.stop()
+    assert arm.connect(timeout=2.0) == pytest.approx(math.radians((30.5 - 10.0) / -1.0))
+    stream(arm, 50, math.radians(5.0))
+    assert controller.axes.targets[-1].tolist() == [0.0, 10.0, -5.0, 0.0, 10.0 - 5.0, 12.5]
+    assert arm.measured() == pytest.approx(math.radians(5.0)) and arm.planned() == pytest.approx(math.radians(5.0))
 
 
 @pytest.mark.slow
@@ -292,38 +297,28 @@ def test_a_controller_whose_port_closed_is_silence_and_a_refused_answer_is_sent_
         assert decode_sensor(again.recv(MAX_PACKET))[0] == 3
 
 
-def test_a_stream_goes_on_through_a_flood_of_foreign_datagrams(link):
-    endpoint, _ = link
-    controller = Controller(endpoint.address)
-    controller.start()
+def test_a_stream_goes_on_through_a_flood_of_foreign_datagrams(controlled):
+    endpoint, controller = controlled
     arm = EgmArm(endpoint)
-    try:
-        arm.connect(timeout=2.0)
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as other:
-            other.bind((LOCALHOST, 0))
-            for k in range(200):
-                other.sendto(b"\x08\x96\x01garbage" if k % 2 else encode_robot(FEEDBACK), endpoint.address)
-                if k % 40 == 0:
-                    stream(arm, 5, 0.1 * k / 200)
-        stream(arm, 50, 0.1)
-        # the socket was connected to the controller at its first message: the kernel discarded the flood
-        assert endpoint.ignored == 0 and arm.measured() == pytest.approx(0.1)
-    finally:
-        controller.stop()
+    arm.connect(timeout=2.0)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as other:
+        other.bind((LOCALHOST, 0))
+        for k in range(200):
+            other.sendto(b"\x08\x96\x01garbage" if k % 2 else encode_robot(FEEDBACK), endpoint.address)
+            if k % 40 == 0:
+                stream(arm, 5, 0.1 * k / 200)
+    stream(arm, 50, 0.1)
+    # the socket was connected to the controller at its first message: the kernel discarded the flood
+    assert endpoint.ignored == 0 and arm.measured() == pytest.approx(0.1)
 
 
-def test_the_arm_refuses_to_stream_unless_the_robot_is_at_the_pivoting_pose(link):
-    endpoint, _ = link
-    controller = Controller(endpoint.address)
-    controller.start()
-    try:
-        pose = list(FEEDBACK.planned)
-        assert EgmArm(endpoint, pose=pose).connect(timeout=2.0) == pytest.approx(math.radians(12.5))
-        pose[1] += 3.0
-        with pytest.raises(DriverFault, match="axis 2 is at 10.00 deg, not the pivoting pose's 13.00 deg"):
-            EgmArm(endpoint, pose=pose).connect(timeout=2.0)
-    finally:
-        controller.stop()
+def test_the_arm_refuses_to_stream_unless_the_robot_is_at_the_pivoting_pose(controlled):
+    endpoint, _ = controlled
+    pose = list(FEEDBACK.planned)
+    assert EgmArm(endpoint, pose=pose).connect(timeout=2.0) == pytest.approx(math.radians(12.5))
+    pose[1] += 3.0
+    with pytest.raises(DriverFault, match="axis 2 is at 10.00 deg, not the pivoting pose's 13.00 deg"):
+        EgmArm(endpoint, pose=pose).connect(timeout=2.0)
 
 
 def test_a_controller_whose_egm_motion_stopped_is_a_fault(link):
@@ -336,30 +331,25 @@ def test_a_controller_whose_egm_motion_stopped_is_a_fault(link):
 
 
 @pytest.mark.slow
-def test_a_stream_goes_on_through_a_sustained_flood_at_the_controllers_pace(link, sustained_flood):
-    endpoint, _ = link
-    controller = Controller(endpoint.address)
-    controller.start()
+def test_a_stream_goes_on_through_a_sustained_flood_at_the_controllers_pace(controlled, sustained_flood):
+    endpoint, controller = controlled
     arm = EgmArm(endpoint)
+    arm.connect(timeout=2.0)
+    flood = sustained_flood(endpoint.address[1], seconds=2.0, count=1_000_000)
+    flood.start()
     try:
-        arm.connect(timeout=2.0)
-        flood = sustained_flood(endpoint.address[1], seconds=2.0, count=1_000_000)
-        flood.start()
-        try:
-            cycles = 0
-            while flood.running() and cycles < 1000:  # 4 s of cycles at most
-                stream(arm, 1, 0.1 * min(cycles, 250) / 250)
-                cycles += 1
-            sent = flood.sent()
-        finally:
-            flood.close()
-        stream(arm, 25, 0.1)
-        print(f"sustained flood: {sent} datagrams sent over {cycles} cycles, {endpoint.ignored} ignored, "
-              f"{arm.lost} lost")
-        assert sent >= 50_000 and cycles >= 100  # a flood, and a stream through it
-        # no ControllerStopped: the kernel discarded the flood, which never crowded the controller out of the socket
-        # (unfixed, 100 ms without a message came within the first half second); the core the flood keeps busy
-        # costs a few late cycles, as any busy process does (0 to 12 in 500 measured, 6 to 29 with the flood)
-        assert arm.lost < cycles // 10 and endpoint.ignored == 0 and arm.measured() == pytest.approx(0.1)
+        cycles = 0
+        while flood.running() and cycles < 1000:  # 4 s of cycles at most
+            stream(arm, 1, 0.1 * min(cycles, 250) / 250)
+            cycles += 1
+        sent = flood.sent()
     finally:
-        controller.stop()
+        flood.close()
+    stream(arm, 25, 0.1)
+    print(f"sustained flood: {sent} datagrams sent over {cycles} cycles, {endpoint.ignored} ignored, "
+          f"{arm.lost} lost")
+    assert sent >= 50_000 and cycles >= 100  # a flood, and a stream through it
+    # no ControllerStopped: the kernel discarded the flood, which never crowded the controller out of the socket
+    # (unfixed, 100 ms without a message came within the first half second); the core the flood keeps busy
+    # costs a few late cycles, as any busy process does (0 to 12 in 500 measured, 6 to 29 with the flood)
+    assert arm.lost < cycles // 10 and endpoint.ignored == 0 and arm.measured() == pytest.approx(0.1)

@@ -24,8 +24,7 @@ from __future__ import annotations
 import math
 import weakref
 
-import pybullet
-
+from pivotctl.backends import quiet_import
 from pivotctl.backends.base import Actuator, Backend, State
 from pivotctl.backends.geometry import (
     FLOOR_FRICTION,
@@ -37,6 +36,8 @@ from pivotctl.backends.geometry import (
     gripped_pose,
 )
 from pivotctl.scene import Scene
+
+pybullet = quiet_import("pybullet")  # it prints a build-time banner from C as it loads
 
 ARM, UPPER, LOWER = 0, 1, 2
 """Joint (and link) indices in the arm multibody: R, then the two finger slides."""

@@ -68,7 +68,8 @@ def main() -> None:
         labels.append(label)
     args.out.mkdir(parents=True, exist_ok=True)
     fig3, fig4 = args.out / "fig3_error_vs_target.png", args.out / "fig4_parts.png"
-    plot = ["pivotctl", "plot", *map(str, folders), *[x for label in labels for x in ("--label", label)], "--out", str(fig3)]
+    plot = ["pivotctl", "plot", *map(str, folders), *[x for label in labels for x in ("--label", label)], "--out", str(fig3),
+            "--force"]  # the figure of the last run of this script, whoever drew it
     subprocess.run(plot, check=True, stdout=subprocess.DEVNULL)
     shutil.copy(folders[0] / "error_vs_target.png", fig4)
     print(f"wrote {fig3} and {fig4}; results in {work}")

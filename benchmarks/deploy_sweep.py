@@ -12,7 +12,7 @@ to success; then the overall rates, the weakest condition and a markdown table.
 Goal (issue 13): at least 95% deployed on the mock with latency 1-2 cycles, sensor noise 0.1-0.2 deg
 and sensor delay 1-2 cycles, on both plants, over the target sweep.
 
-    python benchmarks/deploy_sweep.py --policy examples/policy-smoothed-part1 [--parts 1] [--runs 2] [--json]
+    python benchmarks/deploy_sweep.py --policy examples/policy-deploy/export [--parts 1] [--runs 2] [--json]
 """
 
 from __future__ import annotations

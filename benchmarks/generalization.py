@@ -21,7 +21,7 @@ from pathlib import Path
 
 from cross_simulator import evaluate  # the same sweep on both backends (benchmarks/ is on the path)
 
-DEFAULT_POLICIES = ["paper-faithful=examples/policy-position-part1", "randomized=examples/policy-randomized"]
+DEFAULT_POLICIES = ["paper-faithful=examples/policy-position-part1", "deploy=examples/policy-deploy"]
 SETTINGS = {
     "nominal": ([], "1,2,3"),
     "part 4": (["--scene", "examples/part4.toml"], "4"),
@@ -70,7 +70,8 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     labels = [x for label, _ in policies for x in ("--label", label)]
     for name, figure in (("nominal", "fig4_compared.png"), ("friction 0.6", "fig4_held_out.png")):
-        plot = ["pivotctl", "plot", *map(str, folders[name]), *labels, "--part", "all", "--out", str(args.out / figure)]
+        plot = ["pivotctl", "plot", *map(str, folders[name]), *labels, "--part", "all", "--out", str(args.out / figure),
+                "--force"]  # the figure of the last run of this script, whoever drew it
         subprocess.run(plot, check=True, stdout=subprocess.DEVNULL)
     print(f"wrote {args.out / 'fig4_compared.png'} and {args.out / 'fig4_held_out.png'}; results in {work}")
 

@@ -21,7 +21,7 @@ deviation over the runs and parts, pooled from the sweeps' ``results.json``), th
 shaded, targets with drops marked, each controller's success rate on that cell and simulator in the
 legend.
 
-    python benchmarks/model_mismatch.py [--policy examples/policy-randomized] [--runs 3] [--cells all] [--plot FILE.png]
+    python benchmarks/model_mismatch.py [--policy examples/policy-deploy] [--runs 3] [--cells all] [--plot FILE.png]
 """
 
 from __future__ import annotations
@@ -119,7 +119,7 @@ def plot(reports: dict[str, dict[str, dict]], out: Path, runs: int, columns: int
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--policy", default="examples/policy-randomized")
+    parser.add_argument("--policy", default="examples/policy-deploy")
     parser.add_argument("--runs", type=int, default=3, help="runs per cell")
     parser.add_argument("--cells", default="all", help="comma-separated names of CELLS, or all")
     parser.add_argument("--plot", type=Path, default=None,

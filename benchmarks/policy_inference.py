@@ -11,7 +11,7 @@ Three figures, each for both forms of the same policy, in one run:
 
 The baseline is stable-baselines3's ``predict``; ratios are ONNX / SB3.
 
-    python benchmarks/policy_inference.py [--policy examples/policy-smoothed-part1] [--calls 5000] [--starts 5]
+    python benchmarks/policy_inference.py [--policy examples/policy-deploy] [--calls 5000] [--starts 5]
 """
 
 from __future__ import annotations
@@ -61,7 +61,7 @@ def loop_compute(policy: LearnedPolicy) -> tuple[np.ndarray, list[str]]:
             return action
 
         robot, sensor, joints = mock_robot(scene, spec.part, limits, MockSetup(seed=i))
-        loop = DeployLoop(timed, spec.observation, scene, robot, sensor, joints, Smoother(limits))
+        loop = DeployLoop(timed, spec.observation, scene, robot, sensor, joints, Smoother(limits), part=scene.part(spec.part))
         outcomes.append(loop.run(target, 10.0).outcome)
         robot.close()
         first_cycles = loop.compute_times[:: round(scene.sim.control_dt / limits.period)]
@@ -86,7 +86,7 @@ def describe(values: np.ndarray, unit: float = 1e6, label: str = "us") -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--policy", default="examples/policy-smoothed-part1", help="run folder with an export/ inside")
+    parser.add_argument("--policy", default="examples/policy-deploy", help="run folder with an export/ inside")
     parser.add_argument("--calls", type=int, default=5000)
     parser.add_argument("--starts", type=int, default=5, help="deploy processes started per form")
     args = parser.parse_args()

@@ -30,7 +30,8 @@ from pivotctl.env import PivotEnv
 from pivotctl.robots.limits import cell_limits
 from pivotctl.rollout import rollout
 from pivotctl.scene import load_scene
-from pivotctl.scripted import SMOOTHED, TILTED, ScriptedController
+from pivotctl.scripted import ScriptedController
+from pivotctl.tunings import SMOOTHED, TILTED
 
 TARGETS = tuple(float(t) for t in DEPLOY_TARGETS.split(","))
 """The off-grid targets of `benchmarks/deploy_policy.py`."""

@@ -3,7 +3,7 @@
 For each part: the four standard manoeuvres, then a scan of the grip on the loosened swing, which
 shows the window between a grip that holds, one that lets the part turn, and one that drops it.
 
-    python examples/calibrate.py [--backend mujoco] [--scene my_cell.toml]
+    python examples/calibrate.py [--backend mujoco] [--scene examples/part4.toml]
 """
 
 from __future__ import annotations

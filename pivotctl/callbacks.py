@@ -9,11 +9,12 @@ import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
+from datetime import timedelta
 from pathlib import Path
 
 import numpy as np
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import VecNormalize
@@ -226,20 +227,59 @@ class DemoAnchor(BaseCallback):
         return True
 
 
+class ProgressLines:
+    """Progress as plain lines, for a console that is no terminal (a log file, a pipe), where rich would
+    print its bar once, at the end: a line (``what``, done of ``total`` ``unit``, the rate, the time left,
+    then ``details``) whenever a tenth of the work or a minute has gone by since the last, each flushed as
+    it is written, so that a log fills while the work runs."""
+
+    SHARE = 0.1
+    """The share of ``total`` after which a line is due."""
+    SECONDS = 60.0
+    """The time after which a line is due, s."""
+
+    def __init__(self, console: Console, what: str, total: int, completed: int = 0, unit: str = "") -> None:
+        self.console, self.what, self.total, self.completed = console, what, total, completed
+        self.unit = f" {unit}" if unit else ""
+        self._start = self._shown_at = time.perf_counter()
+        self._first = self._shown = completed
+
+    def advance(self) -> None:
+        """One more done."""
+        self.update(self.completed + 1)
+
+    def update(self, completed: int, details: str = "") -> None:
+        """``completed`` done so far: a line if one is due."""
+        self.completed, now = completed, time.perf_counter()
+        if completed == self._shown or (completed - self._shown < self.SHARE * self.total
+                                        and now - self._shown_at < self.SECONDS):
+            return
+        self._shown, self._shown_at = completed, now
+        rate = (completed - self._first) / max(now - self._start, 1e-9)
+        left = timedelta(seconds=round(max(self.total - completed, 0) / rate))
+        self.console.print(f"{self.what}: {completed:,}/{self.total:,}{self.unit} ({completed / self.total:.0%}), "
+                           f"{rate:,.{0 if rate >= 10 else 1}f}{self.unit}/s, ETA {left}{details}",
+                           soft_wrap=True, markup=False, highlight=False)
+        self.console.file.flush()
+
+
 class ProgressBar(BaseCallback):
-    """A rich progress bar: steps, steps per second, mean episode return (last 100) and the latest
-    evaluation's success, or how far a running evaluation has got (cells of backends x parts)."""
+    """Training's progress: steps, steps per second, the time left, mean episode return (last 100) and
+    the latest evaluation's success, or how far a running evaluation has got (cells of backends x parts).
+    On a terminal a rich bar; on a log or a pipe :class:`ProgressLines`."""
 
     def __init__(self, total: int, console: Console, evaluation: PeriodicEval) -> None:
         super().__init__()
         self.total, self.console, self.evaluation = total, console, evaluation
 
     def _on_training_start(self) -> None:
+        self._lines = None if self.console.is_terminal else ProgressLines(self.console, "train", self.total,
+                                                                          self.num_timesteps, unit="steps")
         self._progress = Progress(
-            TextColumn("[bold]train"), BarColumn(bar_width=12), MofNCompleteColumn(), TextColumn("{task.fields[fps]}/s"),
-            TextColumn("return {task.fields[reward]}"), TextColumn("eval {task.fields[success]}"),
-            TimeElapsedColumn(), console=self.console, transient=False,  # within 80 columns
-            disable=not self.console.is_terminal,  # on a log rich prints the bar once, at its end: a line before an error
+            TextColumn("[bold]train"), BarColumn(bar_width=8), MofNCompleteColumn(), TextColumn("{task.fields[fps]}/s"),
+            TextColumn("return {task.fields[reward]}"), TextColumn("eval {task.fields[success]}"), TextColumn("ETA"),
+            TimeRemainingColumn(compact=True), console=self.console, transient=False,  # within 80 columns
+            disable=self._lines is not None,  # on a log rich prints the bar once, at its end: the lines instead
         )
         self._progress.start()
         self._task = self._progress.add_task("train", total=self.total, completed=self.num_timesteps,
@@ -259,11 +299,12 @@ class ProgressBar(BaseCallback):
             buffer = self.model.ep_info_buffer
             latest = self.evaluation.latest
             elapsed = max(time.perf_counter() - self._t0, 1e-9)
-            self._progress.update(
-                self._task, completed=self.num_timesteps, fps=f"{(self.num_timesteps - self._n0) / elapsed:,.0f}",
-                reward=f"{np.mean([e['r'] for e in buffer]):.1f}" if buffer else "-",
-                success=f"{latest.success_rate:.0%}" if latest else "-",
-            )
+            reward = f"{np.mean([e['r'] for e in buffer]):.1f}" if buffer else "-"
+            success = f"{latest.success_rate:.0%}" if latest else "-"
+            self._progress.update(self._task, completed=self.num_timesteps,
+                                  fps=f"{(self.num_timesteps - self._n0) / elapsed:,.0f}", reward=reward, success=success)
+            if self._lines is not None:
+                self._lines.update(self.num_timesteps, f", return {reward}, eval {success}")
         return True
 
     def _on_training_end(self) -> None:

@@ -45,7 +45,7 @@ robot max_velocity                       1e-4 to 1e3 per s               robots.
 robot max_acceleration                   1e-3 to 1e5 per s^2             robots.limits
 robot max_jerk                           1e-2 to 1e7 per s^3             robots.limits
 robot position limits                    +-2 pi rad (R), +-2 m (finger)  robots.limits
-scene and robot TOML files               1 MiB, regular files only       scene.read_toml
+scene and robot TOML files               1 MiB, regular files only       tables.read_toml
 run.json                                 1 MiB, regular files only       runs.read_run_file
 episodes.csv                             64 MiB                          runs (files.csv_rows)
 evaluations.csv, eval_summary.json       1 MiB each                      runs, export

@@ -19,7 +19,8 @@ from stable_baselines3 import PPO
 
 from pivotctl import interface
 from pivotctl.runs import EnvSpec
-from pivotctl.scripted import ScriptedController, Tuning
+from pivotctl.scripted import ScriptedController
+from pivotctl.tunings import Tuning
 
 
 def collect(spec: EnvSpec, episodes: int, seed: int, noise: tuple[float, float] = (0.0, 0.0),

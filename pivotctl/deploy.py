@@ -56,7 +56,7 @@ from pivotctl.recording import Pose, RolloutTrace
 from pivotctl.robots.cell import CellJoints
 from pivotctl.robots.driver import Driver
 from pivotctl.robots.limits import JOINTS, RobotLimits, cycles_in_step, policy_limits
-from pivotctl.robots.mock import MockDriver, held_plant
+from pivotctl.robots.mock import MockDriver, MockSetup, held_plant
 from pivotctl.robots.sensor import MockPartSensor, PartSensor
 from pivotctl.robots.smoother import REST_VELOCITY, Smoother
 from pivotctl.scene import Part, Scene
@@ -161,27 +161,6 @@ class DeployReport:
 
     def as_dict(self) -> dict:
         return asdict(self)
-
-
-@dataclass(frozen=True)
-class MockSetup:
-    """How the mock robot and its part sensor behave."""
-
-    plant: str = "mujoco"
-    """The backend that simulates the robot and the part."""
-    realtime: bool = False
-    latency: int = 0
-    """Cycles from a setpoint's arrival to its effect."""
-    joint_noise: float = 0.0
-    """Standard deviation of the measured joint R angle, deg."""
-    sensor_noise: float = 0.0
-    """Standard deviation of the part sensor's angle, deg."""
-    sensor_delay: int = 0
-    """Cycles by which the part sensor lags."""
-    watchdog: int = 50
-    """Cycles without a setpoint before the controller stops the robot."""
-    seed: int = 0
-    """Seeds the initial perturbation (as the env's reset with this seed) and the noise."""
 
 
 def mock_robot(scene: Scene, part: str, limits: RobotLimits, setup: MockSetup,

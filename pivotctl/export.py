@@ -50,6 +50,7 @@ from pivotctl.policy import (
     ONNX_OUTPUT,
     LearnedPolicy,
     PolicyError,
+    PolicyFiles,
     contract_differences,
     load_exported,
 )
@@ -114,6 +115,19 @@ def check_observations(size: int, count: int = CHECK_OBSERVATIONS, seed: int = 0
     return np.concatenate([typical, wide]).astype(np.float32)
 
 
+def export_evaluation(policy: LearnedPolicy | PolicyFiles) -> dict[str, Any] | None:
+    """The run's evaluation that an export of ``policy`` records (:func:`_evaluation`), once a policy that cannot
+    be exported is refused: one exported already, or one whose run file's env breaks the contract it was trained
+    under. All of it is read as data: ``pivotctl export`` asks it of the policy's files before torch loads."""
+    if policy.form != "sb3":
+        raise ExportError(f"{policy.path} is already an exported policy")
+    differences = contract_differences(policy.run["contract"], policy.spec.contract())
+    if differences:  # policy.json would describe a policy other than the network it holds
+        raise ExportError(f"{policy.path}: its run file's env breaks the contract the policy was trained under "
+                          f"({'; '.join(differences)}); nothing exported")
+    return _evaluation(policy.path.parent)  # the run's logs, refused before anything is made
+
+
 def export_policy(policy: LearnedPolicy, out: Path, force: bool = False) -> dict[str, Any]:
     """Write ``policy`` (a stable-baselines3 one) as an exported folder at ``out``; its ``policy.json`` record.
 
@@ -122,13 +136,7 @@ def export_policy(policy: LearnedPolicy, out: Path, force: bool = False) -> dict
     else there is kept as it is and the export refused. One export at a time writes ``out``: a second
     one, while :func:`export_lock` is held, is refused.
     """
-    if policy.form != "sb3":
-        raise ExportError(f"{policy.path} is already an exported policy")
-    differences = contract_differences(policy.run["contract"], policy.spec.contract())
-    if differences:  # policy.json would describe a policy other than the network it holds
-        raise ExportError(f"{policy.path}: its run file's env breaks the contract the policy was trained under "
-                          f"({'; '.join(differences)}); nothing exported")
-    evaluation = _evaluation(policy.path.parent)  # the run's logs, refused before anything is made
+    evaluation = export_evaluation(policy)
     made = missing_folders(out.parent)
     try:
         out.parent.mkdir(parents=True, exist_ok=True)

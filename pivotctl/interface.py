@@ -22,13 +22,15 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Protocol
-
-import numpy as np
+from functools import cached_property
+from typing import TYPE_CHECKING, Any, Protocol
 
 from pivotctl import rules
 from pivotctl.backends.base import State
 from pivotctl.scene import Part, Scene
+
+if TYPE_CHECKING:
+    import numpy as np  # imported where an observation is built, so that the modes' names come without it
 
 OBSERVATION_BOUND = 10.0
 """Scaled observations are clipped to +- this (2000 deg/s, 450 deg), reached only by a falling part."""
@@ -105,14 +107,16 @@ class Mode:
     memories: tuple[Callable[[], Memory], ...] = ()
     """What makes each of the mode's memories (a class, say), fresh at each episode's start; its terms find them
     in :attr:`Reading.memory` under that same key."""
-    _lower: np.ndarray = field(init=False, repr=False, compare=False)
-    _upper: np.ndarray = field(init=False, repr=False, compare=False)
 
-    def __post_init__(self) -> None:
+    @cached_property
+    def _bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """The lower and upper clip of each element, made when first needed: registering a mode (as importing
+        this module does) needs no numpy, so that a command names the modes and checks one without it."""
+        import numpy as np
+
         bounds = np.array([OBSERVATION_BOUND if t.bound is None else min(t.bound, OBSERVATION_BOUND)
                            for t in self.terms])
-        object.__setattr__(self, "_lower", -bounds)
-        object.__setattr__(self, "_upper", bounds)
+        return -bounds, bounds
 
     @property
     def size(self) -> int:
@@ -128,14 +132,17 @@ class Mode:
 
     def observation(self, reading: Reading) -> np.ndarray:
         """The observation vector of ``reading``: each term scaled, clipped, as float32."""
+        import numpy as np
+
+        lower, upper = self._bounds
         values = np.array([term.value(reading) * term.scale for term in self.terms])
-        return np.minimum(np.maximum(values, self._lower), self._upper).astype(np.float32)
+        return np.minimum(np.maximum(values, lower), upper).astype(np.float32)
 
     def layout(self) -> list[dict[str, object]]:
         """What each element is: name, unit of the raw value, the factor that scales it (element = raw x scale,
         then clipped) and the clip, for whoever feeds a policy outside pivotctl (``policy.json``)."""
         return [{"name": t.name, "unit": t.unit, "scale": t.scale, "clip": float(upper)}
-                for t, upper in zip(self.terms, self._upper, strict=True)]
+                for t, upper in zip(self.terms, self._bounds[1], strict=True)]
 
 
 class ErrorIntegral:

@@ -4,6 +4,7 @@ success zone shaded) for evaluation sweeps."""
 
 from __future__ import annotations
 
+import textwrap
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -21,6 +22,12 @@ ZONE_COLOUR = "tab:green"
 """The success zone's shading."""
 DROP_COLOUR = "tab:red"
 """The marker of cells that had drops."""
+MADE_BY = "pivotctl"
+"""The software a figure names, unless its writer says more (``pivotctl plot``)."""
+PANEL_SIZE = (8.5, 4.2)
+"""Width and height of an error-against-target panel, in: the axes and, right of them, their legend."""
+LEGEND_CHARS = 40
+"""Longest line of a legend entry beside a panel, characters: a longer label wraps, leaving the axes their width."""
 SERIES_COLOURS = tuple(f"tab:{name}" for name in ("blue", "orange", "purple", "brown", "pink", "gray", "olive", "cyan"))
 """Colours of the error series in turn: matplotlib's tab10 without the zone's and the drop marker's,
 so that no series reads as the zone or as drops."""
@@ -86,7 +93,8 @@ def run_label(run_dir: Path) -> str:
     return f"{Path(run_dir).name} ({', '.join(details)})"
 
 
-def reward_curves(run_dirs: Sequence[Path], out: Path, labels: Sequence[str] | None = None) -> Path:
+def reward_curves(run_dirs: Sequence[Path], out: Path, labels: Sequence[str] | None = None,
+                  made_by: str = MADE_BY) -> Path:
     """Plot each run's mean episode return, and below it its periodic evaluation's success rate, against
     env steps (one colour per run); write a PNG to ``out``. Labels default to :func:`run_label`."""
     fig, (reward_ax, success_ax) = plt.subplots(2, 1, figsize=(8, 6.5), dpi=120, sharex=True, layout="constrained",
@@ -106,17 +114,13 @@ def reward_curves(run_dirs: Sequence[Path], out: Path, labels: Sequence[str] | N
     for ax in (reward_ax, success_ax):
         ax.grid(alpha=0.3)
     fig.legend(loc="outside lower center", fontsize="small")  # below the panels: run labels can be long
-    out = Path(out)
-    fig.savefig(out)
-    plt.close(fig)
-    return out
+    return _save(fig, out, made_by)
 
 
-ERROR_FIGURE = "error_vs_target.png"
-"""The figure ``pivotctl eval --out`` writes beside its results."""
 
 
-def error_vs_target(panels: Mapping[str, Mapping[str, Sequence[Mapping]]], out: Path, title: str) -> Path:
+def error_vs_target(panels: Mapping[str, Mapping[str, Sequence[Mapping]]], out: Path, title: str,
+                    made_by: str = MADE_BY) -> Path:
     """Final error (mean and standard deviation over the runs) against target, the success zone shaded.
 
     ``panels`` maps each panel's title (a backend) to its series: a legend label and the sweep cells
@@ -125,15 +129,16 @@ def error_vs_target(panels: Mapping[str, Mapping[str, Sequence[Mapping]]], out: 
     cell and success rate (:func:`series_label`). Several policies in a panel make the paper's
     Fig. 3, several parts its Fig. 4. Writes a PNG to ``out``.
     """
-    return error_rows({"": panels}, out, title)
+    return error_rows({"": panels}, out, title, made_by)
 
 
-def error_rows(rows: Mapping[str, Mapping[str, Mapping[str, Sequence[Mapping]]]], out: Path, title: str) -> Path:
+def error_rows(rows: Mapping[str, Mapping[str, Mapping[str, Sequence[Mapping]]]], out: Path, title: str,
+               made_by: str = MADE_BY) -> Path:
     """:func:`error_vs_target` with a row of panels per entry of ``rows`` (say a policy's Fig. 4 each),
     the row's name before each panel's title; all panels share the error axis, for comparison."""
     width = max(len(panels) for panels in rows.values())
-    fig, axes = plt.subplots(len(rows), width, figsize=(6 * width, 4.2 * len(rows)), dpi=120, sharey=True,
-                             squeeze=False)
+    fig, axes = plt.subplots(len(rows), width, figsize=(PANEL_SIZE[0] * width, PANEL_SIZE[1] * len(rows)), dpi=120,
+                             sharey=True, squeeze=False, layout="constrained")
     for row_axes, (row, panels) in zip(axes, rows.items(), strict=True):
         for ax, (name, series) in zip(row_axes, panels.items(), strict=False):
             _error_panel(ax, series)
@@ -142,22 +147,19 @@ def error_rows(rows: Mapping[str, Mapping[str, Mapping[str, Sequence[Mapping]]]]
             ax.set_visible(False)
         row_axes[0].set_ylabel("final error theta_part - theta_tgt (deg)")
     fig.suptitle(title)
-    fig.tight_layout()
-    out = Path(out)
-    fig.savefig(out)
-    plt.close(fig)
-    return out
+    return _save(fig, out, made_by)
 
 
-def error_grid(panels: Mapping[str, Mapping[str, Sequence[Mapping]]], out: Path, title: str, columns: int = 2) -> Path:
+def error_grid(panels: Mapping[str, Mapping[str, Sequence[Mapping]]], out: Path, title: str, columns: int = 2,
+               made_by: str = MADE_BY) -> Path:
     """:func:`error_vs_target` with its panels in a grid ``columns`` wide, filled row by row (say a panel
     per cell and simulator); all panels share the error axis, for comparison. Writes a PNG to ``out``."""
     if not panels or columns < 1:
         raise ValueError(f"a grid needs panels and at least one column, got {len(panels)} and {columns}")
     columns = min(columns, len(panels))
     rows = -(-len(panels) // columns)
-    fig, axes = plt.subplots(rows, columns, figsize=(6 * columns, 4.2 * rows), dpi=120, sharey=True, squeeze=False,
-                             layout="constrained")
+    fig, axes = plt.subplots(rows, columns, figsize=(PANEL_SIZE[0] * columns, PANEL_SIZE[1] * rows), dpi=120,
+                             sharey=True, squeeze=False, layout="constrained")
     for ax, (name, series) in zip(axes.flat, panels.items(), strict=False):
         _error_panel(ax, series)
         ax.set_title(name)
@@ -166,19 +168,32 @@ def error_grid(panels: Mapping[str, Mapping[str, Sequence[Mapping]]], out: Path,
     for row_axes in axes:
         row_axes[0].set_ylabel("final error theta_part - theta_tgt (deg)")
     fig.suptitle(title)
+    return _save(fig, out, made_by)
+
+
+def _save(fig: plt.Figure, out: Path, made_by: str) -> Path:
+    """Write ``fig`` to the PNG ``out``, naming ``made_by`` as its software (what ``pivotctl plot`` reads to tell
+    a figure it wrote from one it did not), and close it."""
     out = Path(out)
-    fig.savefig(out)
+    fig.savefig(out, metadata={"Software": made_by})
     plt.close(fig)
     return out
 
 
-def series_label(label: str, cells: Sequence[Mapping]) -> str:
-    """``label`` with the series' runs per cell and its success rate over all its runs (cells weighted by runs)."""
+def series_label(label: str, cells: Sequence[Mapping], width: int | None = None) -> str:
+    """``label`` with the series' runs per cell and its success rate over all its runs (cells weighted by runs).
+
+    With ``width``, a label that would run past ``width`` characters is wrapped at its spaces (a path
+    stays whole), the runs and success on a line of their own.
+    """
     counts = sorted({int(c["runs"]) for c in cells})
     per_cell = f"{counts[0]}" if len(counts) == 1 else f"{counts[0]}-{counts[-1]}"
     total = sum(c["runs"] for c in cells)
     success = sum(c["runs"] * c["success_rate"] for c in cells) / total if total else float("nan")
-    return f"{label} ({per_cell} runs/cell, {_percent(success)} success)"
+    stats = f"({per_cell} runs/cell, {_percent(success)} success)"
+    if width is None or len(label) + 1 + len(stats) <= width:
+        return f"{label} {stats}"
+    return f"{textwrap.fill(label, width, break_long_words=False, break_on_hyphens=False)}\n{stats}"
 
 
 def _percent(rate: float) -> str:
@@ -199,7 +214,7 @@ def _error_panel(ax: plt.Axes, series: Mapping[str, Sequence[Mapping]]) -> None:
         cells = sorted(cells, key=lambda c: c["target"])
         ax.errorbar([c["target"] for c in cells], [c["error_mean"] for c in cells],
                     yerr=[c["error_std"] for c in cells], marker="o", ms=4, capsize=3,
-                    color=SERIES_COLOURS[i % len(SERIES_COLOURS)], label=series_label(label, cells))
+                    color=SERIES_COLOURS[i % len(SERIES_COLOURS)], label=series_label(label, cells, LEGEND_CHARS))
     # The final error of a dropped part is its angle as it left the grasp: mark the cells that had drops.
     dropped = [c for cells in series.values() for c in cells if c.get("drop_rate", 0) > 0]
     if dropped:
@@ -208,7 +223,8 @@ def _error_panel(ax: plt.Axes, series: Mapping[str, Sequence[Mapping]]) -> None:
     ax.axhline(0.0, color="0.4", lw=0.6)
     ax.set_xlabel("target angle (deg)")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize="small")
+    # Right of the axes, where it covers no data point; the constrained layout makes room for it.
+    ax.legend(fontsize="small", loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0)
 
 
 def errors_by_part(report: Mapping) -> dict[str, dict[str, list[Mapping]]]:

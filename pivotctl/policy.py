@@ -94,15 +94,41 @@ class LearnedPolicy:
         return actions
 
 
+@dataclass(frozen=True)
+class PolicyFiles:
+    """A policy's files as found and read as data (:func:`read_policy`), before torch or onnxruntime is imported:
+    what a command checks its options against (the env, the contract) before :func:`open_policy` loads it."""
+
+    path: Path
+    """The policy's file: a ``.zip``, or an export's ``policy.onnx``."""
+    run: dict[str, Any]
+    """The run file, or an export's ``policy.json``."""
+    spec: runs.EnvSpec
+    """The env the policy was trained on."""
+    observation_size: int
+    form: str
+    """``sb3`` or ``onnx``."""
+    net_arch: tuple[int, ...] = ()
+    """A ``.zip``'s layers, as its run file records them."""
+    model: bytes = field(default=b"", repr=False)
+    """An export's ``policy.onnx``, read once: the bytes checked against the digest are the bytes that run."""
+
+
 def load_policy(path: str | Path, which: str = runs.POLICY) -> LearnedPolicy:
     """The policy at ``path``: a folder from ``pivotctl export`` (or its ``policy.onnx``), a run folder
     (its ``which`` file, the latest policy by default), a policy ``.zip`` with its ``run.json`` beside
     it, or a checkpoint in a run's ``checkpoints/``."""
+    return open_policy(read_policy(path, which))
+
+
+def read_policy(path: str | Path, which: str = runs.POLICY) -> PolicyFiles:
+    """The files of the policy at ``path`` (as :func:`load_policy` finds them), read and checked as data: the
+    run file or ``policy.json`` with its env and contract, a run file's network, an export's model digest."""
     path = Path(path)
     if path.is_dir() and (path / EXPORTED_MODEL).exists():
-        return load_exported(path)
+        return _read_exported(path)
     if path.name == EXPORTED_MODEL:
-        return load_exported(path.parent)
+        return _read_exported(path.parent)
     if path.is_dir():
         run_dir, file = path, path / which
     else:
@@ -112,13 +138,20 @@ def load_policy(path: str | Path, which: str = runs.POLICY) -> LearnedPolicy:
     if not file.is_file():
         raise PolicyError(f"no policy at {file} (give a run folder, a policy .zip or an exported folder)")
     run = runs.read_run_file(run_dir)
-    runs.env_spec(run)
-    return _load_sb3(file, run)
+    spec = runs.env_spec(run)
+    return PolicyFiles(path=file, run=run, spec=spec, observation_size=_observation_size(run, file), form="sb3",
+                       net_arch=tuple(_net_arch(run, file)))
 
 
-def _load_sb3(file: Path, run: dict[str, Any]) -> LearnedPolicy:
+def open_policy(found: PolicyFiles) -> LearnedPolicy:
+    """The policy of :func:`read_policy`'s ``found``, loaded to act: a ``.zip`` by :func:`_load_sb3`, an export by
+    :func:`_load_onnx`."""
+    return _load_sb3(found) if found.form == "sb3" else _load_onnx(found)
+
+
+def _load_sb3(found: PolicyFiles) -> LearnedPolicy:
     """Rebuild the run's actor-critic network and read its weights from the zip as tensors alone."""
-    size, arch = _observation_size(run, file), _net_arch(run, file)
+    file, size, arch = found.path, found.observation_size, list(found.net_arch)
     try:
         sb3zip.read_data(file)  # a plain-JSON data member, as SB3 writes it; nothing in it is used or unpickled
         state = sb3zip.read_weights(file)
@@ -142,7 +175,7 @@ def _load_sb3(file: Path, run: dict[str, Any]) -> LearnedPolicy:
     def infer(obs: np.ndarray) -> np.ndarray:
         return network.predict(obs, deterministic=True)[0]
 
-    return LearnedPolicy(run=run, path=file, infer=infer, observation_size=size, form="sb3", module=network)
+    return LearnedPolicy(run=found.run, path=file, infer=infer, observation_size=size, form="sb3", module=network)
 
 
 def _observation_size(run: dict[str, Any], where: Path) -> int:
@@ -165,10 +198,15 @@ def load_exported(folder: Path) -> LearnedPolicy:
     """An exported policy: ``policy.json`` checked, ``policy.onnx`` run by onnxruntime on one thread.
 
     Both are read as regular files within their caps; the model's digest must match the one recorded
-    in ``policy.json``, the model must pass :func:`check_onnx` before onnxruntime sees it, and it must
-    take ``observation`` float32 [N, size] to ``action`` float32 [N, 2] (the one signature check of
-    eval, rollout and deploy).
+    in ``policy.json`` (:func:`_read_exported`), the model must pass :func:`check_onnx` before onnxruntime
+    sees it, and it must take ``observation`` float32 [N, size] to ``action`` float32 [N, 2] (the one
+    signature check of eval, rollout and deploy; :func:`_load_onnx`).
     """
+    return _load_onnx(_read_exported(folder))
+
+
+def _read_exported(folder: Path) -> PolicyFiles:
+    """An export's ``policy.json`` and ``policy.onnx``, read within their caps; its format, digest and env checked."""
     contract_path, model_path = folder / EXPORTED_CONTRACT, folder / EXPORTED_MODEL
     record = files.read_json(contract_path, MAX_CONTRACT_BYTES, "exported policy", PolicyError)
     model = files.read_bytes(model_path, sb3zip.MAX_FILE_BYTES, "exported model", PolicyError)
@@ -180,9 +218,15 @@ def load_exported(folder: Path) -> LearnedPolicy:
     run = {"env": record.get("env"), "contract": record.get("contract")}
     size = _observation_size(run, model_path)
     try:
-        runs.env_spec(run)
+        spec = runs.env_spec(run)
     except runs.RunError as exc:
         raise PolicyError(f"{contract_path}: {exc}") from None
+    return PolicyFiles(path=model_path, run=record, spec=spec, observation_size=size, form="onnx", model=model)
+
+
+def _load_onnx(found: PolicyFiles) -> LearnedPolicy:
+    """An export's model checked (:func:`check_onnx`) and run by onnxruntime on one thread, its signature checked."""
+    model, model_path, size = found.model, found.path, found.observation_size
     check_onnx(model, model_path)
     session = _session(model, model_path)
     _check_signature(session, size, model_path)
@@ -199,7 +243,7 @@ def load_exported(folder: Path) -> LearnedPolicy:
     def cancel() -> None:
         run_options.terminate = True  # checked between the graph's nodes, a Loop's iterations included
 
-    return LearnedPolicy(run=record, path=model_path, infer=infer, observation_size=size, form="onnx", cancel=cancel)
+    return LearnedPolicy(run=found.run, path=model_path, infer=infer, observation_size=size, form="onnx", cancel=cancel)
 
 
 def check_onnx(model: bytes, where: Path) -> None:
@@ -344,7 +388,7 @@ def contract_differences(trained: dict[str, Any], requested: dict[str, Any]) -> 
             for key in dict.fromkeys([*trained, *requested]) if trained.get(key) != requested.get(key)]
 
 
-def check_contract(policy: LearnedPolicy, spec: runs.EnvSpec, go_on: bool = False) -> list[str]:
+def check_contract(policy: LearnedPolicy | PolicyFiles, spec: runs.EnvSpec, go_on: bool = False) -> list[str]:
     """The differences between ``policy``'s contract and ``spec``'s.
 
     Raises :class:`ContractError` if there are any, unless ``go_on``; even then, observations of a

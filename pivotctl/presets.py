@@ -1,82 +1,108 @@
-"""Training hyperparameters, kept apart from the env: the paper's and the default tuned here."""
+"""Training hyperparameters, kept apart from the env: the paper's and the default tuned here.
+
+Each :class:`TrainConfig` field declares its type and range (the counts capped as ``pivotctl train``'s,
+:mod:`pivotctl.caps`) and, where it names something fixed, its choices: wherever a setting is read from a
+file (a tune file's ``[train]`` and ``[search]``, a run file's ``config`` on ``train --resume``) it is checked
+against them by :func:`pivotctl.tables.validated`, so that a run file cannot hold what a tune file may not.
+Part and backend names depend on the scene and the installed backends, and are checked where those are known.
+"""
 
 from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from typing import Annotated, Literal
+
+from annotated_types import Interval, Len, MinLen
 
 from pivotctl import caps
+from pivotctl.tables import TABLE
+from pivotctl.tunings import TUNINGS
+
+Steps = Annotated[int, Interval(ge=1, le=caps.TRAIN_STEPS_MAX)]
+"""A count of env steps."""
+Epochs = Annotated[int, Interval(ge=1, le=caps.EPOCHS_MAX)]
+Fraction = Annotated[float, Interval(ge=0, le=1)]
+Coefficient = Annotated[float, Interval(ge=0, le=10)]
+LogStd = Annotated[float, Interval(ge=-20, le=2)]
+Width = Annotated[int, Interval(ge=1, le=caps.NETWORK_WIDTH_MAX)]
+Names = Annotated[tuple[str, ...], MinLen(1)]
+"""Parts or backends, at least one."""
+TuningName = Literal[tuple(TUNINGS)]
+"""A scripted teacher's tuning, by name."""
 
 
 @dataclass(frozen=True)
 class TrainConfig:
     """Everything PPO needs beyond the env. Steps count env steps summed over all envs."""
 
-    n_envs: int = 32
+    __pydantic_config__ = TABLE
+
+    n_envs: Annotated[int, Interval(ge=1, le=caps.ENVS_MAX)] = 32
     """Parallel envs, stepped in-process (DummyVecEnv): on two cores that is 1.8-2.4x faster than
     subprocesses (benchmarks/vec_env_speed.py)."""
-    rollout_steps: int = 4096
+    rollout_steps: Steps = 4096
     """Env steps per PPO rollout, across all envs (each env runs ``rollout_steps / n_envs``)."""
-    batch_size: int = 1024
+    batch_size: Steps = 1024
     """Minibatch size of the PPO update."""
-    n_epochs: int = 10
+    n_epochs: Epochs = 10
     """Passes over each rollout."""
-    learning_rate: float = 1e-4
-    lr_schedule: str = "linear"
+    learning_rate: Fraction = 1e-4
+    lr_schedule: Literal["constant", "linear"] = "linear"
     """``constant``, or ``linear`` decay to zero at ``total_steps``: early PPO policies here pivot
     well and later updates drift, so annealing keeps what was learned."""
-    gamma: float = 0.99
-    gae_lambda: float = 0.95
-    clip_range: float = 0.2
-    ent_coef: float = 0.0
-    vf_coef: float = 0.5
-    max_grad_norm: float = 0.5
-    target_kl: float | None = 0.02
+    gamma: Fraction = 0.99
+    gae_lambda: Fraction = 0.95
+    clip_range: Coefficient = 0.2
+    ent_coef: Coefficient = 0.0
+    vf_coef: Coefficient = 0.5
+    max_grad_norm: Annotated[float, Interval(ge=0, le=1e3)] = 0.5
+    target_kl: Coefficient | None = 0.02
     """Stop an update early once the KL divergence passes this (SpinningUp's habit)."""
-    net_arch: tuple[int, ...] = (64, 64)
+    net_arch: Annotated[tuple[Width, ...], Len(1, caps.NETWORK_LAYERS_MAX)] = (64, 64)
     """Hidden layers of both the policy and the value network."""
-    log_std_init: tuple[float, float] = (-0.5, -1.0)
+    log_std_init: tuple[LogStd, LogStd] = (-0.5, -1.0)
     """Initial log standard deviation of the Gaussian policy per action (arm, grip): the arm explores
     widely (0.61 of its range), the grip less (0.37), since a grip loosened too far drops the part."""
-    demos: int = 0
+    demos: Annotated[int, Interval(ge=0, le=caps.DEMOS_MAX)] = 0
     """Scripted episodes (at random targets) the policy imitates before PPO starts (behaviour
     cloning, :mod:`pivotctl.demos`); 0 starts from a random policy."""
-    demo_epochs: int = 100
+    demo_epochs: Epochs = 100
     """Passes over the demonstrations when cloning them before PPO starts."""
-    demo_noise: tuple[float, float] = (0.1, 0.03)
+    demo_noise: tuple[Fraction, Fraction] = (0.1, 0.03)
     """Standard deviation of the noise on the executed demonstration actions (arm, grip)."""
-    demo_tuning: str | None = None
-    """The scripted teacher's tuning by name (:data:`pivotctl.scripted.TUNINGS`); None: the one for the
+    demo_tuning: TuningName | None = None
+    """The scripted teacher's tuning by name (:data:`pivotctl.tunings.TUNINGS`); None: the one for the
     env's setpoint stream (``smoothed`` through ruckig, ``jumping`` otherwise)."""
     demo_successes_only: bool = False
     """Clone only the demonstrations in which the teacher succeeds."""
-    demo_command_noise: tuple[float, float] = (0.0, 0.0)
+    demo_command_noise: tuple[Fraction, Fraction] = (0.0, 0.0)
     """Standard deviation of the noise on the observed action last sent (arm, grip) when cloning, with the
     labels left clean (:func:`pivotctl.demos.command_noise`); only the ``command`` and ``integral``
     observations have that input."""
-    demo_grip_expectile: float = 0.5
+    demo_grip_expectile: Annotated[float, Interval(ge=0.01, le=0.99)] = 0.5
     """Expectile of the grip in the cloning loss, in (0, 1): above 0.5 a grip looser than the teacher's
     costs more than one as much tighter (:class:`pivotctl.demos.Imitation`); 0.5: mean squared error."""
-    demo_anchor: int = 0
+    demo_anchor: Annotated[int, Interval(ge=0, le=caps.EPOCHS_MAX)] = 0
     """Imitation minibatch steps on the demonstrations after each PPO update (0: none): they keep PPO from
     unlearning the cloned policy, which a lower learning rate alone does not."""
     normalize_reward: bool = True
     """Scale rewards by a running estimate of the return's spread (VecNormalize)."""
-    total_steps: int = 600_000
+    total_steps: Steps = 600_000
     """Env steps in all. With the linear learning-rate decay this also sets how fast the rate falls, so a
     longer run is not simply more of a shorter one."""
-    eval_every: int = 100_000
+    eval_every: Steps = 100_000
     """Env steps between periodic evaluations."""
-    eval_runs: int = 2
+    eval_runs: Annotated[int, Interval(ge=1, le=caps.RUNS_PER_CELL_MAX)] = 2
     """Episodes per target in the periodic evaluation."""
-    eval_parts: tuple[str, ...] | None = None
+    eval_parts: Names | None = None
     """Catalog parts of the periodic evaluation; None: the run's own part."""
-    train_backends: tuple[str, ...] | None = None
+    train_backends: Names | None = None
     """Backends the training envs take in turn (env i runs on ``train_backends[i % len]``), so that
     the policy meets each simulator's contact model, and so do the demonstrations (episode i on
     ``train_backends[i % len]``) and the periodic evaluation (on each); None: the env spec's backend
     alone."""
-    checkpoint_every: int = 200_000
+    checkpoint_every: Steps = 200_000
     """Env steps between checkpoints."""
 
     @property
@@ -121,7 +147,7 @@ and ``--observation part``: the policy imitates 600 noisy scripted episodes in r
 PPO explores little (with more, the part drops in nearly every training episode) and imitation steps
 between its updates hold it near the demonstrations; evaluated on parts 1-3. ``deploy``: for
 ``--observation integral --smoothing ruckig --backend mujoco,pybullet``, the policy trained as it is
-deployed: it distils the :data:`~pivotctl.scripted.TILTED` teacher, which knows the part each
+deployed: it distils the :data:`~pivotctl.tunings.TILTED` teacher, which knows the part each
 randomized cell holds but believes the nominal friction, as the policy must, and grips and tilts so as
 to hold parts below it. It clones the 4000 demonstrations (half on each simulator) that the teacher
 succeeds in, in 200 epochs: the teacher's failures are timeouts at the joint limit, long episodes that

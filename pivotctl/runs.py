@@ -32,16 +32,18 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import pivotctl
 from pivotctl import caps, files, interface, specs
-from pivotctl.env import PivotEnv
 from pivotctl.errors import InputError
 from pivotctl.folders import atomic_write, with_temporaries
 from pivotctl.presets import TrainConfig
 from pivotctl.robots.limits import cell_limits
 from pivotctl.scene import Scene, scene_from_dict
+
+if TYPE_CHECKING:
+    from pivotctl.env import PivotEnv
 
 RUN_FILE = "run.json"
 POLICY = "policy.zip"
@@ -111,6 +113,8 @@ class EnvSpec:
         ``believed`` is the scene the policy is told it acts in: its part of this name is the one the
         ``part`` observation describes (None: the part held).
         """
+        from pivotctl.env import PivotEnv  # gymnasium and the simulators: only where an env is made, not to read a run
+
         scene = self.scene
         smoothing = None if self.smoothing is None else cell_limits(scene, self.smoothing)
         kwargs = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
@@ -225,6 +229,8 @@ def read_run_file(run_dir: Path) -> dict[str, Any]:
     """The run file of ``run_dir``; :class:`RunError` if the folder is not a run."""
     path = Path(run_dir) / RUN_FILE
     if not os.path.lexists(path):
+        if not os.path.lexists(run_dir):
+            raise RunError(f"{run_dir} does not exist")
         raise RunError(f"{run_dir} is not a pivotctl run (no {RUN_FILE})")
     data = files.read_json(path, caps.RUN_FILE_BYTES_MAX, "run file", RunError)
     if not isinstance(data, dict) or data.get("format") != FORMAT:
@@ -236,13 +242,21 @@ def env_spec(run: dict[str, Any]) -> EnvSpec:
     """The env spec recorded in a run file (its scene's tables read into a :class:`Scene`), checked by
     :func:`pivotctl.specs.check_spec` as every command's env is (a run file is data from anyone)."""
     try:
+        if "env" not in run:
+            raise KeyError("it has no env")
         env = run["env"]
         if not isinstance(env, dict):
             raise TypeError(f"env must be a table, got {type(env).__name__}")
+        known = {f.name for f in dataclasses.fields(EnvSpec)}
+        if unknown := sorted(set(env) - known):
+            raise KeyError(f"unknown key {unknown[0]!r} in env (known: {', '.join(sorted(known))})")
+        if "scene" not in env:
+            raise KeyError("env has no scene")
         spec = EnvSpec(**env | {"scene": scene_from_dict(env["scene"])})
         specs.check_spec(spec)
     except (KeyError, TypeError, ValueError) as exc:  # SceneError, LimitsError and SpecError among them
-        raise RunError(f"the run file's env is not valid: {' '.join(str(exc).split())}") from None
+        why = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc  # a KeyError's str() is its repr
+        raise RunError(f"the run file's env is not valid: {' '.join(str(why).split())}") from None
     return spec
 
 
@@ -306,6 +320,31 @@ def check_writable(run_dir: Path) -> None:
             pass
     except OSError as exc:
         raise RunError(f"cannot write to {run_dir}: {exc.strerror or exc}") from None
+
+
+def lock_named(run_dir: Path) -> bool:
+    """Whether ``run_dir``'s lock file names a process: one writing there now, or one killed while it did. Only
+    the writer that then takes the lock can tell the folder's state (:class:`RunLock`); an empty lock file was
+    released in order."""
+    lock = Path(run_dir) / LOCK
+    return lock.is_file() and lock.stat().st_size > 0
+
+
+def check_claimable(run_dir: Path) -> bool:
+    """Whether a new run may be made in ``run_dir``: :class:`RunError` where it holds a run, unless that run was
+    killed before its first checkpoint (still ``running``, nothing to resume: True, it starts over), or where it
+    holds no run but a file of a name training writes (someone else's). Training checks again under the run's
+    lock; the command line checks first, so that a refusal comes before the training modules load."""
+    run_dir = Path(run_dir)
+    if not (run_dir / RUN_FILE).exists():
+        taken = [name for name in written_names() if os.path.lexists(run_dir / name)]
+        if taken:
+            raise RunError(f"{run_dir} holds {', '.join(taken[:4])}, which training writes, but no run; nothing "
+                           "there is written over: choose another --out")
+        return False
+    if read_run_file(run_dir).get("status") != "running" or latest_checkpoint(run_dir) is not None:
+        raise RunError(f"{run_dir} already holds a run; continue it with --resume {run_dir} or choose another --out")
+    return True
 
 
 def written_names() -> tuple[str, ...]:

@@ -12,12 +12,12 @@ from pathlib import Path
 from statistics import fmean, pstdev
 from typing import TYPE_CHECKING
 
-from rich.console import Console
-
 from pivotctl.presets import TrainConfig
 from pivotctl.runs import EnvSpec
 
 if TYPE_CHECKING:
+    from rich.console import Console
+
     from pivotctl.train import TrainResult
 
 
@@ -37,6 +37,8 @@ class SeedRun:
 
 def train_seed(job: SeedRun, console: Console | None = None) -> TrainResult:
     """Train ``job``'s run (quietly unless given a ``console``: a Ray task's output goes nowhere)."""
+    from rich.console import Console
+
     from pivotctl.train import train
 
     return train(job.spec, job.preset, job.config, job.seed, job.run_dir, console=console or Console(quiet=True),

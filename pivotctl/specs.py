@@ -91,7 +91,7 @@ def resolve_spec(policy: EnvSpec | None, overrides: Overrides = Overrides()) -> 
     spec = dataclasses.replace(spec, **{name: value for name, value in changes.items() if value is not None})
     if o.smoothing is not None or o.robot is not None:
         if o.smoothing == "none" and o.robot is not None:
-            raise SpecError("a robot file sets the limits of ruckig smoothing; give both or neither")
+            raise SpecError("a robot file sets the limits of ruckig smoothing: give it with --smoothing ruckig")
         limits = None if o.smoothing == "none" else load_limits(o.robot, spec.scene).to_dict()
         spec = dataclasses.replace(spec, smoothing=limits)
     for name in o.parts:
@@ -129,6 +129,16 @@ def check_spec(spec: EnvSpec) -> None:
         raise SpecError(f"target_range [{lo}, {hi}] must be increasing and within +-{limit} deg")
     if not finite_number(spec.init_noise) or not 0 <= spec.init_noise <= caps.INIT_NOISE_MAX_DEG:
         raise SpecError(f"init_noise must be a number in [0, {caps.INIT_NOISE_MAX_DEG:g}] deg, got {spec.init_noise!r}")
+
+
+def check_target(spec: EnvSpec, target: float) -> None:
+    """:class:`SpecError` unless ``target`` lies in the target range of ``spec``: the env's own check
+    (:meth:`pivotctl.env.PivotEnv.check_target`), made before an env (and gymnasium) is."""
+    lo, hi = (float(bound) for bound in spec.target_range)
+    if math.isnan(target):
+        raise SpecError("target must be a number of degrees, got nan")
+    if not lo <= target <= hi:
+        raise SpecError(f"target {target} deg is outside the target range [{lo}, {hi}] deg")
 
 
 def check_smoothing(actuator: str) -> None:

@@ -2,6 +2,10 @@
 
 Each cell's seeds depend only on the sweep's seed and the cell's place in the sweep, so the results
 do not depend on how many workers share the cells.
+
+The targets and the cells are made here with light modules alone, so that ``pivotctl eval`` refuses a bad
+sweep before it imports numpy, gymnasium, rerun, torch or the simulators, which only running a cell and
+summing up its results need.
 """
 
 from __future__ import annotations
@@ -17,19 +21,19 @@ from functools import lru_cache
 from multiprocessing.sharedctypes import Synchronized
 from pathlib import Path
 from queue import SimpleQueue
-
-import numpy as np
+from typing import TYPE_CHECKING
 
 from pivotctl import caps
-from pivotctl.env import PivotEnv
 from pivotctl.errors import InputError
-from pivotctl.evaluation import evaluate
-from pivotctl.policy import load_policy
-from pivotctl.recording import Recording, RolloutTrace
-from pivotctl.rollout import RolloutResult, rollout
-from pivotctl.runs import EnvSpec
-from pivotctl.scene import Scene
-from pivotctl.scripted import SCRIPTED, ScriptedController
+from pivotctl.tunings import SCRIPTED
+
+if TYPE_CHECKING:
+    from pivotctl.env import PivotEnv
+    from pivotctl.policy import LearnedPolicy
+    from pivotctl.recording import RolloutTrace
+    from pivotctl.rollout import RolloutResult
+    from pivotctl.runs import EnvSpec
+    from pivotctl.scene import Scene
 
 _SEEDS_PER_CELL = 100_000
 
@@ -121,6 +125,8 @@ class CellResult:
 
     @classmethod
     def of(cls, cell: Cell, results: Sequence[RolloutResult]) -> CellResult:
+        import numpy as np
+
         errors = np.array([r.final_error for r in results])
         wins = [r.steps for r in results if r.success]
         return cls(backend=cell.spec.backend, part=cell.spec.part, target=cell.target, runs=len(results),
@@ -132,12 +138,19 @@ class CellResult:
 
 
 @lru_cache(maxsize=4)
-def _policy(path: str):
+def _policy(path: str) -> LearnedPolicy:
+    from pivotctl.policy import load_policy
+
     return load_policy(path)
 
 
 def run_cell(cell: Cell) -> CellResult:
     """Run one cell (in whichever process)."""
+    from pivotctl.evaluation import evaluate
+    from pivotctl.recording import Recording
+    from pivotctl.rollout import rollout
+    from pivotctl.scripted import ScriptedController
+
     recording = None
     if cell.record is not None:
         recording = Recording(Path(cell.record) / cell.recording, f"{cell.prefix}/run0")
@@ -223,7 +236,8 @@ def sweep(todo: Sequence[Cell], workers: int = 1,
             taken.value = len(todo)  # the workers take no more cells
         pool.shutdown(cancel_futures=True)
         raise
-    pool.shutdown(wait=False)  # all results are in: go on while the workers exit (this process waits for them at its exit)
+    pool.shutdown()  # all results are in; waiting here, not at exit, where Python 3.11's wakeup of a pool shut down
+    # without waiting can race its own closing and print 'Exception ignored ... Bad file descriptor'
     return [results[i] for i in range(len(todo))]
 
 
@@ -265,6 +279,8 @@ def _collect(done: Iterable[Future], finished: Callable[[int, CellResult], None]
 def summary(results: Sequence[CellResult]) -> dict:
     """Overall, per-backend and per-part success; across backends the gap between their success
     rates and the mean per-cell gap, in percentage points."""
+    import numpy as np
+
     def rate(rows: Sequence[CellResult]) -> float:
         return float(np.average([r.success_rate for r in rows], weights=[r.runs for r in rows]))
 
@@ -282,6 +298,8 @@ def _cell_gap(results: Sequence[CellResult]) -> float:
 
     The overall gap can hide backends that fail on different cells; this one cannot.
     """
+    import numpy as np
+
     by_cell: dict[tuple[str, float], list[float]] = {}
     for r in results:
         by_cell.setdefault((r.part, r.target), []).append(r.success_rate)

@@ -13,7 +13,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import math
-import os
 import reprlib
 import time
 from collections.abc import Callable, Iterator
@@ -23,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import CallbackList
 from stable_baselines3.common.env_util import make_vec_env
@@ -36,6 +35,7 @@ from pivotctl.callbacks import (
     EpisodeLog,
     PeriodicEval,
     ProgressBar,
+    ProgressLines,
     StopOnSignal,
     catch_signals,
     normalization_stats,
@@ -48,7 +48,7 @@ from pivotctl.presets import EVAL_TARGETS, TrainConfig
 from pivotctl.recording import RecordingError
 from pivotctl.runs import EnvSpec, RunError
 from pivotctl.scene import Scene, SceneError
-from pivotctl.scripted import TUNINGS
+from pivotctl.tunings import TUNINGS
 
 
 @dataclass(frozen=True)
@@ -124,8 +124,7 @@ def resume_settings(run_dir: Path) -> tuple[EnvSpec, str, TrainConfig, int]:
         saved = run["config"]
         if not isinstance(saved, dict):
             raise TypeError(f"its config is not a table of settings, got {reprlib.repr(saved)}")
-        checked = {key: settings.check(f"config.{key}", key, value) for key, value in saved.items()}
-        config = TrainConfig(**{key: tuple(v) if isinstance(v, list) else v for key, v in checked.items()})
+        config = settings.train_config(saved, "config")
         spec = runs.env_spec(run)
         _check_names(config, spec.scene)
     except (KeyError, TypeError, ValueError, SceneError) as exc:
@@ -234,9 +233,14 @@ def train(spec: EnvSpec, preset: str, config: TrainConfig, seed: int, run_dir: P
 
 @contextlib.contextmanager
 def phase(console: Console, what: str, total: int) -> Iterator[Callable[[], None]]:
-    """A progress bar for one of the phases before PPO's own (``what`` done of ``total``); yields its advance."""
-    columns = (TextColumn(f"[bold]{what}"), BarColumn(bar_width=24), MofNCompleteColumn(), TimeElapsedColumn())
-    with Progress(*columns, console=console, disable=not console.is_terminal) as progress:  # none on a log, as PPO's
+    """The progress of one of the phases before PPO's own (``what`` done of ``total``), as PPO's is shown: a bar
+    on a terminal, else plain lines (:class:`~pivotctl.callbacks.ProgressLines`); yields its advance."""
+    if not console.is_terminal:
+        yield ProgressLines(console, what, total).advance
+        return
+    columns = (TextColumn(f"[bold]{what}"), BarColumn(bar_width=24), MofNCompleteColumn(), TimeElapsedColumn(),
+               TextColumn("ETA"), TimeRemainingColumn(compact=True))
+    with Progress(*columns, console=console) as progress:
         task = progress.add_task(what, total=total)
         yield lambda: progress.advance(task)
 
@@ -247,19 +251,11 @@ def _note(console: Console, text: str) -> None:
 
 
 def _claim(run_dir: Path, console: Console) -> None:
-    """Make the locked ``run_dir`` ready for a new run. One that holds a run is refused, unless that run
-    was killed before its first checkpoint (still ``running``, nothing to resume): it starts over. One
-    that holds no run but a file of a name training writes is refused: that file is someone else's."""
-    if not (run_dir / runs.RUN_FILE).exists():
-        taken = [name for name in runs.written_names() if os.path.lexists(run_dir / name)]
-        if taken:
-            raise RunError(f"{run_dir} holds {', '.join(taken[:4])}, which training writes, but no run; nothing "
-                           "there is written over: choose another --out")
-        return
-    if runs.read_run_file(run_dir).get("status") != "running" or runs.latest_checkpoint(run_dir) is not None:
-        raise RunError(f"{run_dir} already holds a run; continue it with --resume {run_dir} or choose another --out")
-    _note(console, f"{run_dir} holds a run that was stopped before its first checkpoint; starting it over")
-    runs.clear(run_dir)
+    """Make the locked ``run_dir`` ready for a new run (:func:`pivotctl.runs.check_claimable`): a run killed
+    before its first checkpoint starts over."""
+    if runs.check_claimable(run_dir):
+        _note(console, f"{run_dir} holds a run that was stopped before its first checkpoint; starting it over")
+        runs.clear(run_dir)
 
 
 def _train(spec: EnvSpec, preset: str, config: TrainConfig, seed: int, run_dir: Path, resume: bool,
@@ -326,7 +322,6 @@ def _train(spec: EnvSpec, preset: str, config: TrainConfig, seed: int, run_dir: 
     if evaluation.reached_goal:
         _note(console, f"stopped early at step {model.num_timesteps:,}: the evaluation's success "
                        f"{evaluation.latest.success_rate:.0%} reached --stop-at-success {stop_at_success:g}")
-    console.print(f"{status} at step {model.num_timesteps:,}: {run_dir}")
     latest: Summary | None = evaluation.latest
     return TrainResult(
         run_dir=str(run_dir), status=status, steps_done=model.num_timesteps,

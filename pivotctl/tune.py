@@ -34,15 +34,18 @@ import shutil
 import statistics
 import threading
 from collections.abc import Collection, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Annotated, Any
+
+from annotated_types import Interval, MinLen
 
 from pivotctl import caps, files, jsonout, settings
 from pivotctl.errors import InputError
-from pivotctl.presets import PRESETS, TrainConfig, too_many_intervals
+from pivotctl.presets import PRESETS, Steps, TrainConfig, too_many_intervals
 from pivotctl.presets import preset as make_preset
 from pivotctl.specs import SpecError, check_demonstrations
+from pivotctl.tables import TABLE, read_toml, validated
 
 if TYPE_CHECKING:
     from pivotctl.evaluation import Summary
@@ -60,9 +63,6 @@ METRIC, TIME = "success_rate", "step"
 EXPERIMENT, TRIALS, STATE, SUMMARY = "experiment.json", "trials", "tune", "summary.json"
 UNSET_ENV_FIELDS = ("target_range", "init_noise")
 """The env's fields a tune file leaves at their defaults, and ``experiment.json`` leaves out."""
-TOP_KEYS = ("preset", "steps", "env", "train", "scheduler", "search")
-ENV_KEYS = ("part", "backend", "actuator", "observation", "smoothing", "robot", "scene")
-SCHEDULER_KEYS = ("grace_period", "max_t", "reduction_factor")
 SEED = "seed"
 
 SETTINGS = tuple(name for name in settings.HINTS if name != "total_steps")
@@ -75,6 +75,58 @@ Outcome = tuple[bool, str | None]
 
 class TuneConfigError(InputError):
     """A tune file, or an experiment folder, that cannot be used."""
+
+
+Name = Annotated[str, MinLen(1)]
+Seed = Annotated[int, Interval(ge=0, le=caps.SEED_MAX)]
+
+
+@dataclass(frozen=True)
+class EnvTable:
+    """A tune file's ``[env]``: what the trials' env changes of the default env (:class:`pivotctl.specs.Overrides`,
+    checked by :func:`pivotctl.specs.resolve_spec`); the scene and robot files are relative to the tune file."""
+
+    __pydantic_config__ = TABLE
+
+    part: Name | None = None
+    backend: Name | None = None
+    actuator: Name | None = None
+    observation: Name | None = None
+    smoothing: Name = "none"
+    robot: Name | None = None
+    scene: Name | None = None
+
+
+@dataclass(frozen=True)
+class SchedulerTable:
+    """A tune file's ``[scheduler]``: ASHA's milestones."""
+
+    __pydantic_config__ = TABLE
+
+    grace_period: Steps | None = None
+    """Env steps to the first milestone (at most ``max_t``); None: the longest ``eval_every`` of the trials."""
+    max_t: Steps | None = None
+    """Env steps of the last (at most the file's ``steps``); None: the file's ``steps``."""
+    reduction_factor: Annotated[int, Interval(ge=2, le=caps.REDUCTION_FACTOR_MAX)] = 2
+
+
+@dataclass(frozen=True)
+class TuneFile:
+    """A tune file's tables as it gives them. Its ``[train]`` and ``[search]`` hold TrainConfig fields, checked
+    one by one against their declarations (:func:`pivotctl.settings.check`); the rules that relate several
+    values are :func:`load_experiment`'s."""
+
+    __pydantic_config__ = TABLE
+
+    preset: str = "default"
+    steps: Steps | None = None
+    """Env steps per trial; None: the preset's ``total_steps``."""
+    env: EnvTable = field(default_factory=EnvTable)
+    train: dict[str, Any] = field(default_factory=dict)
+    """Settings every trial takes."""
+    scheduler: SchedulerTable = field(default_factory=SchedulerTable)
+    search: dict[str, Annotated[list[Any], MinLen(1)]] | None = None
+    """Values to try per setting (and ``seed``); a tune file must have it."""
 
 
 @dataclass(frozen=True)
@@ -149,20 +201,18 @@ def _text(value: Any) -> str:
 
 
 def load_experiment(path: Path) -> Experiment:
-    """The experiment the tune file at ``path`` describes, every key and value checked (TOML read as data)."""
-    from pivotctl.scene import read_toml
-
-    data = read_toml(path, "tune file", TuneConfigError)
-    _known(data, TOP_KEYS, f"{path}")
-    base = data.get("preset", "default")
-    if not isinstance(base, str) or base not in PRESETS:
-        raise TuneConfigError(f"unknown preset {reprlib.repr(base)} in {path}; choose from {', '.join(PRESETS)}")
-    steps = _number("steps", data.get("steps", PRESETS[base].total_steps), int, 1, caps.TRAIN_STEPS_MAX)
-    env = _env(_table(data, "env", path), path.parent)
+    """The experiment the tune file at ``path`` describes, every key and value checked (TOML read as data):
+    the file's shape against :class:`TuneFile`, then the rules that relate several values."""
+    tables: TuneFile = validated(TuneFile, read_toml(path, "tune file", TuneConfigError), str(path), TuneConfigError)
+    base = tables.preset
+    if base not in PRESETS:
+        raise TuneConfigError(f"preset in {path} must be one of {', '.join(PRESETS)}, got {reprlib.repr(base)}")
+    steps = PRESETS[base].total_steps if tables.steps is None else tables.steps
+    env = _env(tables.env, path.parent)
     parts = env.scene.parts
-    fixed = {name: _setting(f"[train] {_known_setting(name, '[train]')}", name, value, parts)
-             for name, value in _table(data, "train", path).items()}
-    search = _search(data.get("search"), path, parts)
+    fixed = {name: _setting(f"train.{_known_setting(name, 'train', path)}", name, value, parts, path)
+             for name, value in tables.train.items()}
+    search = _search(tables.search, path, parts)
     both = sorted(fixed.keys() & search.keys())
     if both:
         raise TuneConfigError(f"{', '.join(both)} in both [train] and [search] of {path}; give each in one of them")
@@ -173,112 +223,79 @@ def load_experiment(path: Path) -> Experiment:
     configs = [draft.train_config(trial.values) for trial in draft.trials()]
     for config in configs:
         _check_trial(config, env, path)
-    scheduler = _table(data, "scheduler", path)
-    _known(scheduler, SCHEDULER_KEYS, "[scheduler]")
-    max_t = _number("[scheduler] max_t", scheduler.get("max_t", steps), int, 1, steps)
-    grace = _number("[scheduler] grace_period", scheduler.get("grace_period", min(max(c.eval_every for c in configs), max_t)),
-                    int, 1, max_t)
-    factor = _number("[scheduler] reduction_factor", scheduler.get("reduction_factor", 2), int, 2, caps.REDUCTION_FACTOR_MAX)
-    return dataclasses.replace(draft, grace_period=grace, max_t=max_t, reduction_factor=factor)
+    scheduler = tables.scheduler
+    max_t = steps if scheduler.max_t is None else scheduler.max_t
+    if max_t > steps:
+        raise TuneConfigError(f"scheduler.max_t in {path} must be at most the steps per trial ({steps:,}), got {max_t}")
+    grace = min(max(c.eval_every for c in configs), max_t) if scheduler.grace_period is None else scheduler.grace_period
+    if grace > max_t:
+        raise TuneConfigError(f"scheduler.grace_period in {path} must be at most scheduler.max_t ({max_t:,}), got {grace}")
+    return dataclasses.replace(draft, grace_period=grace, max_t=max_t, reduction_factor=scheduler.reduction_factor)
 
 
-def _known(table: dict[str, Any], keys: Collection[str], where: str) -> None:
-    """Refuse a key of ``table`` that is not one of ``keys``."""
-    for key in table:
-        if key not in keys:
-            raise TuneConfigError(f"unknown key {key!r} in {where}; choose from {', '.join(keys)}")
-
-
-def _table(data: dict[str, Any], name: str, path: Path) -> dict[str, Any]:
-    """The table ``name`` of the file (empty if absent)."""
-    table = data.get(name, {})
-    if not isinstance(table, dict):
-        raise TuneConfigError(f"{name} in {path} must be a table ([{name}]), got {reprlib.repr(table)}")
-    return table
-
-
-def _number(where: str, value: Any, kind: type, low: float, high: float) -> Any:
-    """``value`` if it is a finite number of ``kind`` (a whole number for int) within ``[low, high]``."""
-    whole = type(value) is int
-    if not (whole or (kind is float and type(value) is float and math.isfinite(value))):
-        raise TuneConfigError(f"{where} must be {'a whole number' if kind is int else 'a number'}, got {reprlib.repr(value)}")
-    if not low <= value <= high:
-        raise TuneConfigError(f"{where} must be between {low:,} and {high:,}, got {value}")
-    return float(value) if kind is float else value
-
-
-def _env(table: dict[str, Any], folder: Path) -> EnvSpec:
-    """The env of the ``[env]`` table (:func:`pivotctl.specs.resolve_spec`, smoothing none unless it says);
-    scene and robot files are relative to the tune file."""
+def _env(table: EnvTable, folder: Path) -> EnvSpec:
+    """The env of the ``[env]`` table (:func:`pivotctl.specs.resolve_spec`); scene and robot files are relative
+    to the tune file's ``folder``."""
     from pivotctl.specs import Overrides, resolve_spec
 
-    _known(table, ENV_KEYS, "[env]")
-    for key, value in table.items():
-        if not isinstance(value, str) or not value:
-            raise TuneConfigError(f"[env] {key} must be a non-empty string, got {reprlib.repr(value)}")
-    paths = {key: folder / table[key] for key in ("scene", "robot") if key in table}
+    given = dataclasses.asdict(table)
+    paths = {key: folder / given[key] for key in ("scene", "robot") if given[key] is not None}
     try:
-        return resolve_spec(None, Overrides(**table | paths | {"smoothing": table.get("smoothing", "none")}))
+        return resolve_spec(None, Overrides(**given | paths))
     except SpecError as exc:
         raise TuneConfigError(f"[env] {exc}") from None
 
 
-def _search(table: Any, path: Path, parts: Collection[str]) -> dict[str, list[Any]]:
+def _search(table: dict[str, list[Any]] | None, path: Path, parts: Collection[str]) -> dict[str, list[Any]]:
     """The ``[search]`` table: a list of distinct values per setting, and the seeds (``[0]`` if not given) last."""
     if table is None:
         raise TuneConfigError(f"{path} has no [search] table: give lists of values to try, e.g. learning_rate = [1e-4, 3e-4]")
-    if not isinstance(table, dict):
-        raise TuneConfigError(f"search in {path} must be a table ([search]), got {reprlib.repr(table)}")
     if not table:
         raise TuneConfigError(f"[search] in {path} is empty: give lists of values to try, e.g. seed = [0, 1, 2]")
     search = {}
     for name, values in table.items():
-        where = f"[search] {name}"
-        if not isinstance(values, list):
-            raise TuneConfigError(f"{where} must be a list of values to try, got {reprlib.repr(values)}")
-        if not values:
-            raise TuneConfigError(f"{where} is an empty list: give at least one value")
+        where = f"search.{name}"
         if name == SEED:
             if len(values) > caps.SEEDS_MAX:
-                raise TuneConfigError(f"{where} lists {len(values)} seeds; at most {caps.SEEDS_MAX}")
-            checked = [_number(f"{where}[{i}]", v, int, 0, caps.SEED_MAX) for i, v in enumerate(values)]
+                raise TuneConfigError(f"{where} in {path} lists {len(values)} seeds; at most {caps.SEEDS_MAX}")
+            checked = validated(list[Seed], values, str(path), TuneConfigError, where)
         else:
-            _known_setting(name, "[search]")
-            checked = [_setting(f"{where}[{i}]", name, v, parts) for i, v in enumerate(values)]
+            _known_setting(name, "search", path)
+            checked = [_setting(f"{where}[{i}]", name, v, parts, path) for i, v in enumerate(values)]
         if len({json.dumps(v) for v in checked}) < len(checked):
-            raise TuneConfigError(f"{where} lists a value twice")
+            raise TuneConfigError(f"{where} in {path} lists a value twice, got {reprlib.repr(values)}")
         search[name] = checked
     return {key: value for key, value in search.items() if key != SEED} | {SEED: search.get(SEED, [0])}
 
 
-def _known_setting(name: str, table: str) -> str:
-    """``name`` if a tune file may set it (a TrainConfig field but ``total_steps``)."""
+def _known_setting(name: str, table: str, path: Path) -> str:
+    """``name`` if a tune file's ``table`` may set it (a TrainConfig field but ``total_steps``)."""
     if name == "total_steps":
-        raise TuneConfigError(f"total_steps in {table}: the steps per trial are the file's steps = N at its top")
+        raise TuneConfigError(f"{table}.total_steps in {path}: the steps per trial are the file's steps = N at its top")
     if name not in SETTINGS:
-        raise TuneConfigError(f"unknown training setting {name!r} in {table}; choose from {', '.join(SETTINGS)}")
+        raise TuneConfigError(f"unknown key {table}.{name} in {path} (known: {', '.join(SETTINGS)})")
     return name
 
 
-def _setting(where: str, name: str, value: Any, parts: Collection[str]) -> Any:
+def _setting(where: str, name: str, value: Any, parts: Collection[str], path: Path) -> Any:
     """``value`` for the TrainConfig field ``name``: of the field's type, in its range, a known choice or part."""
     try:
-        checked = settings.check(where, name, value)
+        checked = settings.check(where, name, value, str(path))
     except settings.SettingError as exc:
         raise TuneConfigError(str(exc)) from None
     if name in ("eval_parts", "train_backends"):
-        _check_names(where, name, checked, parts)
+        _check_names(where, name, checked, parts, path)
     return checked
 
 
-def _check_names(where: str, name: str, items: list[str], parts: Collection[str]) -> None:
+def _check_names(where: str, name: str, items: list[str], parts: Collection[str], path: Path) -> None:
     """The parts of ``eval_parts`` (the scene's) or the backends of ``train_backends`` (registered ones)."""
     from pivotctl import backends
 
     kind, known = ("part", sorted(parts)) if name == "eval_parts" else ("backend", backends.names())
     for item in items:
         if item not in known:
-            raise TuneConfigError(f"{where} names {kind} {item!r}; choose from {', '.join(known)}")
+            raise TuneConfigError(f"{where} in {path} names {kind} {item!r}; choose from {', '.join(known)}")
 
 
 def _check_trial(config: TrainConfig, env: EnvSpec, path: Path) -> None:

@@ -14,9 +14,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
 
-from pydantic import AfterValidator, ConfigDict, Field, Strict
+from annotated_types import Interval, Len
+from pydantic import AfterValidator
 
 from pivotctl.errors import InputError
+from pivotctl.tables import TABLE, read_toml, validated
 
 LOCALHOST = "127.0.0.1"
 EGM_PORT = 6510
@@ -51,33 +53,31 @@ def _ipv4(text: str) -> str:
         raise ValueError("must be an IPv4 address such as \"192.168.125.100\"") from None
 
 
-Host = Annotated[str, Strict(), AfterValidator(_ipv4)]
-Port = Annotated[int, Strict(), Field(ge=1, le=65535)]
-Axis = Annotated[int, Strict(), Field(ge=1, le=MAX_AXES)]
-DeviceId = Annotated[int, Strict(), Field(ge=0, le=247)]
+Host = Annotated[str, AfterValidator(_ipv4)]
+Port = Annotated[int, Interval(ge=1, le=65535)]
+Axis = Annotated[int, Interval(ge=1, le=MAX_AXES)]
+DeviceId = Annotated[int, Interval(ge=0, le=247)]
 """Modbus's device (slave) ids."""
-Byte = Annotated[int, Strict(), Field(ge=0, le=255)]
+Byte = Annotated[int, Interval(ge=0, le=255)]
 """Modbus's speed and force register bytes."""
-Angle = Annotated[float, Strict(), Field(ge=-360.0, le=360.0, allow_inf_nan=False)]
+Angle = Annotated[float, Interval(ge=-360.0, le=360.0)]
 """deg; a whole number is taken too, as every number below."""
-Sign = Annotated[float, Strict(), Field(ge=-1.0, le=1.0, allow_inf_nan=False)]
-Tolerance = Annotated[float, Strict(), Field(ge=0.01, le=10.0, allow_inf_nan=False)]
-Silence = Annotated[float, Strict(), Field(ge=8.0, le=1000.0, allow_inf_nan=False)]
+Sign = Annotated[float, Interval(ge=-1.0, le=1.0)]
+Tolerance = Annotated[float, Interval(ge=0.01, le=10.0)]
+Silence = Annotated[float, Interval(ge=8.0, le=1000.0)]
 """ms: two EGM cycles to a second."""
-ConnectTimeout = Annotated[float, Strict(), Field(ge=0.1, le=60.0, allow_inf_nan=False)]
+ConnectTimeout = Annotated[float, Interval(ge=0.1, le=60.0)]
 """s: a minute's wait at most."""
-RequestTimeout = Annotated[float, Strict(), Field(ge=10.0, le=5000.0, allow_inf_nan=False)]
-ReadingAge = Annotated[float, Strict(), Field(ge=1.0, le=1000.0, allow_inf_nan=False)]
-Pose = Annotated[tuple[Angle, ...], Field(min_length=1, max_length=MAX_AXES)]
-_TABLE = ConfigDict(extra="forbid")
-"""A table of the robot file: no key but its fields'."""
+RequestTimeout = Annotated[float, Interval(ge=10.0, le=5000.0)]
+ReadingAge = Annotated[float, Interval(ge=1.0, le=1000.0)]
+Pose = Annotated[tuple[Angle, ...], Len(1, MAX_AXES)]
 
 
 @dataclass(frozen=True)
 class EgmSettings:
     """The PC's EGM endpoint and the axis that is joint R (``axis angle = sign * R + offset``)."""
 
-    __pydantic_config__ = _TABLE
+    __pydantic_config__ = TABLE
 
     host: Host = LOCALHOST
     """The PC's address the controller sends to (the UC device's remote address); deploy listens there."""
@@ -101,7 +101,7 @@ class EgmSettings:
 class GripperSettings:
     """The gripper's Modbus TCP server, and the speed and force of every request (0-255)."""
 
-    __pydantic_config__ = _TABLE
+    __pydantic_config__ = TABLE
 
     host: Host = LOCALHOST
     port: Port = GRIPPER_PORT
@@ -116,7 +116,7 @@ class GripperSettings:
 class PartSensorSettings:
     """Where deploy receives the part-angle datagrams (``robots.part_stream``)."""
 
-    __pydantic_config__ = _TABLE
+    __pydantic_config__ = TABLE
 
     host: Host = LOCALHOST
     port: Port = PART_PORT
@@ -128,7 +128,7 @@ class PartSensorSettings:
 class Connections:
     """The three connections of a real cell."""
 
-    __pydantic_config__ = ConfigDict(extra="ignore")  # the robot file's other keys are its limits
+    __pydantic_config__ = TABLE | {"extra": "ignore"}  # the robot file's other keys are its limits
 
     egm: EgmSettings = EgmSettings()
     gripper: GripperSettings = GripperSettings()
@@ -149,9 +149,7 @@ class Connections:
 
 def connections_from(tables: dict[str, Any], source: str = "robot file") -> Connections:
     """The connections in a robot file's tables (other keys are the limits', ignored here), validated
-    (:func:`pivotctl.scene.validated`: each value against its field's type and range)."""
-    from pivotctl.scene import validated
-
+    (:func:`pivotctl.tables.validated`: each value against its field's type and range)."""
     found = validated(Connections, tables, source, ConnectionsError)
     egm = found.egm
     if egm.sign not in (1.0, -1.0):
@@ -165,8 +163,6 @@ def load_connections(path: str | Path | None) -> Connections:
     """The connections of the robot file at ``path``, or the defaults without one."""
     if path is None:
         return Connections()
-    from pivotctl.scene import read_toml
-
     return connections_from(read_toml(Path(path), "robot file", ConnectionsError), str(path))
 
 

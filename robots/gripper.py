@@ -122,7 +122,7 @@ class ModbusGripper:
                  timeout: float = 0.5, speed: int = 255, force: int = 255) -> None:
         from pymodbus.client import ModbusTcpClient
 
-        self.travel, self.device_id, self.address = travel, device_id, f"{host}:{port}"
+        self.travel, self.device_id, self.host, self.address = travel, device_id, host, f"{host}:{port}"
         self.speed, self.force, self.timeout = speed, force, timeout
         self._client = ModbusTcpClient(host, port=port, timeout=timeout, retries=0)
 
@@ -130,7 +130,7 @@ class ModbusGripper:
         """Connect, and activate the gripper (rACT) unless it is already: activating moves the fingers
         through their stroke, which a gripper already holding the part must not do. Its status, activated."""
         if not self._client.connect():
-            raise GripperError(f"cannot reach the gripper at {self.address}")
+            raise GripperError(f"cannot reach the gripper at {self.address}; {self._unreachable_hint()}")
         if (status := self.status()).activated:
             return status
         self._write(GripperCommand(position=0, activate=False, go=False))
@@ -141,6 +141,14 @@ class ModbusGripper:
                 raise GripperError(f"the gripper at {self.address} did not finish activating in {activation_timeout:g} s")
             time.sleep(0.01)
         return status
+
+    def _unreachable_hint(self) -> str:
+        """What to try when nothing answers: on this machine, most often the emulator was not started."""
+        if self.host == LOCALHOST:
+            return ("nothing listens there: to rehearse without a robot, start `pivotctl emulate egm` first "
+                    "(with deploy's --robot file, if it has one)")
+        return ("is it powered and on this network? To rehearse without a robot, start `pivotctl emulate egm` "
+                "and deploy with a robot file on 127.0.0.1")
 
     def command(self, stroke: float) -> None:
         """Request the finger stroke ``stroke`` (m) at the gripper's ``speed`` and ``force`` (0-255)."""

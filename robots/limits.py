@@ -25,12 +25,13 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import numpy as np
-from pydantic import ConfigDict, Field, Strict
+from annotated_types import Interval
 
 from pivotctl import caps
 from pivotctl.errors import InputError
 from pivotctl.robots.connections import EGM_PERIOD, TABLES, check_egm_period
-from pivotctl.scene import Scene, read_toml, validated
+from pivotctl.scene import Scene
+from pivotctl.tables import TABLE, read_toml, validated
 
 JOINTS = ("R", "finger")
 """The streamed joints, in setpoint order."""
@@ -80,23 +81,21 @@ class RobotLimits:
 
 
 _WRIST_MAX, _FINGER_MAX = caps.JOINT_POSITION_MAX["R"], caps.JOINT_POSITION_MAX["finger"]
-Period = Annotated[float, Strict(), Field(ge=caps.DRIVER_PERIOD_S[0], le=caps.DRIVER_PERIOD_S[1], allow_inf_nan=False)]
+Period = Annotated[float, Interval(ge=caps.DRIVER_PERIOD_S[0], le=caps.DRIVER_PERIOD_S[1])]
 """s; a whole number is taken too, as every number of the file (:mod:`pivotctl.caps` says why each range)."""
-Velocity = Annotated[float, Strict(), Field(ge=caps.VELOCITY[0], le=caps.VELOCITY[1], allow_inf_nan=False)]
+Velocity = Annotated[float, Interval(ge=caps.VELOCITY[0], le=caps.VELOCITY[1])]
 """The joint's unit per s (its acceleration per s^2, its jerk per s^3)."""
-Acceleration = Annotated[float, Strict(), Field(ge=caps.ACCELERATION[0], le=caps.ACCELERATION[1], allow_inf_nan=False)]
-Jerk = Annotated[float, Strict(), Field(ge=caps.JERK[0], le=caps.JERK[1], allow_inf_nan=False)]
-WristPosition = Annotated[float, Strict(), Field(ge=-_WRIST_MAX, le=_WRIST_MAX, allow_inf_nan=False)]
-FingerPosition = Annotated[float, Strict(), Field(ge=-_FINGER_MAX, le=_FINGER_MAX, allow_inf_nan=False)]
-_TABLE = ConfigDict(extra="forbid")
-"""No key but the fields' (a robot file's connection tables are taken out first: :func:`load_limits`)."""
+Acceleration = Annotated[float, Interval(ge=caps.ACCELERATION[0], le=caps.ACCELERATION[1])]
+Jerk = Annotated[float, Interval(ge=caps.JERK[0], le=caps.JERK[1])]
+WristPosition = Annotated[float, Interval(ge=-_WRIST_MAX, le=_WRIST_MAX)]
+FingerPosition = Annotated[float, Interval(ge=-_FINGER_MAX, le=_FINGER_MAX)]
 
 
 @dataclass(frozen=True)
 class _Rates:
     """What a limits file may set of a joint's rates (None: the default)."""
 
-    __pydantic_config__ = _TABLE
+    __pydantic_config__ = TABLE
 
     max_velocity: Velocity | None = None
     max_acceleration: Acceleration | None = None
@@ -123,7 +122,7 @@ class _FingerTable(_Rates):
 class _LimitsTables:
     """The tables of a limits file, each value within its range."""
 
-    __pydantic_config__ = _TABLE
+    __pydantic_config__ = TABLE
 
     period: Period = DEFAULT_PERIOD
     R: _WristTable = _WristTable()

@@ -2,7 +2,8 @@
 
 Every ``pivotctl`` command line in a ``bash`` block of README.md and docs/**/*.md must parse against the typer
 app (its subcommands, options and arguments exist and take the values given), and the quick ones run as written;
-every relative link resolves; README.md stays a front page; the CLI reference the site generates names every
+the recipes (``docs/check_recipes.py``) are well formed and the quick ones run as written, with the outcome they
+state; every relative link resolves; README.md stays a front page; the CLI reference the site generates names every
 command; and CI runs the README's test command as written. A ``text`` block is output, or a command recorded as
 it was once run (the research log's), and is not parsed, except for the lines of a transcript (``$ pivotctl
 ...``), which show a command as it is typed now; so every fence must name its language.
@@ -13,7 +14,6 @@ from __future__ import annotations
 import importlib.util
 import re
 import shlex
-import subprocess
 import sys
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -30,19 +30,6 @@ REPO = Path(__file__).resolve().parents[1]
 PAGES = [REPO / "README.md", *sorted((REPO / "docs").rglob("*.md"))]
 COMMAND_LANGUAGES = {"bash", "sh", "shell"}
 README_MAX_LINES = 250
-
-QUICK = [
-    # Each runs as written in a few seconds here (measured: 0.2-5.4 s on the 2-core development machine).
-    ("pivotctl --help", 0),
-    ("pivotctl deploy --help", 0),
-    ("pivotctl info", 0),
-    ("pivotctl rollout", 0),
-    ("pivotctl deploy examples/policy-deploy/export --target 25", 0),
-    ("pivotctl deploy examples/policy-deploy/export --target -12 --part 2 --plant pybullet --latency 2 "
-     "--sensor-noise 0.2 --sensor-delay 2", 0),
-]
-"""Documented commands run as written, with the exit status the docs give them (0: a success)."""
-
 
 @dataclass(frozen=True)
 class Fence:
@@ -88,7 +75,8 @@ def fences(page: Path) -> Iterator[Fence]:
 def commands(fence: Fence) -> Iterator[Command]:
     """The ``pivotctl`` command lines of a block: in a ``bash`` block every line, in any other the lines of a
     transcript (after a ``$`` prompt); continuation lines joined, comments dropped, and each part of a ``&&``
-    or ``;`` chain taken on its own (``pip install ... && pivotctl rollout``)."""
+    or ``;`` chain, a pipe and a background job (``&``) taken on its own (``pip install ... && pivotctl rollout``),
+    redirections left out."""
     if fence.language in COMMAND_LANGUAGES:
         lines = list(fence.lines)
     else:
@@ -106,11 +94,14 @@ def commands(fence: Fence) -> Iterator[Command]:
     for number, line in logical:
         words = shlex.split(line, comments=True)
         part: list[str] = []
+        redirected = False
         for word in [*words, "&&"]:
-            if word in ("&&", ";", "||"):
+            if word in ("&&", ";", "||", "&", "|"):
                 if part and part[0] == "pivotctl":
                     yield Command(fence.page, number, tuple(part))
-                part = []
+                part, redirected = [], False
+            elif redirected or word in (">", ">>", "2>", "2>&1", "<"):
+                redirected = word in (">", ">>", "2>", "<")  # the word after it is the file, not an argument
             else:
                 part.append(word)
 
@@ -121,20 +112,17 @@ def documented_commands() -> list[Command]:
     return [c for page in PAGES for fence in fences(page) for c in commands(fence)]
 
 
-def parse(argv: tuple[str, ...]) -> tuple[str, Any]:
-    """Parse a command line against the typer app as click would before running it (values converted and
-    checked, nothing run); returns the command's full name and its parsed context. ``--help`` stops the
-    parse where the help would print."""
-    command = typer.main.get_command(app)
-    name, args, parent = "pivotctl", list(argv[1:]), None
-    while hasattr(command, "list_commands") and args and args[0] in command.list_commands(None):
-        parent = command.make_context(name, [], parent=parent, resilient_parsing=True)
-        sub = args.pop(0)
-        command, name = command.get_command(parent, sub), f"{name} {sub}"
-    if "--help" in args:
-        assert args == ["--help"], f"{shlex.join(argv)}: --help among other arguments"
-        return name, None
-    return name, command.make_context(name.rsplit(" ", 1)[-1], args, parent=parent)
+def loaded(name: str, path: Path) -> ModuleType:
+    """The module in ``path`` (``tests`` and ``docs`` are no packages), loaded from its file as ``name``."""
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # a dataclass of its own looks its module up
+    spec.loader.exec_module(module)
+    return module
+
+
+parse = loaded("cli_parse", REPO / "tests" / "cli_parse.py").parse
+"""A command line parsed against the typer app as click would, nothing run (``tests/cli_parse.py``)."""
 
 
 def app_commands() -> list[str]:
@@ -171,11 +159,12 @@ def test_every_fence_names_its_language() -> None:
 
 def test_commands_come_from_bash_blocks_and_transcripts_only(tmp_path: Path) -> None:
     page = tmp_path / "page.md"
-    page.write_text("```bash\npivotctl train --steps 10 \\\n  --seed 1  # a comment\npip install x && pivotctl info\n```\n"
+    page.write_text("```bash\npivotctl train --steps 10 \\\n  --seed 1  # a comment\npip install x && pivotctl info\n"
+                    "pivotctl emulate egm > log &\n```\n"
                     "```text\npivotctl train --preset an-old-one\n$ pivotctl eval examples/x\nsuccess: ...\n```\n")
     found = [c.argv for fence in fences(page) for c in commands(fence)]
     assert found == [("pivotctl", "train", "--steps", "10", "--seed", "1"), ("pivotctl", "info"),
-                     ("pivotctl", "eval", "examples/x")]
+                     ("pivotctl", "emulate", "egm"), ("pivotctl", "eval", "examples/x")]
 
 
 def test_the_docs_have_commands_to_check() -> None:
@@ -200,22 +189,56 @@ def test_a_command_that_does_not_exist_fails_to_parse() -> None:
         parse(("pivotctl", "info", "stray"))
 
 
-def test_the_quick_commands_are_documented() -> None:
-    documented = {shlex.join(c.argv) for c in documented_commands()}
-    missing = [line for line, _ in QUICK if line not in documented]
-    assert missing == [], "a quick command is run as the docs write it: update the list with the docs"
+def recipe_checker() -> ModuleType:
+    """``docs/check_recipes.py``, which runs the recipes the docs give (loaded from its file, as it is run)."""
+    return loaded("check_recipes", REPO / "docs" / "check_recipes.py")
+
+
+RECIPES = recipe_checker().every_recipe()
+QUICK = [recipe for recipe in RECIPES if recipe.quick]
+
+
+def test_the_docs_give_recipes_and_quick_ones_among_them() -> None:
+    assert len(QUICK) >= 3 and len(RECIPES) > len(QUICK)
+    assert all(recipe.outcome for recipe in RECIPES), "a recipe states what it shows"
+    assert sum(1 for recipe in RECIPES if recipe.seconds) >= 5, "the recipes that take a while state how long"
+
+
+def test_a_recipe_is_a_marked_bash_block_with_its_claims(tmp_path: Path) -> None:
+    checker = recipe_checker()
+    page = checker.REPO / "docs" / "page.md"  # a page of the docs, as the checker names pages by their place
+    text = ('<!-- recipe: seconds=90 outcome="success: (9[5-9]|100)%" -->\n```bash\npivotctl train\n```\n'
+            "```bash\npivotctl info\n```\n<!-- recipe: quick exit=1 outcome=x -->\n```bash\na\nb\n```\n")
+    found = list(checker.recipes_in(page, text))
+    assert [(r.line, r.script, r.seconds, r.outcome, r.exit, r.quick) for r in found] == [
+        (2, "pivotctl train", 90.0, "success: (9[5-9]|100)%", 0, False), (9, "a\nb", None, "x", 1, True)]
+    with pytest.raises(ValueError, match="unknown recipe key"):
+        list(checker.recipes_in(page, "<!-- recipe: minutes=3 -->\n```bash\nx\n```\n"))
+    with pytest.raises(ValueError, match="just before a ```bash fence"):
+        list(checker.recipes_in(page, "<!-- recipe: quick -->\ntext\n"))
+
+
+def test_a_recipe_fails_on_its_exit_its_outcome_or_its_time(tmp_path: Path) -> None:
+    checker = recipe_checker()
+    page = checker.REPO / "docs" / "page.md"
+    holds, wrong_exit, wrong_outcome, too_slow = (
+        checker.Recipe(page, 1, "echo 'success: 97%'", seconds=None, outcome=r"success: 9\d%"),
+        checker.Recipe(page, 1, "exit 3", outcome="."),
+        checker.Recipe(page, 1, "echo 'success: 40%'", outcome=r"success: 9\d%"),
+        checker.Recipe(page, 1, "sleep 0.5; echo ok", seconds=0.1, outcome="ok"))
+    outcomes = [checker.run(recipe, tmp_path) for recipe in (holds, wrong_exit, wrong_outcome, too_slow)]
+    assert [o.held for o in outcomes] == [True, False, False, False]
+    assert (outcomes[1].exit_held, outcomes[2].outcome_held, outcomes[3].time_held) == (False, False, False)
+    assert outcomes[0].matched == "success: 97%"
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(("line", "status"), QUICK, ids=[line for line, _ in QUICK])
-@pytest.mark.slow
-def test_quick_command_runs_as_written(line: str, status: int, tmp_path: Path) -> None:
-    (tmp_path / "examples").symlink_to(REPO / "examples")  # a fresh working directory beside the examples
-    executable = Path(sys.executable).with_name("pivotctl")
-    run = subprocess.run([str(executable), *shlex.split(line)[1:]], cwd=tmp_path, capture_output=True, text=True,
-                         timeout=120)
-    assert run.returncode == status, f"{line}: exit {run.returncode}\n{run.stdout[-2000:]}\n{run.stderr[-2000:]}"
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["examples"], f"{line}: wrote into the working directory"
+@pytest.mark.parametrize("recipe", QUICK, ids=lambda r: r.where)
+def test_quick_recipe_runs_as_written(recipe: Any, tmp_path: Path) -> None:
+    """Its exit status and outcome; its time is the recipe check's (``python docs/check_recipes.py``)."""
+    outcome = recipe_checker().run(recipe, recipe_checker().scratch(tmp_path))
+    assert outcome.exit_held and outcome.outcome_held, f"{recipe.where}: exit {outcome.status}\n{outcome.tail}"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["examples"], f"{recipe.where}: wrote into the working directory"
 
 
 def test_the_cli_reference_names_every_command() -> None:

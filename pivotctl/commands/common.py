@@ -1,30 +1,35 @@
 """What the commands share: the one-line refusal, the options several take, and the checks of their values.
 
-Only the standard library, typer, rich and pivotctl's light modules are imported here, so that every
-command's ``--help`` (and a refusal of bad options) comes without torch, the simulators or rerun.
+Only the standard library, typer and pivotctl's light modules are imported here, so that every
+command's ``--help`` (and a refusal of bad options) comes without torch, the simulators or rerun; rich
+loads when a command first prints through it.
 """
 
 from __future__ import annotations
 
 import contextlib
 import itertools
-from collections.abc import Iterator
+import os
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, NoReturn
 
 import typer
-from rich.console import Console
-from rich.progress import Progress
 
 from pivotctl import caps
 from pivotctl.errors import InputError
+from pivotctl.specs import actuators, backend_names, observation_modes
 
 if TYPE_CHECKING:
+    from rich.console import Console
+    from rich.progress import Progress
+
     from pivotctl.scene import Scene
 
-console = Console()
 RESULTS = "results.json"
 """The report in a folder that ``pivotctl eval --out`` wrote (``pivotctl plot`` reads it)."""
+ERROR_FIGURE = "error_vs_target.png"
+"""The figure ``pivotctl eval --out`` writes beside its results (``pivotctl plot`` never writes over it)."""
 
 JsonOption = Annotated[bool, typer.Option("--json", help="Print one JSON object instead of a table.")]
 SceneOption = Annotated[Path | None, typer.Option("--scene", help="TOML file overriding the default cell.")]
@@ -41,9 +46,43 @@ RecordOption = Annotated[Path | None, typer.Option("--record", help="Write the r
                                                                      "(open it with: rerun FILE.rrd).")]
 
 
+def _presets() -> tuple[str, ...]:
+    """The training presets' names."""
+    from pivotctl.presets import PRESETS
+
+    return tuple(PRESETS)
+
+
+CHOICES: dict[str, Callable[[], str]] = {
+    "{backends}": lambda: ", ".join(backend_names()),
+    "{actuators}": lambda: " or ".join(actuators()),
+    "{observations}": lambda: ", ".join(observation_modes()),
+    "{presets}": lambda: ", ".join(_presets()),
+}
+"""The choices an option's help names by these fields, filled in as the help is shown (:func:`with_choices`):
+the modules they come from (the simulators' registry, the policy interface, the presets and the scene they
+read) then load where a command needs them, not as the commands are built, which every command line does."""
+
+
+def with_choices(text: str) -> str:
+    """An option's help with the :data:`CHOICES` it names filled in."""
+    for field, choices in CHOICES.items():
+        if field in text:
+            text = text.replace(field, choices())
+    return text
+
+
+def console() -> Console:
+    """A rich console on stdout, for a table or a line: rich loads only for what prints through it, which
+    no refusal and no help does."""
+    from rich.console import Console
+
+    return Console()
+
+
 def say(text: str) -> None:
     """One line on stdout as written: never wrapped (paths stay whole for copying), no markup."""
-    console.print(text, soft_wrap=True, markup=False, highlight=False)
+    console().print(text, soft_wrap=True, markup=False, highlight=False)
 
 
 def percent(value: float | None) -> str:
@@ -72,6 +111,9 @@ def progress_bar(*columns: Any, disable: bool = False) -> Iterator[Progress]:
     line after it (a refusal, a fault, an interruption) is the only line it leaves. On a stderr that is
     no terminal (a log, a pipe) it shows nothing: rich would print the finished bar there at the end, a
     line before whatever error comes after the work (a results file that cannot be written)."""
+    from rich.console import Console
+    from rich.progress import Progress
+
     stderr = Console(stderr=True)
     progress = Progress(*columns, console=stderr, disable=disable or not stderr.is_terminal)
     progress.start()
@@ -112,11 +154,46 @@ def check_named(option: str, name: str | None) -> None:
         fail(f"{option} is empty; name one")
 
 
+def check_ray_address(address: str | None) -> None:
+    """Refuse a ``--address`` that is empty, not HOST:PORT, or where no Ray head answers, at once: before a policy
+    loads or anything is written (None: not given, a local Ray is started)."""
+    if address is None:
+        return
+    if not address.strip():
+        fail("--address is empty; give HOST:PORT")
+    from pivotctl import cluster
+
+    with bad_input():
+        cluster.check_address(address)
+
+
 def check_backend(name: str, kind: str = "backend") -> str:
     """A simulator backend's name, or a refusal (of the option ``kind``) naming those there are."""
     from pivotctl import backends
 
     return check_choice(kind, name, backends.names())
+
+
+def check_backends(text: str, option: str = "--backend") -> list[str]:
+    """The backends of an option that takes several: one name, several comma-separated, or ``all`` (every
+    registered one); or a refusal that names each of these forms."""
+    from pivotctl import backends
+
+    known = backends.names()
+    forms = f"choose from {', '.join(known)}, several comma-separated (as {','.join(known)}) or all"
+    chosen = list(split(text) or ())
+    if chosen == ["all"]:
+        return known
+    if not chosen:
+        fail(f"{option} {text!r} names no backend; {forms}")
+    if "all" in chosen:
+        fail(f"{option} all takes every backend; give it alone, not in a list")
+    for name in chosen:
+        if name not in known:
+            fail(f"unknown backend {name!r}; {forms}")
+    if len(set(chosen)) < len(chosen):
+        fail(f"{option} {text!r} names a backend twice")
+    return chosen
 
 
 def check_creatable(option: str, path: Path, folder: bool, parents: bool = True) -> None:
@@ -152,12 +229,15 @@ def check_creatable(option: str, path: Path, folder: bool, parents: bool = True)
 
 
 def check_rrd(path: Path | None) -> None:
-    """``--record``'s file: a .rrd that can be written (checked before the rollout starts)."""
+    """``--record``'s file: a new .rrd that can be written (checked before the rollout starts). One that is there
+    is refused: a recording is not told from another's, and nothing is written over that pivotctl did not write."""
     if path is None:
         return
     if path.suffix != ".rrd":
         fail(f"--record must name a .rrd file, got {path}")
     check_creatable("--record", path, folder=False)
+    if os.path.lexists(path):
+        fail(f"--record {path} is there; nothing is written over: choose another file")
 
 
 def believed_scene(path: Path | None, parts: list[str]) -> Scene | None:

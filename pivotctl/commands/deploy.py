@@ -8,7 +8,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
 import typer
-from rich.table import Table
 
 from pivotctl import caps, jsonout
 from pivotctl.commands.common import (
@@ -27,19 +26,21 @@ from pivotctl.commands.common import (
     warn_contract,
 )
 from pivotctl.robots import DRIVERS
-from pivotctl.specs import SMOOTHINGS, Overrides, backend_names
+from pivotctl.specs import SMOOTHINGS, Overrides
 
 if TYPE_CHECKING:
     from collections.abc import Callable
 
-    from pivotctl.deploy import DeployLoop, DeployReport, MockSetup
-    from pivotctl.policy import LearnedPolicy
+    from pivotctl.deploy import DeployLoop, DeployReport
+    from pivotctl.policy import LearnedPolicy, PolicyFiles
     from pivotctl.recording import RolloutTrace
+    from pivotctl.robots.mock import MockSetup
+    from pivotctl.runs import EnvSpec
     from pivotctl.scene import Scene
 
 
 def deploy(
-    policy: Annotated[Path, typer.Argument(help="Run folder, policy .zip or exported folder.")],
+    policy: Annotated[Path, typer.Argument(metavar="POLICY", help="Run folder, policy .zip or exported folder.")],
     target: Annotated[float, typer.Option(help="Target angle of the part relative to the gripper, deg.")] = 30.0,
     driver: Annotated[str, typer.Option(help=f"Robot driver: {', '.join(DRIVERS)}.")] = "mock",
     duration: Annotated[float | None, typer.Option(help="Give up after this many seconds (default: the episode "
@@ -50,8 +51,8 @@ def deploy(
     robot: Annotated[Path | None, typer.Option("--robot", help="TOML robot file: limits (default: those the policy "
                                                                 "was trained with, else the built-in ones) and, "
                                                                 "for egm, the connections.")] = None,
-    plant: Annotated[str, typer.Option(help=f"Mock: the backend that simulates the robot and part "
-                                            f"({', '.join(backend_names())}).")] = "mujoco",
+    plant: Annotated[str, typer.Option(help="Mock: the backend that simulates the robot and part "
+                                            "({backends}).")] = "mujoco",
     realtime: Annotated[bool, typer.Option(help="Mock: run on the wall clock instead of in lock-step.")] = False,
     latency: Annotated[int, typer.Option(help="Mock: cycles from a setpoint to its effect.")] = 0,
     joint_noise: Annotated[float, typer.Option(help="Mock: noise of the measured arm angle (std, deg).")] = 0.0,
@@ -64,10 +65,10 @@ def deploy(
     record: RecordOption = None,
     as_json: JsonOption = False,
 ) -> None:
-    """Pivot a part on a robot: the policy in closed loop through a position-streaming driver.
+    """Pivot a part on a robot, the policy in closed loop (mock or EGM).
 
-    Each control step the policy sees the measured joints and the part sensor; ruckig turns its
-    actions into one limited setpoint per driver cycle. --driver mock simulates the robot in this
+    The driver streams positions: each control step the policy sees the measured joints and the
+    part sensor; ruckig turns its actions into one limited setpoint per driver cycle. --driver mock simulates the robot in this
     process; --driver egm streams to an ABB controller over EGM at 250 Hz, the gripper over Modbus
     TCP and the part angle over UDP, at the robot file's addresses (default: those of "pivotctl
     emulate egm", running in another terminal). Ends on success (exit 0), timeout, a dropped
@@ -80,35 +81,42 @@ def deploy(
     brake: it holds the robot); the brake takes at most 2 s and ignores further Ctrl-C. A policy
     whose contract claims looser limits than the robot's is refused.
     A run file whose env no longer matches the policy's contract (observation, actuator, control
-    step) is refused unless --ignore-contract is given.
+    step) is refused unless --ignore-contract is given. The robot file's keys are in
+    examples/robot.toml and examples/robot-egm.toml; a real ABB cell: docs/howto/abb.md.
 
     Examples:
 
     \b
         pivotctl deploy examples/policy-deploy/export --target 30
-        pivotctl deploy examples/policy-deploy --target -20 --part 3 --realtime --latency 2 --json
-        pivotctl deploy examples/policy-deploy/export --target 25 --record deploy.rrd
-        pivotctl deploy runs/a --target 10 --plant pybullet --sensor-noise 0.2 --sensor-delay 5
+        pivotctl deploy examples/policy-deploy --target -20 --part 3 --realtime
+        pivotctl deploy examples/policy-deploy --latency 2 --sensor-delay 5 --json
+        pivotctl deploy examples/policy-deploy --target 25 --record deploy.rrd
+        pivotctl deploy examples/policy-deploy --plant pybullet --sensor-noise 0.2
+        pivotctl deploy examples/policy-deploy --robot examples/robot-egm.toml
         pivotctl deploy examples/policy-deploy/export --driver egm --target 30
-        pivotctl deploy examples/policy-deploy --driver egm --robot examples/robot-egm.toml --target -20
     """
-    from pivotctl.deploy import MockSetup, describe
-    from pivotctl.recording import Recording, RecordingError
-    from pivotctl.robots.connections import load_connections
-
     check_choice("driver", driver, DRIVERS)
     check_choice("smoothing", smoothing, SMOOTHINGS)
     check_backend(plant, "plant")
-    setup = MockSetup(plant=plant, realtime=realtime, latency=latency, joint_noise=joint_noise,
-                      sensor_noise=sensor_noise, sensor_delay=sensor_delay, watchdog=watchdog, seed=seed)
-    _check_mock(setup, driver)
     check_named("--part", part)
     if duration is not None and not 0 < duration <= caps.DURATION_MAX_S:
         fail(f"--duration must be positive and at most {caps.DURATION_MAX_S:g} s, got {duration}")
+    from pivotctl.robots.connections import load_connections  # numpy: the robot side, once its choices are checked
+    from pivotctl.robots.mock import MockSetup
+
+    setup = MockSetup(plant=plant, realtime=realtime, latency=latency, joint_noise=joint_noise,
+                      sensor_noise=sensor_noise, sensor_delay=sensor_delay, watchdog=watchdog, seed=seed)
+    _check_mock(setup, driver)
     with bad_input():
-        learned, cell, part = _load(policy, target, part, ignore_contract)
-        spec = learned.spec
+        found, cell, part = _load(policy, target, part, ignore_contract)
+        spec = found.spec
+        _check_robot(robot, driver, spec)
         check_rrd(record)
+        from pivotctl.deploy import describe  # the policy's runtime, ruckig and rerun: once the options are checked
+        from pivotctl.policy import open_policy
+        from pivotctl.recording import Recording, RecordingError
+
+        learned = open_policy(found)
         recording = Recording(record, "deploy") if record else None
         try:
             loop, close = _open(driver, learned, part, setup, robot, smoothing == "ruckig",
@@ -171,20 +179,32 @@ def _exit(outcome: str, loop: DeployLoop, code: int | None = None) -> None:
         raise typer.Exit(code)
 
 
-def _load(policy: Path, target: float, part: str | None, ignore_contract: bool) -> tuple[LearnedPolicy, Scene, str]:
-    """The policy, its cell and the part held, refused in one line unless the policy can pivot it to ``target``."""
-    from pivotctl.policy import check_contract, load_policy
+def _load(policy: Path, target: float, part: str | None, ignore_contract: bool) -> tuple[PolicyFiles, Scene, str]:
+    """The policy's files (read as data), its cell and the part held, refused in one line unless the policy can
+    pivot it to ``target``."""
+    from pivotctl.policy import check_contract, read_policy
     from pivotctl.specs import resolve_spec
 
-    learned = load_policy(policy)
-    warn_contract(check_contract(learned, learned.spec, go_on=ignore_contract))
-    if learned.spec.actuator != "position":
-        fail(f"{learned.path} commands joint torques; a position-streaming robot takes position setpoints")
-    spec = resolve_spec(learned.spec, Overrides(part=part))
+    found = read_policy(policy)
+    warn_contract(check_contract(found, found.spec, go_on=ignore_contract))
+    if found.spec.actuator != "position":
+        fail(f"{found.path} commands joint torques; a position-streaming robot takes position setpoints")
+    spec = resolve_spec(found.spec, Overrides(part=part))
     lo, hi = spec.target_range
     if not lo <= target <= hi:
         fail(f"target {target} deg is outside the policy's target range [{lo}, {hi}] deg")
-    return learned, spec.scene, spec.part
+    return found, spec.scene, spec.part
+
+
+def _check_robot(robot: Path | None, driver: str, spec: EnvSpec) -> None:
+    """The robot file, read as the driver will read it (its limits against the policy's contract; for egm, its
+    connections and their timing), before the policy and the simulators load."""
+    from pivotctl.robots.connections import check_timing, load_connections
+    from pivotctl.robots.limits import policy_limits
+
+    limits = policy_limits(robot, spec.scene, spec.smoothing, egm=driver == "egm")
+    if driver == "egm":
+        check_timing(load_connections(robot), limits.period, str(robot) if robot else "the robot file")
 
 
 def _open(driver: str, learned: LearnedPolicy, part: str, setup: MockSetup, robot: Path | None, smoothing: bool,
@@ -205,8 +225,7 @@ def _open(driver: str, learned: LearnedPolicy, part: str, setup: MockSetup, robo
 
 def _check_mock(setup: MockSetup, driver: str) -> None:
     """The mock robot's options, within the caps of :mod:`pivotctl.caps`, and given to the mock only."""
-    from pivotctl.deploy import MockSetup
-    from pivotctl.robots.mock import HISTORY
+    from pivotctl.robots.mock import HISTORY, MockSetup
 
     if driver != "mock":
         default = MockSetup()
@@ -232,6 +251,8 @@ def _check_mock(setup: MockSetup, driver: str) -> None:
 
 
 def _print_deploy(report: DeployReport) -> None:
+    from rich.table import Table
+
     from pivotctl.robots.limits import UNITS
 
     error = "-" if report.final_error is None else f"{report.final_error:+.2f} deg"
@@ -244,7 +265,7 @@ def _print_deploy(report: DeployReport) -> None:
     for name, s in report.setpoints.items():
         peaks = (f"{s['max_' + k]:.4g} / {s['limit_' + k]:.4g}" for k in ("velocity", "acceleration", "jerk"))
         table.add_row(f"{name} ({UNITS[name]})", *peaks)
-    console.print(table)
+    console().print(table)
     t = report.timing
     if "median_us" in t:
         say(f"compute per cycle: median {t['median_us']:.1f} us, p99 {t['p99_us']:.1f} us, max {t['max_us']:.1f} us "

@@ -10,10 +10,10 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
 import typer
-from rich.table import Table
 
 from pivotctl import caps, jsonout
 from pivotctl.commands.common import (
+    ERROR_FIGURE,
     RESULTS,
     BelievedOption,
     JsonOption,
@@ -21,10 +21,11 @@ from pivotctl.commands.common import (
     bad_input,
     believed_name,
     believed_scene,
-    check_backend,
+    check_backends,
     check_choice,
     check_creatable,
     check_range,
+    check_ray_address,
     check_seed,
     console,
     fail,
@@ -33,10 +34,12 @@ from pivotctl.commands.common import (
     split,
     warn_contract,
 )
-from pivotctl.scripted import SCRIPTED
-from pivotctl.specs import SMOOTHINGS, Overrides, actuators, backend_names, observation_modes
+from pivotctl.commands.plot import PLOT_FIGURES, is_plot_figure
+from pivotctl.specs import SMOOTHINGS, Overrides
+from pivotctl.tunings import SCRIPTED
 
 if TYPE_CHECKING:
+    from pivotctl.policy import PolicyFiles
     from pivotctl.runs import EnvSpec
     from pivotctl.sweep import Cell, CellResult
 
@@ -45,10 +48,10 @@ RESULTS_CSV = "results.csv"
 
 
 def eval_command(
-    policy: Annotated[Path | None, typer.Argument(help="Run folder, policy .zip or exported folder (omit with "
-                                                               "--controller scripted).")] = None,
+    policy: Annotated[Path | None, typer.Argument(metavar="POLICY", help="Run folder, policy .zip or exported folder "
+                                                                         "(omit with --controller scripted).")] = None,
     controller: Annotated[str, typer.Option(help="policy (the POLICY given) or scripted.")] = "policy",
-    backend: Annotated[str, typer.Option(help=f"{', '.join(backend_names())} or all.")] = "mujoco",
+    backend: Annotated[str, typer.Option(help="{backends}, several comma-separated, or all.")] = "mujoco",
     parts: Annotated[str, typer.Option(help="Comma-separated catalog parts.")] = "1",
     targets: Annotated[str, typer.Option(help="start:stop:step or a comma-separated list, deg.")] = "-40:40:10",
     runs: Annotated[int, typer.Option(help="Seeded runs per target x part x backend.")] = 10,
@@ -59,8 +62,8 @@ def eval_command(
     address: Annotated[str | None, typer.Option(help="With --executor ray: the cluster's HOST:PORT (default: a "
                                                      "local Ray on 127.0.0.1, started for the sweep).")] = None,
     scene: Annotated[Path | None, typer.Option(help="TOML file: the cell to evaluate in (default: the policy's own).")] = None,
-    actuator: Annotated[str | None, typer.Option(help=f"{' or '.join(actuators())} (default: the policy's own).")] = None,
-    observation: Annotated[str | None, typer.Option(help=f"{', '.join(observation_modes())} (default: the "
+    actuator: Annotated[str | None, typer.Option(help="{actuators} (default: the policy's own).")] = None,
+    observation: Annotated[str | None, typer.Option(help="{observations} (default: the "
                                                          "policy's own).")] = None,
     smoothing: Annotated[str | None, typer.Option(help=f"{' or '.join(SMOOTHINGS)} setpoint shaping (default: the "
                                                        "policy's own).")] = None,
@@ -69,43 +72,52 @@ def eval_command(
     controller_scene: BelievedOption = None,
     out: Annotated[Path | None, typer.Option(help="Folder for results.json, results.csv and error_vs_target.png "
                                                   "(one that holds results is refused unless --force).")] = None,
-    force: Annotated[bool, typer.Option(help="Replace the results in --out (a folder of eval's own) and the "
-                                             "recordings of the same cells in --record.")] = False,
+    force: Annotated[bool, typer.Option(help="Replace the results in --out (a folder of eval's own; the figures "
+                                             "plot drew there from them go too) and the recordings of the same "
+                                             "cells in --record.")] = False,
     record: Annotated[Path | None, typer.Option(help="Folder for Rerun recordings, one .rrd file per cell.")] = None,
     record_every: Annotated[int, typer.Option(help="With --record: record runs 0, K, 2K, ... of each cell.")] = 1,
     min_success: Annotated[float | None, typer.Option(help="Exit 1 if overall success is below this (0-1).")] = None,
     as_json: JsonOption = False,
 ) -> None:
-    """Sweep targets x parts x backends and report success, drops and errors per cell.
+    """Sweep targets x parts x backends: success, drops, errors per cell.
 
     A policy runs in the env its run file describes; --scene, --actuator and --observation change
     that setup, and a setup that breaks the policy's observation/action contract (observation,
-    actuator, control step) is refused unless --ignore-contract is given.
+    actuator, control step) is refused unless --ignore-contract is given. The scripted controller
+    tunes its grip for the cell it believes, by default the evaluated one: --controller-scene gives
+    it another (examples/nominal.toml states the built-in cell, to believe it in a --scene that
+    differs).
 
     Examples:
 
     \b
-        pivotctl eval examples/policy-randomized
-        pivotctl eval examples/policy-randomized --backend all --parts 1,2,3 --runs 30 --workers 2 --out evals/ex
+        pivotctl eval examples/policy-deploy
+        pivotctl eval examples/policy-deploy --backend all --parts 1,2,3 --runs 30
+        pivotctl eval examples/policy-deploy --workers 2 --out evals/deploy
         pivotctl eval --controller scripted --min-success 0.9 --json
-        pivotctl eval examples/policy-randomized --backend all --parts 1,2,3,4 --scene examples/held_out.toml
+        pivotctl eval examples/policy-deploy --scene examples/part4.toml --parts 4
+        pivotctl eval examples/policy-deploy --scene examples/held_out.toml
         pivotctl eval examples/policy-position-part1 --smoothing ruckig
-        pivotctl eval examples/policy-position-part1 --targets -30,30 --record recordings --record-every 5
-        pivotctl eval --controller scripted --scene examples/held_out.toml --controller-scene nominal.toml
-        pivotctl eval examples/policy-deploy/export --backend all --parts 1,2,3 --executor ray --address 10.0.0.5:6379
+        pivotctl eval examples/policy-deploy --record recordings --record-every 5
+        pivotctl eval --controller scripted --scene examples/held_out.toml
+        pivotctl eval examples/policy-deploy/export --backend all --executor ray
     """
-    from pivotctl import backends, sweep
+    from pivotctl import sweep
 
     check_choice("controller", controller, ("policy", SCRIPTED))
-    chosen = backends.names() if backend == "all" else [check_backend(backend)]
     _check_options(runs, workers, record_every, seed, min_success, parts)
     _check_executor(executor, workers, address)
     wanted = split(parts) or ()
+    with bad_input():
+        grid = sweep.parse_targets(targets)
+    chosen = check_backends(backend)
     with bad_input(), contextlib.ExitStack() as owned:
-        name, spec = _setup(policy, controller, Overrides(scene=scene, actuator=actuator, observation=observation,
-                                                          smoothing=smoothing, robot=robot, parts=wanted),
-                            ignore_contract)
-        grid = _targets(spec, targets)
+        found, spec = _setup(policy, controller, Overrides(scene=scene, actuator=actuator, observation=observation,
+                                                           smoothing=smoothing, robot=robot, parts=wanted),
+                             ignore_contract)
+        name = SCRIPTED if found is None else str(found.path)
+        _check_targets(spec, grid)
         believed = believed_scene(controller_scene, list(wanted))
         if record is not None:
             check_creatable("--record", record, folder=True)
@@ -114,6 +126,12 @@ def eval_command(
         if record is not None and not force and (taken := [c.recording for c in todo if (record / c.recording).exists()]):
             fail(f"--record {record} already holds {taken[0]}{f' and {len(taken) - 1} more' if len(taken) > 1 else ''} "
                  "of the recordings this sweep writes; give --force to replace them, or choose another --record")
+        if out is not None and out.is_dir():
+            _check_replaceable(out, force)  # before the policy loads: the folder made and locked as the sweep starts
+        if found is not None:
+            from pivotctl.policy import open_policy
+
+            open_policy(found)  # the weights or the model, checked once every option is (each cell loads it again)
         if out is not None:
             owned.enter_context(_owned_out(out, force))
         results = _run(todo, workers, executor, address, quiet=as_json, record=record)
@@ -134,20 +152,15 @@ def eval_command(
         raise typer.Exit(1)
 
 
-def _targets(spec: EnvSpec, targets: str) -> list[float]:
+def _check_targets(spec: EnvSpec, grid: list[float]) -> None:
     """``--targets``, checked against the joint limit of the scene of ``spec``."""
-    from pivotctl import sweep
-
-    grid = sweep.parse_targets(targets)
     limit = spec.scene.arm.joint_limit_deg
     if any(abs(t) > limit for t in grid):
         fail(f"targets must lie within +-{limit} deg")
-    return grid
 
 
 def _print_files(out: Path | None, record: Path | None, cells: int) -> None:
     """Say where the results and the recordings went."""
-    from pivotctl.plots import ERROR_FIGURE
 
     if out is not None:
         say(f"wrote {out / RESULTS}, {out / RESULTS_CSV} and {out / ERROR_FIGURE}")
@@ -202,13 +215,7 @@ def _check_executor(executor: str, workers: int, address: str | None) -> None:
         fail("--workers sets local worker processes; with --executor ray the cluster's CPUs run the cells")
     if executor == "local" and address is not None:
         fail("--address names a Ray cluster; give it with --executor ray")
-    if address is not None and not address.strip():
-        fail("--address is empty; give HOST:PORT")
-    if address is not None:
-        from pivotctl import cluster
-
-        with bad_input():
-            cluster.check_address(address)  # before the policy loads: an address that is no Ray head is refused at once
+    check_ray_address(address)
 
 
 def _check_options(runs: int, workers: int, record_every: int, seed: int, min_success: float | None,
@@ -227,27 +234,28 @@ def _check_options(runs: int, workers: int, record_every: int, seed: int, min_su
         fail(f"--parts {parts!r} names no part")
 
 
-def _setup(policy: Path | None, controller: str, overrides: Overrides, ignore_contract: bool) -> tuple[str, EnvSpec]:
-    """Who acts (a policy's path or ``scripted``) and the env asked for, its contract checked."""
-    from pivotctl.policy import check_contract, load_policy
+def _setup(policy: Path | None, controller: str, overrides: Overrides,
+           ignore_contract: bool) -> tuple[PolicyFiles | None, EnvSpec]:
+    """Who acts (a policy's files, read as data; None: the scripted controller) and the env asked for, its
+    contract checked."""
+    from pivotctl.policy import check_contract, read_policy
     from pivotctl.specs import resolve_spec
 
     if controller == SCRIPTED:
         if overrides.actuator or overrides.observation:
             fail("--actuator and --observation are for a learned policy; the scripted controller uses "
                  "position setpoints and full observations")
-        return SCRIPTED, resolve_spec(None, overrides)
+        return None, resolve_spec(None, overrides)
     if policy is None:
-        fail("give a POLICY (run folder or .zip), or --controller scripted")
-    learned = load_policy(policy)
-    spec = resolve_spec(learned.spec, overrides)
-    warn_contract(check_contract(learned, spec, go_on=ignore_contract))
-    return str(learned.path), spec
+        fail("give a POLICY (run folder, policy .zip or exported folder), or --controller scripted")
+    found = read_policy(policy)
+    spec = resolve_spec(found.spec, overrides)
+    warn_contract(check_contract(found, spec, go_on=ignore_contract))
+    return found, spec
 
 
 def result_files() -> tuple[str, ...]:
     """What ``eval --out`` writes: the report, its table and the error plot."""
-    from pivotctl.plots import ERROR_FIGURE
 
     return RESULTS, RESULTS_CSV, ERROR_FIGURE
 
@@ -285,7 +293,8 @@ def _owned_out(out: Path, force: bool) -> Iterator[None]:
 
 
 def _check_replaceable(out: Path, force: bool) -> None:
-    """Refuse an ``--out`` that holds results, unless ``force``; and with it, one that holds anything else too."""
+    """Refuse an ``--out`` that holds results, unless ``force``; and with it, one that holds anything else too
+    (but the figures ``pivotctl plot`` drew there from the results)."""
     from pivotctl import runs
     from pivotctl.folders import with_temporaries
 
@@ -294,14 +303,15 @@ def _check_replaceable(out: Path, force: bool) -> None:
     if held & ours:
         if not force:
             fail(f"{out} already holds results; give --force to replace them, or choose another --out")
-        if held - ours:
-            fail(f"--out {out} holds files eval does not write ({', '.join(sorted(held - ours)[:5])}); "
+        if others := sorted(name for name in held - ours if not is_plot_figure(out / name)):
+            fail(f"--out {out} holds files eval does not write ({', '.join(others[:5])}); "
                  "--force replaces results only in a folder of eval's own: choose another --out")
 
 
 def _write_results(out: Path, report: dict) -> None:
     """results.json, results.csv and the error plot in ``out``: each written beside its place and all
-    moved there once every one is written, so a full disk leaves the folder as it was."""
+    moved there once every one is written, so a full disk leaves the folder as it was. The figures
+    ``pivotctl plot`` drew there show the results replaced: they are removed."""
     from pivotctl.folders import atomic_writes
     from pivotctl.plots import error_vs_target, errors_by_part
 
@@ -316,13 +326,18 @@ def _write_results(out: Path, report: dict) -> None:
     try:
         atomic_writes({results: lambda tmp: tmp.write_text(jsonout.dumps(report, indent=2)), csv_file: table,
                        figure: lambda tmp: error_vs_target(errors_by_part(report), tmp, f"{name}: final error per part")})
+        for stale in out.glob(PLOT_FIGURES):
+            if is_plot_figure(stale):  # plot's own figures of the results replaced; a file of that name of another's stays
+                stale.unlink()
     except OSError as exc:
         fail(f"cannot write to {out}: {exc.strerror or exc}")
 
 
 def _print_sweep(report: dict) -> None:
     """The cells as a table that fits 80 columns, then success overall, per backend and per part."""
-    say(f"{report['policy']}, {report['runs']} runs per cell:")
+    from rich.table import Table
+
+    say(f"{report['policy']}, {report['runs']} run{'' if report['runs'] == 1 else 's'} per cell:")
     table = Table("backend", "part", "target", "success", "drops", "error", "std", "steps",
                   caption="angles in deg; steps: mean of the successful runs")
     for c in report["cells"]:
@@ -330,7 +345,7 @@ def _print_sweep(report: dict) -> None:
         std = "-" if c["runs"] < 2 else f"{c['error_std']:.2f}"
         table.add_row(c["backend"], c["part"], f"{c['target']:+.1f}", f"{c['success_rate']:.0%}",
                       f"{c['drop_rate']:.0%}", f"{c['error_mean']:+.2f}", std, steps)
-    console.print(table)
+    console().print(table)
     s = report["summary"]
     lines = [f"success {s['success_rate']:.1%}: " + ", ".join(f"{b} {v:.1%}" for b, v in s["per_backend"].items()),
              "per part: " + ", ".join(f"{p} {v:.1%}" for p, v in s["per_part"].items())]

@@ -63,31 +63,33 @@ def check_out(policy: Path, out: Path, force: bool) -> None:
 
 
 def export(
-    policy: Annotated[Path, typer.Argument(help="Run folder, policy .zip or checkpoint to export.")],
+    policy: Annotated[Path, typer.Argument(metavar="POLICY", help="Run folder, policy .zip or checkpoint to export.")],
     out: Annotated[Path | None, typer.Option(help="Folder to write (default: export/ beside the policy).")] = None,
     force: Annotated[bool, typer.Option(help="Replace the export at --out (a folder that holds only what "
                                                   "export writes; anything else is refused).")] = False,
     as_json: JsonOption = False,
 ) -> None:
-    """Export a policy: policy.onnx, its contract (policy.json) and a NOTE, checked against the original.
+    """Export a policy to ONNX, checked against the original.
 
-    The folder runs with onnxruntime alone: eval, rollout and deploy accept it in place of the run
-    folder, and deploying it loads neither torch nor stable-baselines3. Before anything is written,
+    The folder holds policy.onnx, its contract (policy.json) and a NOTE, and runs with onnxruntime
+    alone: eval, rollout and deploy accept it in place of the run folder, and deploying it loads
+    neither torch nor stable-baselines3. Before anything is written,
     the exported actions are compared with stable-baselines3's on 10 000 observations (at most 1e-5 apart).
 
     Examples:
 
     \b
-        pivotctl export examples/policy-randomized
-        pivotctl export runs/position-part1-seed0/best.zip --out exported/best
+        pivotctl export examples/policy-deploy --out exported/deploy
+        pivotctl export examples/policy-position-part1/policy.zip --out part1-onnx
         pivotctl deploy examples/policy-deploy/export --target 20
     """
-    from pivotctl.export import EXPORTED_FILES, export_policy
-    from pivotctl.policy import load_policy
+    from pivotctl.export import EXPORTED_FILES, export_evaluation, export_policy
+    from pivotctl.policy import load_policy, read_policy
 
     out = out or default_out(policy)
     check_out(policy, out, force)
     with bad_input():
+        export_evaluation(read_policy(policy))  # the policy's files, read as data before torch loads
         learned = load_policy(policy)
         record = export_policy(learned, out, force=force)
     report = {"policy": str(learned.path), "out": str(out), "files": list(EXPORTED_FILES),

@@ -3,10 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
-from importlib import metadata
 
 import typer
-from rich.table import Table
 
 import pivotctl
 from pivotctl import jsonout
@@ -18,6 +16,8 @@ DEPENDENCIES = ("mujoco", "pybullet", "gymnasium", "stable-baselines3", "torch",
 
 def versions() -> dict[str, str]:
     """pivotctl's version and its dependencies', read from the installed metadata (nothing imported)."""
+    from importlib import metadata
+
     found = {"pivotctl": pivotctl.__version__}
     for name in DEPENDENCIES:
         try:
@@ -28,13 +28,13 @@ def versions() -> dict[str, str]:
 
 
 def info(scene: SceneOption = None, as_json: JsonOption = False) -> None:
-    """Show the cell, the part catalog, the backends and the installed versions.
+    """Show the cell, part catalog, backends and installed versions.
 
     Examples:
 
     \b
         pivotctl info
-        pivotctl info --scene my_cell.toml --json
+        pivotctl info --scene examples/nominal.toml --json
     """
     from pivotctl import backends
     from pivotctl.scene import load_scene, scene_to_dict
@@ -46,15 +46,18 @@ def info(scene: SceneOption = None, as_json: JsonOption = False) -> None:
     if as_json:
         typer.echo(jsonout.dumps(report))
         return
+    from rich.table import Table
+
+    out = console()
     for section in ("arm", "gripper", "contact", "sim", "task", "randomize"):
         table = Table(title=section, show_header=False, title_justify="left")
         for key, value in report["scene"][section].items():
             table.add_row(key, str(value))
-        console.print(table)
+        out.print(table)
     parts = Table("part", "length m", "width m", "thickness m", "mass kg", "grasp from top m", title="parts",
                   title_justify="left")
     for name, part in cell.parts.items():
         parts.add_row(name, *(str(v) for v in dataclasses.astuple(part)))
-    console.print(parts)
-    console.print(f"backends: {', '.join(report['backends'])}    env id: {pivotctl.ENV_ID}")
-    console.print("versions: " + ", ".join(f"{k} {v}" for k, v in report["versions"].items()))
+    out.print(parts)
+    out.print(f"backends: {', '.join(report['backends'])}    env id: {pivotctl.ENV_ID}")
+    out.print("versions: " + ", ".join(f"{k} {v}" for k, v in report["versions"].items()))

@@ -6,7 +6,6 @@ import dataclasses
 from typing import Annotated
 
 import typer
-from rich.table import Table
 
 from pivotctl import jsonout
 from pivotctl.commands.common import JsonOption, SceneOption, bad_input, console, say
@@ -17,7 +16,7 @@ def parity(
     scene: SceneOption = None,
     as_json: JsonOption = False,
 ) -> None:
-    """Play the standard grip manoeuvres on MuJoCo and PyBullet and compare the part's angle.
+    """Compare MuJoCo and PyBullet on the standard grip manoeuvres.
 
     Per manoeuvre (hold, swing, loose, open): the RMS difference of the part-angle trajectories while
     both simulators hold the part, the difference of the final angles, and whether each held it.
@@ -36,6 +35,8 @@ def parity(
     if as_json:
         typer.echo(jsonout.dumps(dataclasses.asdict(report)))
         return
+    from rich.table import Table
+
     first, second = report.backends
     table = Table("manoeuvre", "RMS diff", "steps", f"final, {first} / {second}", "final diff",
                   f"held, {first} / {second}", title=f"part {report.part}: {second} against {first}, angles in deg")
@@ -44,5 +45,5 @@ def parity(
         held = " / ".join("yes" if m.held[name] else "no" for name in (first, second))
         table.add_row(m.manoeuvre, rms, str(m.compared_steps), f"{m.final_angle[first]:+.2f} / {m.final_angle[second]:+.2f}",
                       f"{m.final_difference:+.2f}", held)
-    console.print(table)
+    console().print(table)
     say("RMS over the steps in which both held the part; after a drop the part falls or lies on the floor.")

@@ -7,7 +7,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
 import typer
-from rich.table import Table
 
 from pivotctl import jsonout
 from pivotctl.commands.common import (
@@ -27,23 +26,23 @@ from pivotctl.commands.common import (
     fail,
     say,
 )
-from pivotctl.scripted import SCRIPTED
-from pivotctl.specs import Overrides, backend_names
+from pivotctl.specs import Overrides, check_target
+from pivotctl.tunings import SCRIPTED
 
 if TYPE_CHECKING:
-    from pivotctl.policy import LearnedPolicy
+    from pivotctl.policy import PolicyFiles
     from pivotctl.runs import EnvSpec
 
 CONTROLLERS = ("policy", SCRIPTED)
 
 
 def rollout(
-    policy: Annotated[Path | None, typer.Argument(help="Run folder, policy .zip or exported folder (with "
-                                                       "--controller policy).")] = None,
+    policy: Annotated[Path | None, typer.Argument(metavar="POLICY", help="Run folder, policy .zip or exported folder "
+                                                                         "(with --controller policy).")] = None,
     target: Annotated[float, typer.Option(help="Target angle of the part relative to the gripper, deg.")] = 30.0,
     controller: Annotated[str | None, typer.Option(help=f"Who acts: {', '.join(CONTROLLERS)} (default: policy if a "
                                                         "POLICY is given, else scripted).")] = None,
-    backend: Annotated[str, typer.Option(help=f"Simulator backend: {', '.join(backend_names())}.")] = "mujoco",
+    backend: Annotated[str, typer.Option(help="Simulator backend: {backends}.")] = "mujoco",
     part: Annotated[str | None, typer.Option(help="Catalog part held (1, 2, 3 or one from --scene; default: the "
                                                   "policy's, else 1).")] = None,
     scene: SceneOption = None,
@@ -56,7 +55,11 @@ def rollout(
     record: RecordOption = None,
     as_json: JsonOption = False,
 ) -> None:
-    """Run one episode towards a target angle and report final error, steps, success and drop.
+    """Run one episode to a target angle: error, steps, success and drop.
+
+    The scripted controller tunes its grip for the cell it believes, by default the one it runs in:
+    --controller-scene gives it another (examples/nominal.toml states the built-in cell, to believe
+    it in a --scene that differs).
 
     Examples:
 
@@ -65,25 +68,28 @@ def rollout(
         pivotctl rollout --controller scripted --target 25
         pivotctl rollout --target -30 --part 2 --backend mujoco --json
         pivotctl rollout --target 20 --smoothing ruckig --record pivot.rrd
-        pivotctl rollout examples/policy-randomized/export --controller policy --target -25 --part 2
-        pivotctl rollout --scene examples/held_out.toml --controller-scene my_cell.toml --target 30
+        pivotctl rollout examples/policy-deploy/export --target -25 --part 2
+        pivotctl rollout --scene examples/held_out.toml --target 30
+        pivotctl rollout --controller-scene examples/held_out.toml --target 30
     """
-    from pivotctl import rollout as episodes
-    from pivotctl.recording import Recording
-    from pivotctl.scripted import ScriptedController
-
     check_named("--controller", controller)
     controller = check_choice("controller", controller or ("policy" if policy else SCRIPTED), CONTROLLERS)
     check_seed(seed)
     check_named("--part", part)
     with bad_input():
-        spec, actor = _setup(policy, controller, Overrides(scene=scene, part=part, backend=backend,
+        spec, found = _setup(policy, controller, Overrides(scene=scene, part=part, backend=backend,
                                                            smoothing=smoothing, robot=robot))
         part, cell = spec.part, spec.scene
         believed = believed_scene(controller_scene, [part])
-        env = spec.make(believed=believed)
-        env.check_target(target)
+        check_target(spec, target)
         check_rrd(record)
+        from pivotctl import rollout as episodes  # gymnasium, rerun, the simulator: once the options are checked
+        from pivotctl.policy import open_policy
+        from pivotctl.recording import Recording
+        from pivotctl.scripted import ScriptedController
+
+        actor = None if found is None else open_policy(found)
+        env = spec.make(believed=believed)
         recording = Recording(record, "rollout") if record else None
         trace = recording.trace("rollout", cell, part) if recording else None
         result = episodes.rollout(env, actor or ScriptedController.for_env(env, believed), target, seed=seed,
@@ -97,18 +103,19 @@ def rollout(
     if as_json:
         typer.echo(jsonout.dumps(report))
         return
+    from rich.table import Table
+
     table = Table(show_header=False)
     for key, value in report.items():
         table.add_row(key, f"{value:.3f}" if isinstance(value, float) else str(value))
-    console.print(table)
+    console().print(table)
     if record:
         say(f"recorded to {record} (open it with: rerun {record})")
 
 
-def _setup(policy: Path | None, controller: str, overrides: Overrides) -> tuple[EnvSpec, LearnedPolicy | None]:
-    """The env of ``rollout`` and the learned policy that acts in it (None: the scripted controller, whose
-    smoothing is none unless asked for)."""
-    from pivotctl.policy import check_contract, load_policy
+def _setup(policy: Path | None, controller: str, overrides: Overrides) -> tuple[EnvSpec, PolicyFiles | None]:
+    """The env of ``rollout`` and the files of the learned policy that acts in it, read as data (None: the scripted
+    controller, whose smoothing is none unless asked for)."""
     from pivotctl.specs import resolve_spec
 
     if controller == SCRIPTED:
@@ -117,7 +124,9 @@ def _setup(policy: Path | None, controller: str, overrides: Overrides) -> tuple[
         return resolve_spec(None, dataclasses.replace(overrides, smoothing=overrides.smoothing or "none")), None
     if policy is None:
         fail("--controller policy needs a POLICY (run folder, policy .zip or exported folder)")
-    learned = load_policy(policy)
-    spec = resolve_spec(learned.spec, overrides)
-    check_contract(learned, spec)
-    return spec, learned
+    from pivotctl.policy import check_contract, read_policy
+
+    found = read_policy(policy)
+    spec = resolve_spec(found.spec, overrides)
+    check_contract(found, spec)
+    return spec, found

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
@@ -15,20 +16,20 @@ from pivotctl.commands.common import (
     SceneOption,
     SmoothingOption,
     bad_input,
-    check_backend,
+    check_backends,
     check_choice,
     check_range,
+    check_ray_address,
     check_seed,
     fail,
     percent,
     say,
     split,
 )
-from pivotctl.presets import PRESETS, TrainConfig, too_many_intervals
-from pivotctl.presets import preset as make_preset
-from pivotctl.specs import Overrides, actuators, backend_names, observation_modes
+from pivotctl.specs import Overrides
 
 if TYPE_CHECKING:
+    from pivotctl.presets import TrainConfig
     from pivotctl.seeds import SeedRun
 
 FIXED_BY_RUN = ("preset", "actuator", "part", "scene", "backend", "observation", "smoothing", "robot", "envs", "seed",
@@ -38,15 +39,15 @@ FIXED_BY_RUN = ("preset", "actuator", "part", "scene", "backend", "observation",
 
 def train(
     ctx: typer.Context,
-    preset: Annotated[str, typer.Option(help=f"Hyperparameters: {', '.join(PRESETS)}.")] = "default",
-    actuator: Annotated[str, typer.Option(help=f"Joint R actuation: {' or '.join(actuators())} (position: as "
+    preset: Annotated[str, typer.Option(help="Hyperparameters: {presets}.")] = "default",
+    actuator: Annotated[str, typer.Option(help="Joint R actuation: {actuators} (position: as "
                                                 "industrial robots take it).")] = "position",
     part: Annotated[str, typer.Option(help="Catalog part to train on.")] = "1",
     scene: SceneOption = None,
-    backend: Annotated[str, typer.Option(help=f"Simulator backend ({', '.join(backend_names())}), or several "
+    backend: Annotated[str, typer.Option(help="Simulator backend ({backends}), or several "
                                                "comma-separated: the training envs take them in turn, the periodic "
                                                "evaluation takes each.")] = "mujoco",
-    observation: Annotated[str, typer.Option(help=f"Observation mode: {', '.join(observation_modes())} (the values "
+    observation: Annotated[str, typer.Option(help="Observation mode: {observations} (the values "
                                                    "of each: policy.json's observation_layout).")] = "full",
     smoothing: SmoothingOption = "none",
     robot: RobotOption = None,
@@ -71,38 +72,47 @@ def train(
                                                      "local Ray on 127.0.0.1, started for the runs).")] = None,
     as_json: JsonOption = False,
 ) -> None:
-    """Learn pivoting with PPO; Ctrl-C saves a checkpoint that --resume continues from (exit code 130).
+    """Learn pivoting with PPO: a run folder for eval, export and deploy.
+
+    Ctrl-C saves a checkpoint that --resume continues from (exit code 130). The recipes of the
+    example policies, randomized cells and the deployable one among them, are in docs/howto/train.md.
 
     Examples:
 
     \b
         pivotctl train
-        pivotctl train --actuator torque --preset scratch --steps 2000000 --out runs/torque
-        pivotctl train --smoothing ruckig --preset smoothed --stop-at-success 0.8
-        pivotctl train --preset randomized --scene examples/randomized.toml --observation part
-        pivotctl train --backend mujoco,pybullet --scene examples/randomized.toml --observation part
-        pivotctl train --preset deploy --scene examples/randomized.toml --observation integral --smoothing ruckig \\
-            --backend mujoco,pybullet --out runs/deploy
+        pivotctl train --stop-at-success 0.9 --out runs/quick
+        pivotctl train --actuator torque --preset scratch --out runs/torque
+        pivotctl train --smoothing ruckig --preset smoothed
+        pivotctl train --scene examples/part4.toml --part 4 --out runs/part4
+        pivotctl train --backend mujoco,pybullet --out runs/both
         pivotctl train --resume runs/position-part1-seed0 --steps 3000000
         pivotctl train --seeds 0,1,2 --out runs/default
-        pivotctl train --seeds 0,1,2,3 --executor ray --address 10.0.0.5:6379 --out runs/default
+        pivotctl train --seeds 0,1,2,3 --executor ray --address 10.0.0.5:6379
     """
-    from pivotctl import runs
-    from pivotctl.seeds import SeedRun
-    from pivotctl.specs import resolve_spec
-    from pivotctl.train import resume_settings  # torch and stable-baselines3: only for training
-
     _check_numbers(steps, envs, eval_every, checkpoint_every, eval_runs, seed, stop_at_success, eval_parts)
     seed_list = _check_seeds(ctx, seeds, resume, executor, address)
-    backends_ = split(backend) or ()
+    backends_ = () if resume is not None else tuple(check_backends(backend))  # a resumed run's are its own
     overrides = {"total_steps": steps, "n_envs": envs, "eval_every": eval_every, "checkpoint_every": checkpoint_every,
                  "eval_parts": split(eval_parts), "eval_runs": eval_runs,
                  "train_backends": backends_ if len(backends_) > 1 else None}
+    from pivotctl.presets import PRESETS
+
+    if resume is None:
+        check_choice("preset", preset, tuple(PRESETS))
+    from pivotctl import runs  # run folders and files (and numpy, with the robot limits): once the options are checked
+    from pivotctl.presets import preset as make_preset
+    from pivotctl.seeds import SeedRun
+    from pivotctl.specs import resolve_spec
+
     with bad_input():
         if resume is not None:
             fixed = [name for name in FIXED_BY_RUN if _given(ctx, name)]
             if fixed:
                 fail(f"--resume continues the run as it was made; drop {', '.join('--' + n.replace('_', '-') for n in fixed)}")
+            runs.read_run_file(resume)  # a folder that is no run: refused before the training modules (torch) load
+            from pivotctl.train import resume_settings  # torch and stable-baselines3: only for training
+
             spec, preset, config, seed = resume_settings(resume)
             config = dataclasses.replace(config, **{k: v for k, v in overrides.items() if v is not None})
             _check_intervals(config)
@@ -111,10 +121,7 @@ def train(
                           stop_at_success)
             _train_one(job, resume=True, as_json=as_json)
             return
-        check_choice("preset", preset, tuple(PRESETS))
-        for name in backends_[1:]:
-            check_backend(name)
-        spec = resolve_spec(None, Overrides(scene=scene, part=part, backend=backends_[0] if backends_ else backend,
+        spec = resolve_spec(None, Overrides(scene=scene, part=part, backend=backends_[0],
                                             actuator=actuator, observation=observation, smoothing=smoothing,
                                             robot=robot, parts=overrides["eval_parts"] or ()))
         config = make_preset(preset, **overrides)
@@ -124,7 +131,9 @@ def train(
         for s in seed_list or [seed]:
             default = Path("runs") / f"{actuator}{shaping}-part{part}-seed{s}"
             run_dir = (out / f"seed{s}" if out else default) if seed_list else out or default
-            runs.check_writable(run_dir)  # a folder that holds a run is refused under its lock, by training
+            runs.check_writable(run_dir)
+            if not runs.lock_named(run_dir):  # here before torch loads; training checks again under the run's lock
+                runs.check_claimable(run_dir)
             command = _command_line(ctx, {"seed": s, "out": str(run_dir), "seeds": None, "executor": None, "address": None})
             jobs.append(SeedRun(spec, preset, config, s, run_dir, tuple(command), stop_at_success))
         if seed_list is None:
@@ -160,10 +169,39 @@ def _train_one(job: SeedRun, resume: bool, as_json: bool) -> None:
         if latest:
             say(f"latest evaluation: success {latest['success_rate']:.0%}, mean |error| "
                 f"{latest['mean_abs_error']:.2f} deg, drops {latest['drop_rate']:.0%}")
+        if (note := best_note(job.run_dir, _evaluations(job.run_dir))) is not None:
+            say(note)
     if result.status == "interrupted":
         typer.echo(f"pivotctl: interrupted at step {result.steps_done:,}; checkpoint saved, --resume {result.run_dir} "
                    "continues", err=True)
         raise typer.Exit(130)  # like a shell's Ctrl-C
+
+
+def best_note(run_dir: Path, history: Sequence[tuple[int, float, float]]) -> str | None:
+    """The line that sends a run's user to ``best.zip`` when an evaluation before the last beat the last, by
+    success and then mean |error| as training keeps ``best.zip`` (the first of equals); None where the last
+    is the best. ``history`` is each evaluation's (step, success rate, mean |error|), in order."""
+    if not history:
+        return None
+    step, success, error = max(history, key=lambda evaluation: (evaluation[1], -evaluation[2]))
+    if (success, -error) <= (history[-1][1], -history[-1][2]):
+        return None
+    from pivotctl import runs
+
+    return (f"best evaluation: success {success:.0%}, mean |error| {error:.2f} deg at step {step:,}: use "
+            f"{run_dir / runs.BEST} ({run_dir / runs.POLICY} is the latest)")
+
+
+def _evaluations(run_dir: Path) -> list[tuple[int, float, float]]:
+    """(step, success rate, mean |error|) of each evaluation in the run's log, in order (none without a log)."""
+    from pivotctl import runs
+
+    path = run_dir / runs.EVALUATIONS
+    if not path.is_file():
+        return []
+    header, *rows = runs.log_rows(path)
+    success, error = (header.index(name) for name in runs.SCORE_COLUMNS)
+    return [(int(row[0]), float(row[success]), float(row[error])) for row in rows]
 
 
 def _train_seeds(jobs: list[SeedRun], executor: str, address: str | None, out: Path | None, as_json: bool) -> None:
@@ -237,6 +275,7 @@ def _check_seeds(ctx: typer.Context, seeds: str | None, resume: Path | None, exe
         fail(f"--seeds must name at least one seed, each once, got {seeds!r}")
     if len(values) > caps.SEEDS_MAX:
         fail(f"--seeds names {len(values)} seeds; at most {caps.SEEDS_MAX} are trained at once")
+    check_ray_address(address)
     for value in values:
         check_seed(value)
     return values
@@ -261,6 +300,8 @@ def _check_numbers(steps: int | None, envs: int | None, eval_every: int | None, 
 
 def _check_intervals(config: TrainConfig) -> None:
     """At most :data:`caps.INTERVALS_MAX` periodic evaluations and checkpoints in a run."""
+    from pivotctl.presets import too_many_intervals
+
     if (excess := too_many_intervals(config)) is not None:
         name, every = excess
         fail(f"--{name.replace('_', '-')} {every} makes more than {caps.INTERVALS_MAX} of them in {config.total_steps} steps")

@@ -6,10 +6,17 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
-from rich.table import Table
 
 from pivotctl import jsonout
-from pivotctl.commands.common import JsonOption, bad_input, check_creatable, check_named, console, percent, say
+from pivotctl.commands.common import (
+    JsonOption,
+    bad_input,
+    check_creatable,
+    check_ray_address,
+    console,
+    percent,
+    say,
+)
 
 
 def tune(
@@ -27,22 +34,22 @@ def tune(
                                               "failed trials go on from their last checkpoints.")] = False,
     as_json: JsonOption = False,
 ) -> None:
-    """Search training settings and seeds with Ray Tune: one run per trial, ASHA stops weak ones early.
+    """Search training settings and seeds with Ray Tune: a run per trial.
 
-    Each trial trains on one CPU; its periodic evaluations' success rate is the metric. Ctrl-C stops
-    the experiment (exit code 130); --resume continues it.
+    Each trial trains on one CPU; its periodic evaluations' success rate is the metric, by which
+    ASHA stops weak trials early. Ctrl-C stops the experiment (exit code 130); --resume continues it.
 
     Examples:
 
     \b
         pivotctl tune examples/tune.toml --out runs/tune-lr
         pivotctl tune examples/tune.toml --out runs/tune-lr --resume
-        pivotctl tune examples/tune.toml --address 10.0.0.5:6379 --out /shared/tune
+        pivotctl tune examples/tune.toml --address 10.0.0.5:6379 --out /nfs/tune
         pivotctl tune examples/tune.toml --out runs/tune-lr --json
     """
     from pivotctl import tune as tuning
 
-    check_named("--address", address)
+    check_ray_address(address)
     out = out or Path("runs") / f"tune-{config.stem}"
     command = ["pivotctl", "tune", str(config), "--out", str(out), *(["--address", address] if address else [])]
     with bad_input():
@@ -79,15 +86,17 @@ def _exit(summary: dict[str, Any], config: Path, out: Path) -> None:
 
 def _print_summary(summary: dict[str, Any]) -> None:
     """Per trial, per configuration, then the best configuration and where the summary went."""
+    from rich.table import Table
+
     trials = Table("trial", "status", "best", "last", "steps", caption=f"run folders in {summary['experiment']}/trials")
     for t in summary["trials"]:
         trials.add_row(t["name"], t["status"], percent(t["best_success"]), percent(t["last_success"]), f"{t['steps']:,}")
-    console.print(trials)
+    console().print(trials)
     configs = Table("configuration", "seeds", "success mean", "std", caption="each trial's best periodic evaluation")
     for g in summary["configs"]:
         configs.add_row(_spelt(g["config"]), ", ".join(map(str, g["seeds"])), percent(g["success_mean"]),
                         percent(g["success_std"]))
-    console.print(configs)
+    console().print(configs)
     best = summary["best_config"]
     if best is not None:
         say(f"best configuration: {_spelt(best['config'])}, success {percent(best['success_mean'])} over "

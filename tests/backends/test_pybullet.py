@@ -5,7 +5,10 @@ than trusted: the combined friction at the slip onsets, creep, the arm's mass di
 physics clients.
 """
 
+import json
 import math
+import subprocess
+import sys
 
 import mujoco
 import numpy as np
@@ -129,3 +132,24 @@ def test_registry_builds_it_by_name_and_close_frees_its_own_client():
     assert not pybullet.getConnectionInfo(a._client)["isConnected"]
     assert pybullet.getConnectionInfo(b._client)["isConnected"]
     b.close()
+
+
+def test_loading_the_backend_prints_no_banner_and_keeps_stdout_and_stderr():
+    code = """import sys
+print("out before", flush=True)
+print("err before", file=sys.stderr, flush=True)
+import pivotctl.backends.pybullet
+print("out after")
+print("err after", file=sys.stderr)
+"""
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
+    assert result.stdout == "out before\nout after\n" and result.stderr == "err before\nerr after\n"
+
+
+def test_an_eval_on_pybullet_workers_prints_no_banner():
+    result = subprocess.run([sys.executable, "-m", "pivotctl", "eval", "--controller", "scripted", "--backend", "pybullet",
+                             "--parts", "1,2", "--targets", "10", "--runs", "1", "--workers", "2", "--json"],
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert "pybullet build time" not in result.stdout + result.stderr and result.stderr == ""
+    assert {c["backend"] for c in json.loads(result.stdout)["cells"]} == {"pybullet"}

@@ -19,7 +19,7 @@ LEAVES = {(c.name or c.callback.__name__,): c.callback for c in app.registered_c
 COMMANDS = list(LEAVES)
 GROUPS = [(group.name,) for group in app.registered_groups]
 HEAVY = ("torch", "stable_baselines3", "mujoco", "pybullet", "rerun", "matplotlib", "gymnasium", "onnxruntime",
-         "ruckig", "pivotctl.env", "pivotctl.backends.mujoco")
+         "ruckig", "pivotctl.env", "pivotctl.backends.mujoco", "numpy", "rich")
 REPO = Path(__file__).resolve().parents[2]
 
 
@@ -51,7 +51,7 @@ def test_help_shows_flags_without_a_type_and_examples_unwrapped_at_80_columns(co
     assert examples and all(line in output for line in examples)
 
 
-def test_help_of_every_command_loads_no_simulator_torch_or_rerun(tmp_path):
+def test_help_of_every_command_loads_no_simulator_torch_rerun_numpy_or_rich(tmp_path):
     code = f"""
 import sys
 from pivotctl.cli import app
@@ -127,7 +127,7 @@ def test_bad_input_gets_one_line_and_exit_code_2(args, message):
 
 @pytest.mark.parametrize(("toml", "message"), [
     ("[gripper\nkp = 1\n", "malformed TOML"),
-    ("[gripper]\nkp = -1.0\n", "gripper.kp must be positive"),
+    ("[gripper]\nkp = -1.0\n", "must be above 0 and at most 1e"),
     ("[task]\ntarget_min_deg = -80.0\n", "within the joint limit"),
     ("[gripper]\ngrip = 1.0\n", "unknown key gripper.grip"),
 ])
@@ -168,3 +168,20 @@ def test_rollout_names_the_cell_its_controller_believes(tmp_path):
                                                                str(tmp_path / "nominal.toml"))):
         result = runner.invoke(app, ["rollout", "--target", "10", *extra, "--json"])
         assert result.exit_code == 0 and json.loads(result.stdout)["controller_scene"] == named
+
+
+def test_version_prints_the_installed_version_and_exits_0():
+    result = subprocess.run([sys.executable, "-m", "pivotctl", "--version"], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0 and result.stderr == ""
+    assert result.stdout == f"pivotctl {metadata.version('pivotctl')}\n"
+
+
+def test_a_ctrl_c_that_a_command_does_not_handle_ends_in_one_line_and_exit_130(monkeypatch):
+    from pivotctl.commands import info
+
+    def interrupted():
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(info, "versions", interrupted)
+    result = runner.invoke(app, ["info"])
+    assert result.exit_code == 130 and result.stderr == "pivotctl: interrupted\n"

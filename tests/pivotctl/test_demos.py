@@ -14,8 +14,8 @@ from pivotctl.interface import observation_layout
 from pivotctl.presets import PRESETS, preset
 from pivotctl.robots.limits import cell_limits
 from pivotctl.scene import load_scene
-from pivotctl.scripted import TILTED, TUNINGS
 from pivotctl.train import _new_model, _vec_env, resume_settings, train
+from pivotctl.tunings import TILTED, TUNINGS
 
 SCENE = load_scene()
 SHORT_EPISODES = load_scene(Path(__file__).parents[1] / "short_episodes.toml")

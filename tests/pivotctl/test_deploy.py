@@ -38,7 +38,8 @@ from pivotctl.rollout import rollout
 from pivotctl.rules import success_band
 from pivotctl.runs import EnvSpec
 from pivotctl.scene import load_scene
-from pivotctl.scripted import SMOOTHED, ScriptedController
+from pivotctl.scripted import ScriptedController
+from pivotctl.tunings import SMOOTHED
 
 runner = CliRunner()
 EXAMPLE = str(Path(__file__).parents[2] / "examples" / "policy-deploy")
@@ -433,8 +434,9 @@ def test_the_pybullet_plant_runs_the_same_deploy():
 
 
 def test_deploy_runs_a_policy_that_observes_the_part():
-    randomized = str(Path(__file__).parents[2] / "examples" / "policy-randomized")
-    result = runner.invoke(app, ["deploy", randomized, "--target", "-20", "--part", "3", "--json"])
+    observed = {term.name for term in interface.find_mode(load_policy(EXAMPLE).spec.observation).terms}
+    assert {"part_mass", "part_length", "part_width"} <= observed
+    result = runner.invoke(app, ["deploy", EXAMPLE, "--target", "-20", "--part", "3", "--json"])
     assert result.exit_code == 0, result.output
     assert json.loads(result.stdout)["outcome"] == "success"
 

@@ -42,14 +42,15 @@ def robot_file(tmp_path, cell_ports) -> Path:
 
 
 class Emulator:
-    """``pivotctl emulate egm`` in its own process; it exits by itself after its runs (or a minute)."""
+    """``pivotctl emulate egm`` in its own process; it exits by itself after its runs (or a minute). It starts
+    with SIGINT's disposition ``sigint`` (SIG_IGN: as in a job a script starts with ``&``)."""
 
-    def __init__(self, robot: Path, *options: str) -> None:
+    def __init__(self, robot: Path, *options: str, sigint: signal.Handlers = signal.SIG_DFL) -> None:
         self.robot = robot
         self.process = subprocess.Popen(
             [sys.executable, "-m", "pivotctl", "emulate", "egm", "--robot", str(robot), "--max-time", "60", "--json",
              *options], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+            preexec_fn=lambda: signal.signal(signal.SIGINT, sigint))
         self.lines: list[str] = []
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
@@ -92,8 +93,8 @@ class Emulator:
 def emulate(robot_file):
     started = []
 
-    def start(*options: str) -> Emulator:
-        started.append(Emulator(robot_file, *options))
+    def start(*options: str, sigint: signal.Handlers = signal.SIG_DFL) -> Emulator:
+        started.append(Emulator(robot_file, *options, sigint=sigint))
         return started[-1]
 
     yield start
@@ -277,6 +278,7 @@ def test_deploy_with_no_cell_listening_is_one_line_and_exit_1(robot_file):
     assert result.exit_code == 1 and json.loads(result.stdout)["outcome"] == "fault"
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and "cannot reach the gripper at 127.0.0.1:" in lines[0]
+    assert "to rehearse without a robot, start `pivotctl emulate egm` first" in lines[0], lines[0]
     shown = runner.invoke(app, ["deploy", EXAMPLE, "--driver", "egm", "--robot", str(robot_file)]).stdout
     assert shown.startswith("fault: ") and "0 cycles" in shown and "streamed setpoints" not in shown
 
@@ -288,6 +290,19 @@ def test_ctrl_c_ends_the_emulator_with_the_runs_it_served(emulate):
     emulator.process.send_signal(signal.SIGINT)
     served = emulator.finish()
     assert emulator.process.returncode == 0 and served["interrupted"] and len(served["runs"]) == 1, emulator.lines
+
+
+@pytest.mark.parametrize(("sigint", "stop"), [(signal.SIG_DFL, signal.SIGTERM), (signal.SIG_IGN, signal.SIGINT)],
+                         ids=["sigterm", "ctrl-c-in-a-scripts-background-job"])
+@pytest.mark.slow
+def test_a_stop_signal_ends_the_emulator_with_its_report_on_stdout(emulate, sigint, stop):
+    """SIGTERM (what a service manager or ``kill`` sends) ends it as Ctrl-C does, its report printed; and Ctrl-C
+    ends it even when it started with SIGINT ignored, as bash starts a script's ``&`` jobs."""
+    emulator = emulate("--plant", "pybullet", sigint=sigint)
+    emulator.process.send_signal(stop)
+    served = emulator.finish()
+    assert emulator.process.returncode == 0, emulator.lines
+    assert served["interrupted"] and served["plant"] == "pybullet" and served["runs"] == [], served
 
 
 

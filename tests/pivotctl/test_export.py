@@ -19,7 +19,7 @@ from pivotctl.rules import success_band
 
 runner = CliRunner()
 EXAMPLES = Path(__file__).parents[2] / "examples"
-POLICIES = ("policy-deploy", "policy-position-part1", "policy-randomized", "policy-smoothed-part1")
+POLICIES = ("policy-deploy", "policy-position-part1")
 
 
 @pytest.fixture(scope="module", params=POLICIES)
@@ -69,10 +69,11 @@ def test_the_shipped_exports_are_of_the_shipped_policies(name):
 
 @pytest.mark.slow
 def test_eval_of_the_export_gives_the_zips_results_cell_by_cell():
-    """Success and drops agree in every cell. MuJoCo's errors agree to 1e-3 deg; PyBullet's contacts
-    amplify the exported actions' float rounding (below 1e-6) into final errors up to a few tenths of
-    a degree apart, both inside the success zone."""
-    name = EXAMPLES / "policy-randomized"
+    """Success and drops agree in every cell. The exported actions' float rounding (a few 1e-6) carries
+    through the episode into final errors up to 1e-2 deg apart in MuJoCo, a thirtieth of the narrowest
+    success zone (0.3 deg); PyBullet's contacts amplify it into errors up to a few tenths of a degree
+    apart, inside the success zone."""
+    name = EXAMPLES / "policy-deploy"
     reports = []
     for policy in (name, name / "export"):
         result = runner.invoke(app, ["eval", str(policy), "--parts", "1,2", "--targets", "-30,5,25", "--runs", "2",
@@ -84,7 +85,7 @@ def test_eval_of_the_export_gives_the_zips_results_cell_by_cell():
     for a, b in zip(zipped, onnx, strict=True):
         assert (a["backend"], a["part"], a["target"]) == (b["backend"], b["part"], b["target"])
         assert (a["success_rate"], a["drop_rate"]) == (b["success_rate"], b["drop_rate"])
-        tolerance = 1e-3 if a["backend"] == "mujoco" else success_band(a["target"])
+        tolerance = 1e-2 if a["backend"] == "mujoco" else success_band(a["target"])
         assert a["error_mean"] == pytest.approx(b["error_mean"], abs=tolerance)
 
 
@@ -105,14 +106,14 @@ main()
 
 @pytest.mark.slow
 def test_deploying_an_export_imports_neither_torch_nor_stable_baselines3():
-    result = subprocess.run([sys.executable, "-c", BLOCKED, "deploy", str(EXAMPLES / "policy-smoothed-part1" / "export"),
+    result = subprocess.run([sys.executable, "-c", BLOCKED, "deploy", str(EXAMPLES / "policy-deploy" / "export"),
                              "--target", "20", "--json"], capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
     assert json.loads(result.stdout)["outcome"] == "success"
 
 
 def test_the_block_is_real_a_zip_policy_needs_torch():
-    result = subprocess.run([sys.executable, "-c", BLOCKED, "deploy", str(EXAMPLES / "policy-smoothed-part1"),
+    result = subprocess.run([sys.executable, "-c", BLOCKED, "deploy", str(EXAMPLES / "policy-deploy"),
                              "--target", "20", "--json"], capture_output=True, text=True, timeout=120)
     assert result.returncode != 0 and "is blocked in this test" in result.stderr
 

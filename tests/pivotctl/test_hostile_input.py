@@ -40,7 +40,6 @@ import pytest
 
 from pivotctl import jsonout
 from pivotctl.cli import main
-from pivotctl.scene import _RANGES, _SIGNED, Scene, _numbers
 
 EXAMPLES = Path(__file__).parents[2] / "examples"
 SECONDS = 10
@@ -177,7 +176,7 @@ def add(*args: str, id: str | None = None, **kwargs) -> None:
     CASES.append(pytest.param(Case(tuple(args), **kwargs), id=id or " ".join(args)[:90]))
 
 
-POSITION, SMOOTHED = "policy-position-part1", "policy-smoothed-part1"
+POSITION, DEPLOY = "policy-position-part1", "policy-deploy"
 BIG = "9" * 5000
 """An integer with more digits than Python converts by default."""
 DEEP = "[" * 100_000 + "]" * 100_000
@@ -250,7 +249,7 @@ for option, value in (("--latency", "-1"), ("--latency", "1000000000"), ("--sens
                       ("--duration", "1e9"), ("--seed", "-1"), ("--seed", str(2**32)), ("--target", "nan"),
                       ("--target", "90"), ("--part", "9"), ("--driver", "ur"), ("--smoothing", "nope"),
                       ("--plant", "gazebo")):
-    add("deploy", "pol", option, value, policy=SMOOTHED)
+    add("deploy", "pol", option, value, policy=DEPLOY)
 add("deploy", id="deploy without a POLICY")
 
 add("export", "missing")
@@ -259,7 +258,7 @@ add("export", "pol", "--out", "/proc/nope/export", policy=POSITION)
 
 # --- output paths -------------------------------------------------------------------------------------------
 for command in (("rollout",), ("deploy", "pol")):
-    policy = SMOOTHED if command[0] == "deploy" else None
+    policy = DEPLOY if command[0] == "deploy" else None
     for record, files in (("out.txt", {}), ("/proc/nope/x.rrd", {}), ("dir.rrd", {"dir.rrd": None}),
                           ("file/x.rrd", {"file": "a file"})):
         add(*command, "--record", record, files=files, policy=policy)
@@ -353,10 +352,10 @@ for name, text in ROBOTS.items():
     add("rollout", "--smoothing", "ruckig", "--robot", "robot.toml", files={"robot.toml": text}, id=f"rollout robot {name}")
 for name in ("period 1e-300", "jerk 1e300", "malformed", "lower -1e300"):
     for command in (("deploy", "pol"), ("eval", "pol", "--targets", "0"), ("train", "--out", "run")):
-        policy = SMOOTHED if command[0] == "deploy" else POSITION if command[0] == "eval" else None
+        policy = DEPLOY if command[0] == "deploy" else POSITION if command[0] == "eval" else None
         add(*command, "--smoothing", "ruckig", "--robot", "robot.toml", policy=policy,
             files={"robot.toml": ROBOTS[name]}, id=f"{command[0]} robot {name}")
-add("deploy", "pol", "--robot", "robot.toml", policy=SMOOTHED, files={"robot.toml": None}, id="deploy robot a folder")
+add("deploy", "pol", "--robot", "robot.toml", policy=DEPLOY, files={"robot.toml": None}, id="deploy robot a folder")
 
 # --- the ABB cell: robot file connections, emulate egm, deploy --driver egm -----------------------------------
 CONNECTIONS = {
@@ -376,11 +375,11 @@ CONNECTIONS = {
 }
 for name, text in CONNECTIONS.items():
     add("emulate", "egm", "--robot", "robot.toml", files={"robot.toml": text}, id=f"emulate robot {name}")
-    add("deploy", "pol", "--driver", "egm", "--robot", "robot.toml", policy=f"{SMOOTHED}/export",
+    add("deploy", "pol", "--driver", "egm", "--robot", "robot.toml", policy=f"{DEPLOY}/export",
         files={"robot.toml": text}, id=f"deploy egm robot {name}")
 add("emulate", "egm", "--robot", "robot.toml", files={"robot.toml": '[gripper]\nhost = "10.0.0.5"\n'},
     id="emulate a host off this machine")
-add("deploy", "pol", "--driver", "egm", "--robot", "robot.toml", policy=f"{SMOOTHED}/export",
+add("deploy", "pol", "--driver", "egm", "--robot", "robot.toml", policy=f"{DEPLOY}/export",
     files={"robot.toml": "[egm]\nsilence_ms = 9\n"}, id="deploy egm silence shorter than 2.5 cycles")
 add("emulate", "egm", "--robot", "robot.toml", files={"robot.toml": None}, id="emulate robot a folder")
 add("emulate", "egm", "--robot", "missing.toml", id="emulate robot missing")
@@ -389,16 +388,16 @@ for option, value in (("--loss", "0.9"), ("--loss", "nan"), ("--loss", "-1"), ("
                       ("--max-time", "nan"), ("--seed", "-1"), ("--plant", "gazebo"), ("--part", "9"), ("--part", " "),
                       ("--policy", "missing"), ("--scene", "missing.toml")):
     add("emulate", "egm", option, value, id=f"emulate {option} {value[:12]}")
-add("emulate", "egm", "--policy", "pol", "--scene", "cell.toml", policy=f"{SMOOTHED}/export", files={"cell.toml": ""},
+add("emulate", "egm", "--policy", "pol", "--scene", "cell.toml", policy=f"{DEPLOY}/export", files={"cell.toml": ""},
     id="emulate --policy with --scene")
-add("emulate", "egm", "--policy", "pol", policy=SMOOTHED, files={"pol/policy.zip": b"PK\x03\x04broken"},
+add("emulate", "egm", "--policy", "pol", policy=DEPLOY, files={"pol/policy.zip": b"PK\x03\x04broken"},
     id="emulate --policy corrupt")
 add("emulate", "nosuch", id="emulate an unknown cell")
 for option, value in (("--latency", "2"), ("--plant", "pybullet"), ("--sensor-noise", "0.1"), ("--sensor-delay", "1"),
                       ("--joint-noise", "0.1"), ("--watchdog", "10"), ("--seed", "5"), ("--realtime", None)):
-    add("deploy", "pol", "--driver", "egm", option, *([value] if value else []), policy=f"{SMOOTHED}/export",
+    add("deploy", "pol", "--driver", "egm", option, *([value] if value else []), policy=f"{DEPLOY}/export",
         id=f"deploy egm with the mock's {option}")
-add("deploy", "pol", "--driver", "rtde", policy=f"{SMOOTHED}/export", id="deploy an unknown driver")
+add("deploy", "pol", "--driver", "rtde", policy=f"{DEPLOY}/export", id="deploy an unknown driver")
 
 
 # --- run.json -----------------------------------------------------------------------------------------------
@@ -498,14 +497,14 @@ POLICY_FILES: dict[str, dict[str, str | bytes | None]] = {
 for name, files in POLICY_FILES.items():
     for command in (("eval", "pol"), ("deploy", "pol"), ("rollout", "pol", "--controller", "policy"),
                     ("export", "pol", "--out", "exported")):
-        policy = SMOOTHED if command[0] == "deploy" else POSITION
+        policy = DEPLOY if command[0] == "deploy" else POSITION
         add(*command, policy=policy, files=files, id=f"{command[0]} policy {name}")
 add("eval", "norun", files={"norun": None}, id="eval a folder without a policy")
 add("eval", "pol/policy.zip", files={"pol/policy.zip": ZIP}, id="eval a zip without its run file")
 add("deploy", "norun", files={"norun/run.json": "{}"}, id="deploy a folder with only a run file")
 for name, member in (("model garbage", "policy.onnx"), ("contract garbage", "policy.json")):
     for command in (("eval", "pol"), ("deploy", "pol"), ("rollout", "pol", "--controller", "policy")):
-        add(*command, policy=f"{SMOOTHED}/export", files={f"pol/{member}": b"\x00garbage"},
+        add(*command, policy=f"{DEPLOY}/export", files={f"pol/{member}": b"\x00garbage"},
             id=f"{command[0]} exported {name}")
 
 # --- files that are not regular, or past their caps, and crafted ONNX models (issue 25) ----------------------
@@ -514,7 +513,7 @@ SPECIAL = {"a FIFO": Fifo(), "a symlink to /dev/zero": Link("/dev/zero")}
 for name, special in SPECIAL.items():
     for member in ("policy.onnx", "policy.json"):
         for command in (("eval", "pol"), ("deploy", "pol"), ("rollout", "pol", "--controller", "policy")):
-            add(*command, policy=f"{SMOOTHED}/export", files={f"pol/{member}": special},
+            add(*command, policy=f"{DEPLOY}/export", files={f"pol/{member}": special},
                 id=f"{command[0]} exported {member} {name}")
     for command in (("eval", "pol"), ("export", "pol", "--out", "exported"), ("train", "--resume", "pol")):
         add(*command, policy=POSITION, files={"pol/run.json": special}, id=f"{command[0]} run.json {name}")
@@ -583,15 +582,17 @@ def exported(graph: object, external: bool = False) -> dict[str, Content]:
             files = {name: Path(folder, "weights.bin").read_bytes() for name in ("pol/weights.bin", "weights.bin")}
     else:
         data = model.SerializeToString()
-    record = json.loads((EXAMPLES / SMOOTHED / "export" / "policy.json").read_text())
+    record = json.loads((EXAMPLES / DEPLOY / "export" / "policy.json").read_text())
     record["onnx"]["sha256"] = hashlib.sha256(data).hexdigest()
     return files | {"pol/policy.onnx": data, "pol/policy.json": json.dumps(record)}
 
 
 def crafted_models() -> dict[str, dict[str, Content]]:
-    """Crafted exported policies (observations of 8 values, as the smoothed example's), each with its digest."""
+    """Crafted exported policies (observations as wide as the deploy example's), each with its digest."""
     import numpy as np
     from onnx import TensorProto, helper, numpy_helper
+
+    width = json.loads((EXAMPLES / DEPLOY / "export" / "policy.json").read_text())["contract"]["observation_size"]
 
     def signature(name: str, kind: int, width: int) -> object:
         return helper.make_tensor_value_info(name, kind, ["N", width])
@@ -600,10 +601,10 @@ def crafted_models() -> dict[str, dict[str, Content]]:
         return numpy_helper.from_array(np.array(value, kind), name)
 
     def graph(nodes: list, initializers: list, inputs: object = None, outputs: object = None) -> object:
-        return helper.make_graph(nodes, "policy", [inputs or signature("observation", TensorProto.FLOAT, 8)],
+        return helper.make_graph(nodes, "policy", [inputs or signature("observation", TensorProto.FLOAT, width)],
                                  [outputs or signature("action", TensorProto.FLOAT, 2)], initializer=initializers)
 
-    weights = constant("weights", np.zeros((8, 2)))
+    weights = constant("weights", np.zeros((width, 2)))
     act = helper.make_node("MatMul", ["observation", "weights"], ["a"])
     ones = helper.make_tensor("one", TensorProto.FLOAT, [1], [1.0])
     scaled = [helper.make_node("ConstantOfShape", ["shape"], ["ones"], value=ones),
@@ -626,7 +627,7 @@ def crafted_models() -> dict[str, dict[str, Content]]:
                                                                         constant("axis", [0], np.int64)])),
         "with a double input": exported(graph([helper.make_node("Cast", ["observation"], ["x"], to=TensorProto.FLOAT),
                                                helper.make_node("MatMul", ["x", "weights"], ["action"])], [weights],
-                                              inputs=signature("observation", TensorProto.DOUBLE, 8))),
+                                              inputs=signature("observation", TensorProto.DOUBLE, width))),
         "with a string output": exported(graph([act, helper.make_node("Cast", ["a"], ["action"], to=TensorProto.STRING)],
                                                [weights], outputs=signature("action", TensorProto.STRING, 2))),
     }
@@ -637,7 +638,7 @@ for name, files in crafted_models().items():
     if name != "asking for 16 GB as it runs":  # a policy that fails as it acts is a fault of deploy's (exit 1)
         commands.append(("deploy", "pol"))
     for command in commands:
-        add(*command, policy=f"{SMOOTHED}/export", files=files, id=f"{command[0]} a model {name}")
+        add(*command, policy=f"{DEPLOY}/export", files=files, id=f"{command[0]} a model {name}")
 
 # The executors, seeds and the tune file (issue 15), and a results folder eval would overwrite.
 TUNE = 'preset = "smoke"\nsteps = 1024\n[search]\nseed = [0, 1]\n'
@@ -691,12 +692,6 @@ def test_the_corpus_is_large_and_covers_every_command() -> None:
     commands = {case.values[0].args[0] for case in CASES}
     assert len(CASES) >= 120
     assert {"info", "rollout", "train", "tune", "plot", "parity", "eval", "deploy", "export", "emulate"} <= commands
-
-
-def test_every_unsigned_scene_number_has_a_range() -> None:
-    """A field added to the scene without a range would take any value: every one must have one."""
-    for key, base, _ in _numbers(Scene()):
-        assert base in _RANGES or base in _SIGNED, key
 
 
 def test_json_output_turns_non_finite_numbers_into_null() -> None:

@@ -2,15 +2,17 @@
 and training runs' reward and evaluation-success curves."""
 
 import json
-import shutil
 from pathlib import Path
 
 import matplotlib.pyplot as plt
 import numpy as np
 import pytest
 from matplotlib.colors import to_rgb
+from typer.testing import CliRunner
 
 from pivotctl import runs
+from pivotctl.cli import app
+from pivotctl.commands.plot import figure_name
 from pivotctl.plots import (
     error_grid,
     error_rows,
@@ -154,18 +156,31 @@ def test_reward_curves_show_each_runs_evaluation_success_below_its_reward(tmp_pa
     assert [t.get_text() for t in figures[0].legends[0].get_texts()] == [run_label(fresh), run_label(evaluated)]
 
 
-@pytest.mark.parametrize(("example", "label"), [
-    ("policy-position-part1", "policy-position-part1 (position, part 1)"),
-    ("policy-randomized", "policy-randomized (position, part 1, eval on parts 1, 2, 3, randomized)"),
-    ("policy-deploy", "policy-deploy (position, part 1, eval on parts 1, 2, 3, mujoco+pybullet, randomized, "
-                      "ruckig smoothing)"),
-    ("policy-smoothed-part1", "policy-smoothed-part1 (position, part 1, ruckig smoothing)"),
+def unsmoothed_on_one_backend(run: dict) -> None:
+    run["config"]["train_backends"], run["env"]["smoothing"] = ["mujoco"], None
+
+
+def nominal_on_one_backend_and_part(run: dict) -> None:
+    del run["env"]["scene"]["randomize"]
+    run["config"]["train_backends"], run["config"]["eval_parts"] = ["mujoco"], ["1"]
+
+
+@pytest.mark.parametrize(("example", "change", "folder", "label"), [
+    ("policy-position-part1", None, "policy-position-part1", "policy-position-part1 (position, part 1)"),
+    ("policy-deploy", None, "policy-deploy", "policy-deploy (position, part 1, eval on parts 1, 2, 3, mujoco+pybullet, "
+                                             "randomized, ruckig smoothing)"),
+    ("policy-deploy", unsmoothed_on_one_backend, "randomized",
+     "randomized (position, part 1, eval on parts 1, 2, 3, randomized)"),
+    ("policy-deploy", nominal_on_one_backend_and_part, "smoothed", "smoothed (position, part 1, ruckig smoothing)"),
 ])
-def test_run_labels_name_what_shapes_the_run(tmp_path, example, label):
-    folder = tmp_path / example
-    folder.mkdir()
-    shutil.copy(EXAMPLES / example / runs.RUN_FILE, folder)
-    assert run_label(folder) == label
+def test_run_labels_name_what_shapes_the_run(tmp_path, example, change, folder, label):
+    """The shipped examples' run files, and the deploy example's with some of what shapes it taken away."""
+    run = json.loads((EXAMPLES / example / runs.RUN_FILE).read_text())
+    if change is not None:
+        change(run)
+    (tmp_path / folder).mkdir()
+    (tmp_path / folder / runs.RUN_FILE).write_text(json.dumps(run))
+    assert run_label(tmp_path / folder) == label
 
 
 def test_a_randomize_table_at_its_nominal_values_is_not_randomized(tmp_path):
@@ -175,3 +190,54 @@ def test_a_randomize_table_at_its_nominal_values_is_not_randomized(tmp_path):
     assert run_label(nominal) == "nominal (torque, part 2, eval on part 3)"
     drawn = fake_run(tmp_path / "drawn", env={"scene": {"randomize": {"latency_max": 1}}}, config={"eval_parts": ["1"]})
     assert run_label(drawn) == "drawn (position, part 1, randomized)"
+
+
+def test_no_legend_covers_a_panel_its_axis_labels_or_leaves_the_figure(tmp_path, figures):
+    report = {"cells": [cell(b, p, t, [t / 10, -t / 20], [1, 0], [0, t > 0]) for b in ("mujoco", "pybullet")
+                        for p in ("1", "2", "3") for t in (-40.0, -20.0, 0.0, 20.0, 40.0)]}
+    by_part = errors_by_part(report)
+    error_vs_target(by_part, tmp_path / "parts.png", "a panel per backend")
+    error_vs_target(errors_by_policy([report, report], ["evals/a-policy-with-a-long-name on the held-out cell", "b"],
+                                     "1"), tmp_path / "policies.png", "long labels")
+    error_rows({"a": by_part, "b": {"mujoco": by_part["mujoco"]}}, tmp_path / "rows.png", "rows")
+    error_grid(by_part | {"third": by_part["mujoco"]}, tmp_path / "grid.png", "a grid", columns=2)
+    reward_curves([fake_run(tmp_path / "a"), fake_run(tmp_path / "b", eval_rows=[(0, 0.0), (10000, 1.0)])],
+                  tmp_path / "fig2.png")
+    assert len(figures) == 5
+    for fig in figures:
+        renderer = fig.canvas.get_renderer()
+        shown = [ax for ax in fig.axes if ax.get_visible()]
+        taken = [box for ax in shown for box in (ax.get_window_extent(renderer), ax.xaxis.get_tightbbox(renderer),
+                                                 ax.yaxis.get_tightbbox(renderer), ax.title.get_window_extent(renderer))
+                 if box is not None]
+        legends = [*fig.legends, *(ax.get_legend() for ax in shown if ax.get_legend())]
+        assert len(legends) in (1, len(shown))  # the figure's own (Fig. 2), or one per panel
+        for legend in legends:
+            box = legend.get_window_extent(renderer)
+            assert not any(box.overlaps(other) for other in taken), fig.texts[0].get_text() if fig.texts else "fig. 2"
+            assert fig.bbox.x0 <= box.x0 and box.x1 <= fig.bbox.x1 and fig.bbox.y0 <= box.y0 and box.y1 <= fig.bbox.y1
+
+
+def test_a_long_series_label_wraps_at_its_spaces_its_runs_and_success_on_a_line_of_their_own():
+    cells = [cell("mujoco", "1", 0.0, [0.0] * 4, [1, 1, 1, 0], [0] * 4)]
+    assert series_label("policy", cells, 40) == series_label("policy", cells) == "policy (4 runs/cell, 75% success)"
+    label = "evals/randomized told the nominal part of the cell"
+    *words, stats = series_label(label, cells, 40).splitlines()
+    assert stats == "(4 runs/cell, 75% success)" and " ".join(words) == label and max(map(len, words)) <= 40
+    path = "evals/" + "x" * 50
+    assert series_label(path, cells, 40) == f"{path}\n{stats}"  # a path is never cut
+
+
+def test_plots_own_figure_in_an_eval_folder_is_named_for_its_part_never_evals():
+    names = {figure_name(part) for part in ("1", "2", "all", "a/b", "..")}
+    assert names == {"error_vs_target-part1.png", "error_vs_target-part2.png", "error_vs_target-all-parts.png",
+                     "error_vs_target-parta_b.png", "error_vs_target-part...png"}
+    assert "error_vs_target.png" not in names
+
+
+def test_plot_says_a_source_does_not_exist_or_is_not_a_folder(tmp_path):
+    (tmp_path / "results.json").write_text("{}")
+    for source, message in ((tmp_path / "nothere", "does not exist"),
+                            (tmp_path / "results.json", "is not a folder: give a run folder or an eval --out folder")):
+        result = CliRunner().invoke(app, ["plot", str(source)])
+        assert result.exit_code == 2 and result.stderr == f"pivotctl: error: {source} {message}\n"

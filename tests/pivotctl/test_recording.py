@@ -20,7 +20,7 @@ from pivotctl.train import train
 
 runner = CliRunner()
 ROOT = Path(__file__).parents[2]
-PAPER, SMOOTHED = str(ROOT / "examples" / "policy-position-part1"), str(ROOT / "examples" / "policy-smoothed-part1")
+PAPER, DEPLOY = str(ROOT / "examples" / "policy-position-part1"), str(ROOT / "examples" / "policy-deploy")
 
 
 @pytest.fixture(autouse=True)
@@ -71,7 +71,7 @@ def test_a_recorded_rollout_holds_its_trajectory_step_by_step(tmp_path):
 
 def test_a_recorded_deploy_holds_the_commanded_smoothed_and_measured_arm(tmp_path):
     path = tmp_path / "deploy.rrd"
-    result = runner.invoke(app, ["deploy", SMOOTHED, "--target", "20", "--record", str(path), "--json"])
+    result = runner.invoke(app, ["deploy", DEPLOY, "--target", "20", "--record", str(path), "--json"])
     report = json.loads(result.stdout)
     for name in ("arm_commanded", "arm_smoothed", "arm_measured"):
         steps, _ = series(path, f"/deploy/angles/{name}")
@@ -82,7 +82,7 @@ def test_a_recorded_deploy_holds_the_commanded_smoothed_and_measured_arm(tmp_pat
     verify(path)
 
 
-@pytest.mark.parametrize("command", [["rollout", "--target", "20"], ["deploy", SMOOTHED, "--target", "20"]])
+@pytest.mark.parametrize("command", [["rollout", "--target", "20"], ["deploy", DEPLOY, "--target", "20"]])
 def test_a_recording_command_says_where_the_file_went(tmp_path, command):
     path = tmp_path / "where.rrd"
     result = runner.invoke(app, [*command, "--record", str(path)])
@@ -125,3 +125,12 @@ def test_rerun_switched_off_is_refused_rather_than_silently_writing_nothing(tmp_
 def test_a_record_file_must_be_an_rrd(tmp_path):
     result = runner.invoke(app, ["rollout", "--record", str(tmp_path / "x.txt")])
     assert result.exit_code == 2 and "must name a .rrd file" in result.stderr
+
+
+@pytest.mark.parametrize("command", [["rollout"], ["deploy", "examples/policy-deploy/export"]])
+def test_a_record_file_that_is_there_is_refused_and_left_as_it_was(tmp_path, command):
+    mine = tmp_path / "mine.rrd"
+    mine.write_bytes(b"someone else's recording")
+    result = runner.invoke(app, [*command, "--record", str(mine)])
+    assert result.exit_code == 2 and f"--record {mine} is there; nothing is written over" in result.stderr
+    assert mine.read_bytes() == b"someone else's recording"

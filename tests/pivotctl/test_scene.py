@@ -1,8 +1,12 @@
 """The scene description: defaults from the paper, TOML overrides, and clear errors."""
 
+import dataclasses
+import typing
+
 import pytest
 
-from pivotctl.scene import PAPER_PARTS, Scene, SceneError, load_scene, scene_from_dict, scene_to_dict
+from pivotctl.scene import PAPER_PARTS, Scene, SceneError, load_scene, scene_from_dict, scene_to_dict, validate
+from pivotctl.tables import _bounds
 
 
 def write(tmp_path, text):
@@ -45,9 +49,9 @@ mass = 0.4
 @pytest.mark.parametrize(("text", "message"), [
     ("[gripper\nkp = 1", "malformed TOML"),
     ("[gripper]\nkpp = 1", "unknown key gripper.kpp"),
-    ("[robot]\nx = 1", "unknown table [robot]"),
-    ("[gripper]\nkp = -5", "gripper.kp must be positive"),
-    ("[gripper]\nkp = 'stiff'", "gripper.kp must be a number"),
+    ("[robot]\nx = 1", "unknown key robot in"),
+    ("[gripper]\nkp = -5", "must be above 0 and at most 1e"),
+    ("[gripper]\nkp = 'stiff'", "must be a finite number, got 'stiff'"),
     ("[arm]\njoint_limit_deg = 30", "within the joint limit"),
     ("[task]\ntarget_max_deg = 60", "within the joint limit"),
     ("[sim]\ncontrol_dt = 0.005", "whole multiple"),
@@ -56,7 +60,7 @@ mass = 0.4
     ("[contact]\ntorsional = nan", "finite"),
     ("[task]\nmax_steps = nan", "whole number"),
     ("[task]\nmax_steps = inf", "whole number"),
-    ("[gripper]\nkp = [1.0, 2.0]", "gripper.kp must be a number"),
+    ("[gripper]\nkp = [1.0, 2.0]", "must be a finite number, got [1.0, 2.0]"),
     ("[arm]\nbox_size = 0.06", "list of 3 numbers"),
     ("[arm]\nbox_size = [0.06, 0.05]", "list of 3 numbers"),
     ("[sim]\ncontrol_dt = 0.0009", "whole multiple"),
@@ -79,7 +83,42 @@ def test_missing_file_and_unknown_part_are_scene_errors(tmp_path):
         Scene().part("7")
 
 
+@pytest.mark.parametrize("name", ["a/../../x", "", "a b", "a\nb", "1,2", "[bold]x", "x" * 33])
+def test_a_part_name_that_could_leave_its_folder_or_split_a_list_is_refused(name):
+    part = {"length": 0.15, "width": 0.09, "thickness": 0.004, "mass": 0.45}
+    with pytest.raises(SceneError, match="part name .* must be 1 to 32 letters, digits, _ or -"):
+        scene_from_dict({"parts": {name: part}})
+    assert scene_from_dict({"parts": {"my-part_4": part}}).part("my-part_4").mass == 0.45
+
+
 def test_a_scene_round_trips_through_plain_tables(tmp_path):
     scene = load_scene(write(tmp_path, "[arm]\nbox_size = [0.05, 0.05, 0.05]\n[parts.4]\nlength = 0.15\nwidth = 0.09\n"
                                        "thickness = 0.004\nmass = 0.45\n"))
     assert scene_from_dict(scene_to_dict(scene)) == scene
+
+
+def test_every_scene_number_declares_a_lower_and_an_upper_bound() -> None:
+    """A field added to the scene without a range would take any value: every number, and every item of a
+    tuple of numbers, must declare both bounds."""
+    tables = [hint for hint in typing.get_type_hints(Scene).values() if dataclasses.is_dataclass(hint)]
+    tables.append(typing.get_args(typing.get_type_hints(Scene)["parts"])[1])
+    for table in tables:
+        for name, hint in typing.get_type_hints(table, include_extras=True).items():
+            items = typing.get_args(hint) if typing.get_origin(hint) is tuple else (hint,)
+            for item in items:
+                bounds = _bounds(item)
+                assert {"ge", "gt"} & bounds.keys() and {"le", "lt"} & bounds.keys(), f"{table.__name__}.{name}"
+
+
+def test_a_scene_built_in_code_is_checked_as_a_file_is():
+    scene = dataclasses.replace(Scene(), arm=dataclasses.replace(Scene().arm, kp=-3.0))
+    with pytest.raises(SceneError, match="arm.kp must be above 0"):
+        validate(scene)
+    assert validate(Scene()) == Scene()
+
+
+def test_a_whole_number_is_taken_for_a_float_but_no_text_or_boolean_is_taken_for_a_number(tmp_path):
+    assert load_scene(write(tmp_path, "[arm]\nkp = 25\n")).arm.kp == 25.0
+    for text in ('[arm]\nkp = "25"\n', "[arm]\nkp = true\n", "[arm]\nkp = 1979-05-27\n", "[task]\nmax_steps = 600.0\n"):
+        with pytest.raises(SceneError, match="must be a"):
+            load_scene(write(tmp_path, text))

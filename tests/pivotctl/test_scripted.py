@@ -8,7 +8,8 @@ from pivotctl.env import PivotEnv
 from pivotctl.robots.limits import cell_limits
 from pivotctl.rollout import rollout
 from pivotctl.scene import load_scene
-from pivotctl.scripted import JUMPING, SMOOTHED, TILTED, TUNINGS, ScriptedController, Tuning, loose_grip
+from pivotctl.scripted import ScriptedController, loose_grip
+from pivotctl.tunings import JUMPING, SMOOTHED, TILTED, TUNINGS, Tuning
 
 TARGETS = [-40.0, -31.0, -20.0, -12.0, -5.0, 0.0, 3.0, 9.0, 18.0, 27.0, 35.0, 40.0]
 

@@ -21,7 +21,7 @@ from pivotctl.specs import Overrides, SpecError, check_spec, resolve_spec
 runner = CliRunner()
 ROOT = Path(__file__).parents[2]
 EXAMPLES = ROOT / "examples"
-POSITION, SMOOTHED = EXAMPLES / "policy-position-part1", EXAMPLES / "policy-smoothed-part1"
+POSITION, DEPLOY = EXAMPLES / "policy-position-part1", EXAMPLES / "policy-deploy"
 RUCKIG_ON_TORQUE = "ruckig smoothing shapes position setpoints; it needs the position actuator"
 
 
@@ -41,13 +41,13 @@ def test_a_run_file_holds_the_scene_as_tables_and_reads_back_the_same_spec(tmp_p
 
 
 def test_with_no_overrides_a_policy_keeps_its_env_and_no_policy_gets_the_default():
-    trained = load_policy(SMOOTHED).spec
+    trained = load_policy(DEPLOY).spec
     assert resolve_spec(trained) == trained
     assert resolve_spec(None) == runs.EnvSpec(scene=load_scene())
 
 
 def test_overrides_replace_what_they_name_and_keep_the_rest():
-    trained = load_policy(SMOOTHED).spec
+    trained = load_policy(DEPLOY).spec
     spec = resolve_spec(trained, Overrides(scene=EXAMPLES / "part4.toml", part="4", backend="pybullet"))
     assert (spec.scene, spec.part, spec.backend) == (load_scene(EXAMPLES / "part4.toml"), "4", "pybullet")
     assert (spec.observation, spec.actuator, spec.smoothing) == (trained.observation, trained.actuator, trained.smoothing)
@@ -56,11 +56,11 @@ def test_overrides_replace_what_they_name_and_keep_the_rest():
 def test_smoothing_is_replaced_when_asked_for_or_when_a_robot_file_is_given(tmp_path):
     robot = tmp_path / "robot.toml"
     robot.write_text("[R]\nmax_velocity = 1.0\n")
-    trained = load_policy(SMOOTHED).spec
+    trained = load_policy(DEPLOY).spec
     assert resolve_spec(trained, Overrides(smoothing="none")).smoothing is None
     with_robot = resolve_spec(trained, Overrides(robot=robot)).smoothing
     assert with_robot == load_limits(robot, trained.scene).to_dict() != trained.smoothing
-    with pytest.raises(SpecError, match="a robot file sets the limits of ruckig smoothing; give both or neither"):
+    with pytest.raises(SpecError, match="a robot file sets the limits of ruckig smoothing: give it with --smoothing ruckig"):
         resolve_spec(None, Overrides(smoothing="none", robot=robot))
 
 
@@ -79,7 +79,7 @@ def test_a_spec_that_breaks_a_rule_is_refused_naming_it(overrides, message):
 
 
 def test_a_run_file_is_held_to_the_same_rules_as_a_command(tmp_path):
-    shutil.copy(SMOOTHED / runs.RUN_FILE, tmp_path / runs.RUN_FILE)
+    shutil.copy(DEPLOY / runs.RUN_FILE, tmp_path / runs.RUN_FILE)
     run = runs.read_run_file(tmp_path)
     run["env"]["actuator"] = "torque"
     with pytest.raises(runs.RunError, match=f"the run file's env is not valid: {re.escape(RUCKIG_ON_TORQUE)}"):
@@ -125,11 +125,11 @@ def tune_file(folder: Path) -> Path:
 
 COMMANDS = {
     "rollout": ["rollout", "--target", "10"],
-    "rollout a policy": ["rollout", str(SMOOTHED), "--target", "10"],
+    "rollout a policy": ["rollout", str(DEPLOY), "--target", "10"],
     "eval": ["eval", "--controller", "scripted", "--targets", "0", "--runs", "1"],
     "eval a policy": ["eval", str(POSITION), "--targets", "0", "--runs", "1"],
     "train": ["train", "--steps", "1024", "--out", "{tmp}/run"],
-    "deploy": ["deploy", str(SMOOTHED / "export")],
+    "deploy": ["deploy", str(DEPLOY / "export")],
     "emulate": ["emulate", "egm", "--runs", "1"],
     "tune": ["tune", "{tmp}/tune.toml", "--out", "{tmp}/exp"],
 }
@@ -151,7 +151,7 @@ def test_the_ruckig_torque_refusal_is_one_message_from_one_place(tmp_path):
                                         'smoothing = "ruckig"\n[search]\nseed = [0]\n')
     refusals = {
         "train": runner.invoke(app, ["train", "--smoothing", "ruckig", "--actuator", "torque", "--out", str(tmp_path / "r")]),
-        "eval": runner.invoke(app, ["eval", str(SMOOTHED), "--actuator", "torque", "--ignore-contract"]),
+        "eval": runner.invoke(app, ["eval", str(DEPLOY), "--actuator", "torque", "--ignore-contract"]),
         "tune": runner.invoke(app, ["tune", str(tmp_path / "tune.toml"), "--out", str(tmp_path / "exp")]),
     }
     for name, result in refusals.items():
@@ -189,3 +189,29 @@ def test_the_help_lists_the_choices_the_code_has(command, option, choices):
     output = runner.invoke(app, [*command, "--help"], env={"COLUMNS": "200"}).output
     line = " ".join(output.split())
     assert option in line and ", ".join(choices()) in line, line
+
+
+def test_a_target_that_is_no_number_is_refused_as_such_not_as_out_of_range():
+    with pytest.raises(SpecError, match="target must be a number of degrees, got nan"):
+        specs.check_target(resolve_spec(None, Overrides()), float("nan"))
+    with pytest.raises(SpecError, match="outside the target range"):
+        specs.check_target(resolve_spec(None, Overrides()), 500.0)
+
+
+def test_a_run_folder_that_does_not_exist_is_said_to_not_exist(tmp_path):
+    with pytest.raises(runs.RunError, match=f"^{re.escape(str(tmp_path / 'nothere'))} does not exist$"):
+        runs.read_run_file(tmp_path / "nothere")
+    with pytest.raises(runs.RunError, match="is not a pivotctl run"):
+        runs.read_run_file(tmp_path)
+
+
+@pytest.mark.parametrize(("change", "message"), [
+    (lambda run: run["env"].update(bogus=1), "unknown key 'bogus' in env (known: actuator, backend, init_noise"),
+    (lambda run: run["env"].pop("scene"), "env has no scene"),
+    (lambda run: run.pop("env"), "it has no env"),
+])
+def test_a_run_files_env_that_is_not_an_envs_is_refused_in_its_own_words(change, message):
+    run = json.loads((Path(__file__).parents[2] / "examples" / "policy-deploy" / "run.json").read_text())
+    change(run)
+    with pytest.raises(runs.RunError, match=f"^the run file's env is not valid: {re.escape(message)}"):
+        runs.env_spec(run)

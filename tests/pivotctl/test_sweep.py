@@ -107,6 +107,15 @@ def test_the_scripted_baseline_across_both_simulators_reports_the_gap():
     assert {"success_rate", "drop_rate", "error_mean", "error_std", "steps_to_success"} <= set(cell)
 
 
+@pytest.mark.parametrize(("backend", "expected"), [("pybullet", ["pybullet"]), ("pybullet,mujoco", ["pybullet", "mujoco"]),
+                                                   (" mujoco , pybullet ", ["mujoco", "pybullet"]),
+                                                   ("all", ["mujoco", "pybullet"])])
+def test_backends_are_one_name_a_comma_list_or_all(backend, expected):
+    result = invoke("--controller", "scripted", "--backend", backend, "--targets", "10", "--runs", "1", "--json")
+    assert result.exit_code == 0, result.output
+    assert [c["backend"] for c in json.loads(result.stdout)["cells"]] == expected
+
+
 @pytest.mark.slow
 def test_min_success_gates_with_exit_code_1():
     passed = invoke(EXAMPLE, "--targets", "20", "--runs", "2", "--min-success", "0.5")
@@ -117,10 +126,15 @@ def test_min_success_gates_with_exit_code_1():
 
 @pytest.mark.parametrize(("args", "message"), [
     (["missing-run"], "no policy at"),
-    ([], "give a POLICY"),
+    ([], "give a POLICY (run folder, policy .zip or exported folder)"),
     ([EXAMPLE, "--targets", "0:10:0"], "bad --targets"),
     ([EXAMPLE, "--parts", "9"], "unknown part '9'"),
-    ([EXAMPLE, "--backend", "gazebo"], "unknown backend 'gazebo'"),
+    ([EXAMPLE, "--backend", "gazebo"],
+     "unknown backend 'gazebo'; choose from mujoco, pybullet, several comma-separated (as mujoco,pybullet) or all"),
+    ([EXAMPLE, "--backend", "mujoco,gazebo"], "unknown backend 'gazebo'; choose from mujoco, pybullet, several"),
+    ([EXAMPLE, "--backend", ","], "--backend ',' names no backend; choose from"),
+    ([EXAMPLE, "--backend", "all,mujoco"], "--backend all takes every backend; give it alone"),
+    ([EXAMPLE, "--backend", "mujoco,mujoco"], "names a backend twice"),
     ([EXAMPLE, "--targets", "-50,0"], "within +-40"),
 ])
 def test_bad_eval_input_gets_one_line_and_exit_code_2(args, message):
@@ -173,6 +187,8 @@ def test_eval_results_plot_as_error_against_target(tmp_path):
 @pytest.mark.parametrize(("make", "message"), [
     (lambda d: (d / "results.json").write_text("{"), "not a readable eval result"),
     (lambda d: (d / "results.json").write_text('{"cells": [{"target": 1}]}'), "not a readable eval result"),
+    (lambda d: (d / "results.json").write_text("[]"), "not a readable eval result: it is not a table of cells"),
+    (lambda d: (d / "results.json").write_text("{}"), "not a readable eval result: it is not a table of cells"),
     (lambda d: (d / "results.json").write_text('{"cells": []}'), "covers part '1'"),
 ])
 @pytest.mark.parametrize("part", ["1", "all"])
@@ -230,6 +246,8 @@ def test_the_table_gives_success_per_part_and_no_spread_for_single_runs():
     result = runner.invoke(app, ["eval", *SCRIPTED_EVAL, "--parts", "1,2"], env={"COLUMNS": "80"})
     assert result.exit_code == 0, result.output
     lines = result.stdout.splitlines()
+    assert lines[0] == "scripted, 1 run per cell:"
+    assert invoke(*SCRIPTED_EVAL[:-1], "2").stdout.splitlines()[0] == "scripted, 2 runs per cell:"
     assert max(map(len, lines)) <= 80
     assert "per part: 1 100.0%, 2 100.0%" in lines
     rows = [line for line in lines if line.startswith("│ mujoco")]
@@ -263,10 +281,44 @@ def test_ctrl_c_during_a_sweep_says_nothing_was_written(tmp_path):
     assert "Traceback" not in err and not out.exists()
 
 
-def test_plot_of_one_source_writes_beside_it_and_of_several_needs_out(tmp_path):
+def test_plot_of_one_source_writes_beside_evals_figure_and_of_several_needs_out(tmp_path):
     out = tmp_path / "ev"
-    assert invoke(*SCRIPTED_EVAL, "--out", str(out)).exit_code == 0
-    (out / "error_vs_target.png").unlink()
-    assert runner.invoke(app, ["plot", str(out)]).exit_code == 0 and (out / "error_vs_target.png").is_file()
+    assert invoke(*SCRIPTED_EVAL, "--parts", "1,2", "--out", str(out)).exit_code == 0
+    evals = (out / "error_vs_target.png").read_bytes()
+    for part, name in (("2", "error_vs_target-part2.png"), ("all", "error_vs_target-all-parts.png")):
+        result = runner.invoke(app, ["plot", str(out), "--part", part])
+        assert result.exit_code == 0 and result.stdout == f"wrote {out / name}\n", result.output
+        assert plt.imread(out / name).shape[0] > 100
+    assert (out / "error_vs_target.png").read_bytes() == evals  # eval's own figure, of every part, untouched
+    (out / "notes.txt").write_text("mine")
+    refused = invoke(*SCRIPTED_EVAL, "--out", str(out), "--force")
+    assert refused.exit_code == 2 and "holds files eval does not write (notes.txt)" in refused.stderr
+    (out / "notes.txt").unlink()
+    forced = invoke(*SCRIPTED_EVAL, "--out", str(out), "--force")  # plot's figures show the results it replaces
+    assert forced.exit_code == 0, forced.stderr
+    assert sorted(p.name for p in out.iterdir()) == ["error_vs_target.png", "results.csv", "results.json"]
     several = runner.invoke(app, ["plot", str(out), str(out)])
     assert several.exit_code == 2 and "give --out FILE.png for a plot of several sources" in several.stderr
+
+
+def test_plot_replaces_only_a_figure_it_wrote_unless_forced_and_never_evals_own(tmp_path):
+    out = tmp_path / "ev"
+    assert invoke(*SCRIPTED_EVAL, "--parts", "1", "--out", str(out)).exit_code == 0
+    for _ in range(2):  # its own figure, drawn again
+        assert runner.invoke(app, ["plot", str(out)]).exit_code == 0
+    mine = tmp_path / "mine.png"
+    plt.imsave(mine, [[0.0, 1.0], [1.0, 0.0]])
+    before = mine.read_bytes()
+    refused = runner.invoke(app, ["plot", str(out), "--out", str(mine)])
+    assert refused.exit_code == 2 and "pivotctl plot did not write it; nothing is written over" in refused.stderr
+    assert mine.read_bytes() == before
+    assert runner.invoke(app, ["plot", str(out), "--out", str(mine), "--force"]).exit_code == 0
+    assert mine.read_bytes() != before
+    evals = (out / "error_vs_target.png").read_bytes()
+    for force in ([], ["--force"]):
+        result = runner.invoke(app, ["plot", str(out), "--out", str(out / "error_vs_target.png"), *force])
+        assert result.exit_code == 2 and "is eval's own figure; plot writes beside it" in result.stderr
+    assert (out / "error_vs_target.png").read_bytes() == evals
+    (tmp_path / "folder.png").mkdir()
+    result = runner.invoke(app, ["plot", str(out), "--out", str(tmp_path / "folder.png"), "--force"])
+    assert result.exit_code == 2 and "is not a regular file" in result.stderr

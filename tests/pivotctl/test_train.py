@@ -7,6 +7,7 @@ import io
 import json
 import os
 import pickle
+import re
 import shutil
 import signal
 import subprocess
@@ -22,7 +23,9 @@ import torch
 from typer.testing import CliRunner
 
 from pivotctl import runs, sb3zip
+from pivotctl.callbacks import PeriodicEval
 from pivotctl.cli import app
+from pivotctl.commands.train import best_note
 from pivotctl.policy import load_policy
 from pivotctl.train import _vec_env, resume_settings
 
@@ -111,19 +114,20 @@ def test_resume_refuses_more_evaluations_than_the_cap_before_it_trains(run_dir):
 
 
 @pytest.mark.parametrize(("key", "value", "message"), [
-    ("demo_tuning", "clairvoyant", "unknown config.demo_tuning 'clairvoyant'; choose from jumping, smoothed, tilted"),
+    ("demo_tuning", "clairvoyant",
+     "config.demo_tuning must be one of 'jumping', 'smoothed' or 'tilted', got 'clairvoyant'"),
     ("demo_grip_expectile", 0.0, "config.demo_grip_expectile must be between 0.01 and 0.99, got 0.0"),
     ("demo_grip_expectile", 1.5, "config.demo_grip_expectile must be between 0.01 and 0.99, got 1.5"),
     ("demo_command_noise", [0.1], "config.demo_command_noise must be a list of 2 numbers, got [0.1]"),
     ("demo_command_noise", [0.0, -0.2], "config.demo_command_noise[1] must be between 0 and 1, got -0.2"),
-    ("demo_command_noise", ["a", "b"], "config.demo_command_noise[0] must be a number, got 'a'"),
-    ("demo_command_noise", [0.0, float("inf")], "config.demo_command_noise[1] must be a number, got inf"),
+    ("demo_command_noise", ["a", "b"], "config.demo_command_noise[0] must be a finite number, got 'a'"),
+    ("demo_command_noise", [0.0, float("inf")], "config.demo_command_noise[1] must be a finite number, got inf"),
     ("n_envs", 10**9, "config.n_envs must be between 1 and 256, got 1000000000"),
     ("n_envs", "32", "config.n_envs must be a whole number, got '32'"),
     ("demos", -1, "config.demos must be between 0 and 100,000, got -1"),
-    ("net_arch", [64] * 9, "config.net_arch has 9 layers; at most 8"),
-    ("learning_rate", None, "config.learning_rate must be a number, got None"),
-    ("clairvoyance", 1, "unknown training setting config.clairvoyance"),
+    ("net_arch", [64] * 9, "config.net_arch must list at most 8, got [64, 64, 64, 64, 64, 64, ...]"),
+    ("learning_rate", None, "config.learning_rate must be a finite number, got None"),
+    ("clairvoyance", 1, "unknown key config.clairvoyance (known: n_envs,"),
     ("eval_parts", ["1", "9"], "unknown part '9'; the scene has parts"),
     ("train_backends", ["mujoco", "gazebo"], "config.train_backends names backend 'gazebo'; choose from"),
 ])
@@ -153,7 +157,8 @@ def test_an_error_during_training_checkpoints_and_reports_one_line(tmp_path, mon
     out = tmp_path / "failed"
     result = train("--out", str(out))
     assert result.exit_code == 1
-    assert "simulator exploded" in result.stderr and len(result.stderr.strip().splitlines()) == 1
+    said = [line for line in result.stderr.strip().splitlines() if not line.startswith("train: ")]  # not progress
+    assert len(said) == 1 and "simulator exploded" in said[0] and result.stderr.strip().endswith(said[0])
     run = runs.read_run_file(out)
     assert run["status"] == "failed" and runs.latest_checkpoint(out)[0] == run["steps_done"] > 0
 
@@ -329,19 +334,20 @@ def test_training_across_backends_spreads_the_envs_over_them(tmp_path):
     assert bad.exit_code == 2 and "unknown backend 'gazebo'" in bad.stderr
 
 
-RANDOMIZED = Path(__file__).parents[2] / "examples" / "policy-randomized"
+DEPLOY = Path(__file__).parents[2] / "examples" / "policy-deploy"
 
 
-def test_the_randomized_example_was_made_by_pivotctl_train_with_randomization():
-    policy = load_policy(RANDOMIZED)
-    assert policy.run["command"][:4] == ["pivotctl", "train", "--preset", "randomized"]
-    assert policy.run["env"]["observation"] == "part" and policy.run["config"]["demo_anchor"] > 0
+def test_the_deploy_example_was_made_by_pivotctl_train_with_randomization_through_ruckig():
+    policy = load_policy(DEPLOY)
+    assert policy.run["command"][:4] == ["pivotctl", "train", "--preset", "deploy"]
+    assert policy.run["env"]["observation"] == "integral" and policy.run["config"]["demo_anchor"] > 0
     assert policy.run["env"]["scene"]["randomize"]["part_mass"] == [0.4, 1.6]
+    assert policy.spec.smoothing is not None and policy.run["config"]["train_backends"] == ["mujoco", "pybullet"]
 
 
 @pytest.mark.parametrize(("backend", "part"), [("mujoco", "2"), ("mujoco", "3"), ("pybullet", "2")])
 @pytest.mark.slow
-def test_the_randomized_example_pivots_the_parts_the_paper_faithful_one_fails_on(backend, part):
+def test_the_deploy_example_pivots_the_parts_the_paper_faithful_one_fails_on(backend, part):
     """+-30 and +-40 deg, where the policy trained on part 1 alone drops the part or stops short."""
     from pivotctl.evaluation import Summary, evaluate
 
@@ -350,11 +356,11 @@ def test_the_randomized_example_pivots_the_parts_the_paper_faithful_one_fails_on
         spec = dataclasses.replace(policy.spec, part=part, backend=backend)
         return Summary.of(evaluate(spec.make, policy.act_batch, (-40.0, -30.0, 30.0, 40.0), 2, seed=40_000)).success_rate
 
-    assert success(RANDOMIZED) >= 0.875 > success(EXAMPLE)
+    assert success(DEPLOY) >= 0.875 > success(EXAMPLE)
 
 
 @pytest.mark.slow
-def test_the_randomized_example_holds_on_a_part_it_never_saw():
+def test_the_deploy_example_holds_on_a_part_it_never_saw():
     """Part 4 of examples/part4.toml (150 x 90 x 4 mm, 0.45 kg), in MuJoCo, 2 runs per fixed target."""
     from pivotctl.evaluation import Summary, evaluate
     from pivotctl.presets import EVAL_TARGETS
@@ -367,7 +373,7 @@ def test_the_randomized_example_holds_on_a_part_it_never_saw():
         spec = dataclasses.replace(policy.spec, scene=held_out, part="4")
         return Summary.of(evaluate(spec.make, policy.act_batch, EVAL_TARGETS, 2, seed=40_000)).success_rate
 
-    assert success(RANDOMIZED) >= 0.9 > success(EXAMPLE)
+    assert success(DEPLOY) >= 0.9 > success(EXAMPLE)
 
 
 # Run folders: resume reads checkpoints as data, every file is written atomically, one writer at a time.
@@ -610,3 +616,66 @@ def test_a_new_run_that_fails_before_its_first_checkpoint_leaves_no_folder(tmp_p
     (existing / "notes.txt").write_text("mine")
     assert isinstance(train("--out", str(existing)).exception, RuntimeError) and run_files == [True, True]
     assert sorted(p.name for p in existing.iterdir()) == ["notes.txt"]  # what it wrote is gone, its lock file too
+
+
+@pytest.mark.parametrize(("history", "best"), [
+    ([(0, 0.5, 5.0), (120_000, 0.91, 1.2), (200_704, 0.84, 2.3)], "success 91%, mean |error| 1.20 deg at step 120,000"),
+    ([(1024, 0.9, 1.0), (2048, 0.9, 2.0)], "success 90%, mean |error| 1.00 deg at step 1,024"),  # success tied: error
+    ([(1024, 0.7, 1.0), (2048, 0.9, 2.0), (3072, 0.9, 2.0)], None),  # best.zip is the first of equals: no better
+    ([(1024, 0.5, 1.0), (2048, 0.9, 3.0)], None),
+    ([], None),
+])
+def test_the_end_names_best_zip_only_when_an_earlier_evaluation_beat_the_last(tmp_path, history, best):
+    note = best_note(tmp_path, history)
+    if best is None:
+        assert note is None
+    else:
+        assert note == f"best evaluation: {best}: use {tmp_path / runs.BEST} ({tmp_path / runs.POLICY} is the latest)"
+
+
+def test_a_run_whose_best_evaluation_beat_its_last_ends_with_the_file_to_use(tmp_path, monkeypatch):
+    """The end of ``pivotctl train``, as printed from the run's evaluation log, with the training itself stood in."""
+    import pivotctl.train
+
+    out = tmp_path / "run"
+    scores = [(1024, 0.5, 5.0), (2048, 0.91, 1.2), (3072, 0.84, 2.3)]
+
+    def trained(spec, preset, config, seed, run_dir, **kwargs):
+        run_dir.mkdir()
+        rows = [f"{step},1.0,9,{success},0.0,{error},120" for step, success, error in scores]
+        (run_dir / runs.EVALUATIONS).write_text("\n".join([",".join(PeriodicEval.FIELDS), *rows]) + "\n")
+        latest = {"episodes": 9, "success_rate": 0.84, "drop_rate": 0.0, "mean_abs_error": 2.3,
+                  "mean_steps_to_success": 120.0}
+        return pivotctl.train.TrainResult(str(run_dir), "finished", 3072, 3.0, latest, 0.91)
+
+    monkeypatch.setattr(pivotctl.train, "train", trained)
+    result = train("--out", str(out))
+    assert result.exit_code == 0, result.output
+    assert result.stdout.splitlines() == [
+        f"finished: 3,072 steps in 3 s -> {out}", "latest evaluation: success 84%, mean |error| 2.30 deg, drops 0%",
+        f"best evaluation: success 91%, mean |error| 1.20 deg at step 2,048: use {out / runs.BEST} "
+        f"({out / runs.POLICY} is the latest)"]
+
+
+PROGRESS = re.compile(r"train: ([\d,]+)/1,024 steps \(\d+%\), [\d,]+ steps/s, ETA \d+:\d\d:\d\d, return \S+, eval \S+")
+
+
+@pytest.mark.slow
+def test_on_a_log_the_progress_is_plain_lines_written_as_it_goes_and_the_end_is_said_once(tmp_path):
+    out, log = tmp_path / "run", tmp_path / "train.log"
+    with log.open("w") as stderr:
+        proc = subprocess.Popen([sys.executable, "-m", "pivotctl", "train", "--preset", "smoke", "--scene",
+                                 str(SHORT_EPISODES), "--steps", "1024", "--out", str(out)],
+                                stdout=subprocess.PIPE, stderr=stderr, text=True)
+        while proc.poll() is None and not PROGRESS.search(log.read_text()):
+            time.sleep(0.02)
+        running = proc.poll() is None  # a line in the log before the run has ended
+        stdout, _ = proc.communicate(timeout=120)
+    lines = log.read_text().splitlines()
+    assert proc.returncode == 0 and running, lines
+    progress = [line for line in lines if line.startswith("train: ")]
+    assert len(progress) >= 3 and all(PROGRESS.fullmatch(line) for line in progress), lines
+    done = [int(PROGRESS.fullmatch(line).group(1).replace(",", "")) for line in progress]
+    assert done == sorted(set(done)) and "\x1b" not in log.read_text()  # no terminal codes in a log
+    assert [line for line in stdout.splitlines() + lines if str(out) in line] == [stdout.splitlines()[0]]
+    assert stdout.splitlines()[0].startswith("finished: 1,024 steps in ") and len(stdout.splitlines()) == 2

@@ -100,6 +100,7 @@ def test_each_trial_is_a_training_run_of_its_values_whose_policy_loads(demo_grid
     assert "finished" in [t["status"] for t in summary["trials"][:2]]
 
 
+@pytest.mark.slow
 def test_trials_that_trail_at_a_milestone_are_stopped_early_and_keep_their_best_policy(demo_grid):
     _, out, summary = demo_grid
     for trial in summary["trials"][2:]:
@@ -230,33 +231,48 @@ def test_configurations_group_trials_by_all_but_the_seed(tmp_path):
 
 
 BAD = [
-    ('colour = "red"\n', "unknown key 'colour'"),
-    ('[env]\nmaterial = "steel"\n', "unknown key 'material' in [env]"),
-    ('[search]\nlearning_rat = [1e-4]\n', "unknown training setting 'learning_rat' in [search]"),
-    ('[search]\nlearning_rate = ["fast"]\n', "[search] learning_rate[0] must be a number, got 'fast'"),
-    ('[search]\nn_epochs = [2.5]\n', "[search] n_epochs[0] must be a whole number"),
-    ('[search]\nlog_std_init = [[-1.0]]\n', "log_std_init[0] must be a list of 2 numbers"),
-    ('[search]\nnet_arch = [[64, 0]]\n', "net_arch[0][1] must be between 1 and 4,096"),
-    ('[search]\nlearning_rate = []\n', "[search] learning_rate is an empty list"),
-    ('[search]\n', "[search] in"),
-    ('preset = "smoke"\n', "has no [search] table"),
-    ('[search]\nlearning_rate = 1e-4\n', "[search] learning_rate must be a list of values to try"),
-    ('[search]\nseed = [0, 0]\n', "[search] seed lists a value twice"),
-    ('[search]\nseed = [-1]\n', "[search] seed[0] must be between 0 and"),
-    ('[search]\ntotal_steps = [1000]\n', "total_steps in [search]: the steps per trial are the file's steps = N"),
-    (f'[search]\nseed = {list(range(101))}\n', "[search] seed lists 101 seeds; at most 100"),
+    ('colour = "red"\n', "unknown key colour in {file} (known: preset, steps, env, train, scheduler, search)"),
+    ('[env]\nmaterial = "steel"\n', "unknown key env.material in {file} (known: part, backend,"),
+    ('[env]\npart = ""\n[search]\nseed = [0]\n', "env.part in {file} must be 1 or more characters long, got ''"),
+    ('preset = 3\n[search]\nseed = [0]\n', "preset in {file} must be a string, got 3"),
+    ('preset = "turbo"\n[search]\nseed = [0]\n', "preset in {file} must be one of paper, default,"),
+    ('train = 3\n[search]\nseed = [0]\n', "[train] in {file} must be a table"),
+    ('[train]\nlearning_rate = 5\n[search]\nseed = [0]\n', "train.learning_rate in {file} must be between 0 and 1, got 5"),
+    ('[train]\nwarp = 1\n[search]\nseed = [0]\n', "unknown key train.warp in {file} (known: n_envs,"),
+    ('[search]\nlearning_rat = [1e-4]\n', "unknown key search.learning_rat in {file} (known: n_envs,"),
+    ('[search]\nlearning_rate = ["fast"]\n', "search.learning_rate[0] in {file} must be a finite number, got 'fast'"),
+    ('[search]\nn_epochs = [2.5]\n', "search.n_epochs[0] in {file} must be a whole number, got 2.5"),
+    ('[search]\nlog_std_init = [[-1.0]]\n', "search.log_std_init[0] in {file} must be a list of 2 numbers, got [-1.0]"),
+    ('[search]\nnet_arch = [[64, 0]]\n', "search.net_arch[0][1] in {file} must be between 1 and 4096, got 0"),
+    ('[search]\nlearning_rate = []\n', "search.learning_rate in {file} must list at least 1, got []"),
+    ('[search]\n', "[search] in {file} is empty"),
+    ('preset = "smoke"\n', "{file} has no [search] table"),
+    ('[search]\nlearning_rate = 1e-4\n', "search.learning_rate in {file} must be a list, got 0.0001"),
+    ('[search]\nseed = [0, 0]\n', "search.seed in {file} lists a value twice, got [0, 0]"),
+    ('[search]\nseed = [-1]\n', "search.seed[0] in {file} must be between 0 and 4,294,967,295, got -1"),
+    ('[search]\nseed = [true]\n', "search.seed[0] in {file} must be a whole number, got True"),
+    ('[search]\ntotal_steps = [1000]\n', "search.total_steps in {file}: the steps per trial are the file's steps = N"),
+    (f'[search]\nseed = {list(range(101))}\n', "search.seed in {file} lists 101 seeds; at most 100"),
     (f'[search]\nn_epochs = {list(range(1, 12))}\nseed = {list(range(100))}\n', "makes 1,100 trials; at most 1,000"),
-    ('steps = 1e9\n[search]\nseed = [0]\n', "steps must be a whole number"),
+    ('steps = 1e9\n[search]\nseed = [0]\n', "steps in {file} must be a whole number, got 1000000000.0"),
     ('[train]\neval_every = 1\n[search]\nseed = [0]\n', "eval_every 1 makes more than 1000"),
     ('preset = "default"\n[env]\nactuator = "torque"\n[search]\nseed = [0]\n',
      "demos = 180 need the scripted teacher, which sets positions"),
     ('[env]\npart = "9"\n[search]\nseed = [0]\n', "[env] unknown part '9'; the scene has parts 1, 2, 3"),
-    ('[search]\neval_parts = [["1", "9"]]\n', "names part '9'"),
-    ('[search]\nlr_schedule = ["cosine"]\n', "choose from constant, linear"),
-    ('[scheduler]\ngrace_period = 0\n[search]\nseed = [0]\n', "[scheduler] grace_period must be between 1 and"),
+    ('[search]\neval_parts = [["1", "9"]]\n', "search.eval_parts[0] in {file} names part '9'"),
+    ('[search]\nlr_schedule = ["cosine"]\n',
+     "search.lr_schedule[0] in {file} must be one of 'constant' or 'linear', got 'cosine'"),
+    ('[scheduler]\ngrace_period = 0\n[search]\nseed = [0]\n', "scheduler.grace_period in {file} must be between 1 and"),
+    ('[scheduler]\nreduction_factor = 1\n[search]\nseed = [0]\n',
+     "scheduler.reduction_factor in {file} must be between 2 and 16, got 1"),
+    ('[scheduler]\nmax_t = 4096\n[search]\nseed = [0]\n',
+     "scheduler.max_t in {file} must be at most the steps per trial (2,048), got 4096"),
+    ('[scheduler]\nmax_t = 1024\ngrace_period = 2000\n[search]\nseed = [0]\n',
+     "scheduler.grace_period in {file} must be at most scheduler.max_t (1,024), got 2000"),
     ('[train]\nn_epochs = 2\n[search]\nn_epochs = [3]\n', "n_epochs in both [train] and [search]"),
     ('[search]\nseed = [0\n', "malformed TOML"),
 ]
+"""Each bad tune file and what its refusal says; ``{file}`` stands for the tune file's path."""
 
 
 @pytest.mark.parametrize(("text", "message"), BAD)
@@ -265,7 +281,16 @@ def test_a_bad_tune_file_is_refused_in_one_line_with_exit_code_2(tmp_path, text,
     result = tune(config, "--out", tmp_path / "exp")
     assert result.exit_code == 2, result.output
     assert result.output.startswith("pivotctl: error: ") and result.output.count("\n") == 1, result.output
-    assert message in result.output and "Traceback" not in result.output
+    assert message.replace("{file}", str(config)) in result.output and "Traceback" not in result.output
+    assert not (tmp_path / "exp").exists()
+
+
+@pytest.mark.parametrize("address", ["notahost", "127.0.0.1:1", " "])
+def test_an_address_where_no_ray_answers_is_refused_in_one_line_before_anything_is_written(tmp_path, address):
+    config = tune_file(tmp_path, SMOKE.format(steps=2048) + "seed = [0]\n")
+    result = tune(config, "--out", tmp_path / "exp", "--address", address)
+    assert result.exit_code == 2 and result.output.startswith("pivotctl: error: "), result.output
+    assert result.output.count("\n") == 1 and ("HOST:PORT" in result.output or "cannot reach" in result.output)
     assert not (tmp_path / "exp").exists()
 
 

@@ -102,8 +102,19 @@ def test_nothing_listening_is_one_error(cell):
     _, server, _ = cell
     port = server.port
     server.stop()
-    with pytest.raises(GripperError, match=f"cannot reach the gripper at {LOCALHOST}:{port}"):
+    with pytest.raises(GripperError, match=f"cannot reach the gripper at {LOCALHOST}:{port}; nothing listens there: "
+                                           "to rehearse without a robot, start `pivotctl emulate egm` first"):
         ModbusGripper(TRAVEL, LOCALHOST, port).connect()
+
+
+def test_an_unreachable_gripper_elsewhere_points_to_the_emulator_on_loopback(cell):
+    """The emulator serves 127.0.0.1 only: for another address the hint asks for one on loopback."""
+    _, server, _ = cell
+    port = server.port
+    server.stop()
+    with pytest.raises(GripperError, match=rf"cannot reach the gripper at 127\.0\.0\.2:{port}; is it powered .* "
+                                           r"`pivotctl emulate egm` and deploy with a robot file on 127\.0\.0\.1"):
+        ModbusGripper(TRAVEL, "127.0.0.2", port).connect()
 
 
 def test_a_port_in_use_is_one_error(cell):

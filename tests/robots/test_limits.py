@@ -59,7 +59,8 @@ def test_the_documented_example_file_spells_out_the_built_in_limits():
     assert written.period == built_in.period
     for joint in JOINTS:
         ours, theirs = written.joints[joint], built_in.joints[joint]
-        assert dataclasses.astuple(ours) == pytest.approx(dataclasses.astuple(theirs), rel=1e-5), joint
+        assert dataclasses.astuple(ours) == dataclasses.astuple(theirs), joint  # exactly: a policy's contract
+        # compares its limits with the robot file's, and one a hair tighter than the built-in is refused
 
 
 @pytest.mark.parametrize(("period", "cycles"), [(0.002, [5, 5, 5, 5]), (0.004, [3, 2, 3, 2]), (0.01, [1, 1, 1, 1]),

@@ -1,0 +1,221 @@
+"""Every recipe the docs give, run as written, its stated outcome and time checked.
+
+A recipe is a ``bash`` block of README.md or docs/ with a comment on the line before its fence::
+
+    <!-- recipe: seconds=90 outcome="best evaluation: (9[5-9]|100)" -->
+
+Every key is optional: ``seconds`` is the time the page states for the block, ``outcome`` a regular
+expression that the block's output (stdout and stderr, in the order printed) must match, ``exit`` its exit
+status (0 if not given), and ``quick`` marks a recipe that runs alone in seconds. The block runs in
+``bash -e -o pipefail`` in a scratch folder that holds a link to the repository's ``examples/``, as a reader
+runs it from a clone; a page's recipes share one folder and run in page order, so a recipe may use what one
+before it on the page made (an eval of the run a train made).
+
+A recipe fails where it exits otherwise, its output does not match, or, where it states a time, its time is
+off by more than half either way. The quick recipes also run in the test suite (``tests/test_docs.py``),
+which checks their exit status and outcome but not their time: a time is a benchmark's figure, not a test's.
+
+    python docs/check_recipes.py [--quick] [--page docs/getting-started.md] [--json]
+
+Exit status 0 when every recipe checked holds, 1 when one does not.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import re
+import shlex
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+PAGES = [REPO / "README.md", *sorted((REPO / "docs").rglob("*.md"))]
+TOLERANCE = 0.5
+"""How far a recipe's time may be off the time its page states, as a share of it, either way."""
+TIMEOUT_FACTOR, TIMEOUT_MIN_S = 3.0, 120.0
+"""A recipe is stopped after this many times its stated time, and never sooner than this."""
+_MARK = re.compile(r"^\s*<!--\s*recipe:(?P<keys>.*?)-->\s*$")
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """A ``bash`` block with its stated outcome: the page, the line of its fence, its script and claims."""
+
+    page: Path
+    line: int
+    script: str
+    seconds: float | None = None
+    outcome: str | None = None
+    exit: int = 0
+    quick: bool = False
+
+    @property
+    def where(self) -> str:
+        return f"{self.page.relative_to(REPO)}:{self.line}"
+
+    @property
+    def title(self) -> str:
+        """The block's first command, for reports."""
+        return next(line.strip() for line in self.script.splitlines() if line.strip())
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """What a recipe did when it ran, and which of its claims held."""
+
+    where: str
+    title: str
+    status: int | None
+    seconds: float
+    stated_seconds: float | None
+    exit_held: bool
+    outcome_held: bool
+    time_held: bool
+    matched: str | None
+    tail: str
+
+    @property
+    def held(self) -> bool:
+        return self.exit_held and self.outcome_held and self.time_held
+
+
+def recipes(page: Path) -> Iterator[Recipe]:
+    """The recipes of a page: each ``bash`` block whose fence follows a ``<!-- recipe: ... -->`` line."""
+    return recipes_in(page, page.read_text(encoding="utf-8"))
+
+
+def recipes_in(page: Path, text: str) -> Iterator[Recipe]:
+    """The recipes of ``text``, the markdown of ``page``."""
+    lines = text.split("\n")
+    for number, line in enumerate(lines):
+        mark = _MARK.match(line)
+        if not mark:
+            continue
+        fence = lines[number + 1].strip() if number + 1 < len(lines) else ""
+        if fence != "```bash":
+            raise ValueError(f"{page.relative_to(REPO)}:{number + 1}: a recipe comment must stand just before a ```bash fence")
+        body = []
+        for inner in lines[number + 2:]:
+            if inner.strip() == "```":
+                break
+            body.append(inner)
+        yield Recipe(page, number + 2, "\n".join(body), **_keys(mark.group("keys"), f"{page.name}:{number + 1}"))
+
+
+def _keys(text: str, where: str) -> dict:
+    """The claims of a recipe comment: ``seconds=N outcome="REGEX" exit=N quick``."""
+    keys: dict = {}
+    for word in shlex.split(text):
+        name, _, value = word.partition("=")
+        if name == "quick" and not value:
+            keys["quick"] = True
+        elif name == "seconds":
+            keys["seconds"] = float(value)
+        elif name == "exit":
+            keys["exit"] = int(value)
+        elif name == "outcome":
+            re.compile(value)
+            keys["outcome"] = value
+        else:
+            raise ValueError(f"{where}: unknown recipe key {word!r}; known: seconds=N, outcome=REGEX, exit=N, quick")
+    return keys
+
+
+def every_recipe() -> list[Recipe]:
+    """The recipes of README.md and of every page under docs/."""
+    return [recipe for page in PAGES for recipe in recipes(page)]
+
+
+def scratch(folder: Path) -> Path:
+    """``folder`` made ready as a reader's working directory: the examples beside it, nothing else."""
+    (folder / "examples").symlink_to(REPO / "examples")
+    return folder
+
+
+def run(recipe: Recipe, folder: Path) -> Outcome:
+    """Run ``recipe``'s block in ``folder`` with this interpreter's ``pivotctl`` first on PATH."""
+    env = os.environ | {"PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}"}
+    limit = max(TIMEOUT_MIN_S, TIMEOUT_FACTOR * (recipe.seconds or 0))
+    start = time.perf_counter()
+    try:
+        done = subprocess.run(["bash", "-e", "-o", "pipefail", "-c", recipe.script], cwd=folder, env=env,
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, timeout=limit)
+        status, output = done.returncode, done.stdout
+    except subprocess.TimeoutExpired as exc:
+        printed = exc.stdout.decode(errors="replace") if isinstance(exc.stdout, bytes) else exc.stdout or ""
+        status, output = None, f"{printed}\n(stopped after {limit:.0f} s)"
+    seconds = time.perf_counter() - start
+    found = re.search(recipe.outcome, output, flags=re.M) if recipe.outcome else None
+    stated = recipe.seconds
+    return Outcome(recipe.where, recipe.title, status, seconds, stated, status == recipe.exit,
+                   recipe.outcome is None or found is not None,
+                   stated is None or abs(seconds - stated) <= TOLERANCE * stated,
+                   found.group(0) if found else None, output[-1500:])
+
+
+def check(selected: list[Recipe]) -> list[Outcome]:
+    """Run the recipes, a page's in one scratch folder, in page order."""
+    outcomes = []
+    for page in dict.fromkeys(recipe.page for recipe in selected):
+        with tempfile.TemporaryDirectory(prefix="recipes-") as folder:
+            work = scratch(Path(folder))
+            for recipe in (r for r in selected if r.page == page):
+                outcome = run(recipe, work)
+                outcomes.append(outcome)
+                print(_line(outcome), file=sys.stderr, flush=True)
+                if not outcome.held:  # what it printed last, to see why
+                    print("    " + "\n    ".join(outcome.tail.splitlines()[-8:]), file=sys.stderr, flush=True)
+    return outcomes
+
+
+def _line(outcome: Outcome) -> str:
+    stated = f" (stated {outcome.stated_seconds:.0f} s)" if outcome.stated_seconds is not None else ""
+    verdict = "holds" if outcome.held else "FAILS: " + ", ".join(
+        what for what, held in (("exit", outcome.exit_held), ("outcome", outcome.outcome_held),
+                                ("time", outcome.time_held)) if not held)
+    matched = f"; shows {outcome.matched!r}" if outcome.matched else ""
+    return (f"{outcome.where}: {outcome.title[:70]} -> exit {outcome.status}, {outcome.seconds:.1f} s{stated}{matched}: "
+            f"{verdict}")
+
+
+def machine_speed() -> float:
+    """Seconds a fresh ``python -c "import torch"`` takes: the machine's speed that day, printed beside the times
+    (as ``benchmarks/startup.py`` uses it), since a shared machine's speed varies from one day to the next."""
+    start = time.perf_counter()
+    subprocess.run([sys.executable, "-c", "import torch"], check=True, capture_output=True)
+    return time.perf_counter() - start
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="only the quick recipes")
+    parser.add_argument("--page", type=Path, action="append", help="only this page's recipes (repeat)")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    args = parser.parse_args()
+    selected = [r for r in every_recipe() if (r.quick or not args.quick)
+                and (not args.page or r.page in {p.resolve() for p in args.page})]
+    started = time.strftime("%Y-%m-%d %H:%M")
+    speed = machine_speed()
+    outcomes = check(selected)
+    if args.json:
+        print(json.dumps({"date": started, "machine": f"{platform.machine()}, {os.cpu_count()} cores",
+                          "import_torch_s": round(speed, 2),
+                          "recipes": [asdict(o) | {"held": o.held} for o in outcomes]}, indent=1))
+    else:
+        print(f"{started}, {platform.machine()} {os.cpu_count()} cores (import torch {speed:.2f} s): "
+              f"{sum(o.held for o in outcomes)} of {len(outcomes)} recipes hold")
+        for outcome in outcomes:
+            print(_line(outcome))
+    return 0 if all(o.held for o in outcomes) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

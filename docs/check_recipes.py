@@ -6,7 +6,10 @@ A recipe is a ``bash`` block of README.md or docs/ with a comment on the line be
 
 Every key is optional: ``seconds`` is the time the page states for the block, ``outcome`` a regular
 expression that the block's output (stdout and stderr, in the order printed) must match, ``exit`` its exit
-status (0 if not given), and ``quick`` marks a recipe that runs alone in seconds. The block runs in
+status (0 if not given), and ``quick`` marks a recipe that runs alone in seconds. A block that cannot run
+here says why instead, ``unchecked="two terminals: getting-started.md runs it as one script"``, and the
+check lists it with that reason; every ``bash`` block of the pages carries one comment or the other
+(``tests/test_docs.py``), so that none goes unchecked unsaid. The block runs in
 ``bash -e -o pipefail`` in a scratch folder that holds a link to the repository's ``examples/``, as a reader
 runs it from a clone; a page's recipes share one folder and run in page order, so a recipe may use what one
 before it on the page made (an eval of the run a train made).
@@ -15,7 +18,7 @@ A recipe fails where it exits otherwise, its output does not match, or, where it
 off by more than half either way. The quick recipes also run in the test suite (``tests/test_docs.py``),
 which checks their exit status and outcome but not their time: a time is a benchmark's figure, not a test's.
 
-    python docs/check_recipes.py [--quick] [--page docs/getting-started.md] [--json]
+    python docs/check_recipes.py [--quick] [--page docs/getting-started.md] [--json] [--keep DIR]
 
 Exit status 0 when every recipe checked holds, 1 when one does not.
 """
@@ -23,6 +26,7 @@ Exit status 0 when every recipe checked holds, 1 when one does not.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import platform
@@ -56,6 +60,8 @@ class Recipe:
     outcome: str | None = None
     exit: int = 0
     quick: bool = False
+    unchecked: str | None = None
+    """Why the block is not run here (a real cell, a display, several machines), or None for one that runs."""
 
     @property
     def where(self) -> str:
@@ -93,7 +99,7 @@ def recipes(page: Path) -> Iterator[Recipe]:
 
 
 def recipes_in(page: Path, text: str) -> Iterator[Recipe]:
-    """The recipes of ``text``, the markdown of ``page``."""
+    """The recipes of ``text``, the markdown of ``page``, those marked ``unchecked`` among them."""
     lines = text.split("\n")
     for number, line in enumerate(lines):
         mark = _MARK.match(line)
@@ -107,11 +113,19 @@ def recipes_in(page: Path, text: str) -> Iterator[Recipe]:
             if inner.strip() == "```":
                 break
             body.append(inner)
-        yield Recipe(page, number + 2, "\n".join(body), **_keys(mark.group("keys"), f"{page.name}:{number + 1}"))
+        keys = _keys(mark.group("keys"), f"{page.name}:{number + 1}")
+        if "unchecked" in keys and len(keys) > 1:
+            raise ValueError(f"{page.name}:{number + 1}: an unchecked block states no other claim")
+        yield Recipe(page, number + 2, "\n".join(body), **keys)
+
+
+def bash_blocks(text: str) -> list[int]:
+    """The line number (from 1) of each ``bash`` fence of ``text``, whether a recipe comment marks it or not."""
+    return [number + 1 for number, line in enumerate(text.split("\n")) if line.strip() == "```bash"]
 
 
 def _keys(text: str, where: str) -> dict:
-    """The claims of a recipe comment: ``seconds=N outcome="REGEX" exit=N quick``."""
+    """The claims of a recipe comment: ``seconds=N outcome="REGEX" exit=N quick``, or ``unchecked="WHY"``."""
     keys: dict = {}
     for word in shlex.split(text):
         name, _, value = word.partition("=")
@@ -124,8 +138,11 @@ def _keys(text: str, where: str) -> dict:
         elif name == "outcome":
             re.compile(value)
             keys["outcome"] = value
+        elif name == "unchecked" and value.strip():
+            keys["unchecked"] = value.strip()
         else:
-            raise ValueError(f"{where}: unknown recipe key {word!r}; known: seconds=N, outcome=REGEX, exit=N, quick")
+            raise ValueError(f"{where}: unknown recipe key {word!r}; known: seconds=N, outcome=REGEX, exit=N, quick, "
+                             "unchecked=WHY")
     return keys
 
 
@@ -161,12 +178,18 @@ def run(recipe: Recipe, folder: Path) -> Outcome:
                    found.group(0) if found else None, output[-1500:])
 
 
-def check(selected: list[Recipe]) -> list[Outcome]:
-    """Run the recipes, a page's in one scratch folder, in page order."""
+def check(selected: list[Recipe], keep: Path | None = None) -> list[Outcome]:
+    """Run the recipes, a page's in one scratch folder, in page order; with ``keep``, the folders are made
+    there (one per page, named for it) and left, to look at what the recipes made."""
     outcomes = []
     for page in dict.fromkeys(recipe.page for recipe in selected):
-        with tempfile.TemporaryDirectory(prefix="recipes-") as folder:
-            work = scratch(Path(folder))
+        with contextlib.ExitStack() as stack:
+            if keep is None:
+                folder = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="recipes-")))
+            else:
+                folder = keep / str(page.relative_to(REPO).with_suffix("")).replace(os.sep, "-")
+                folder.mkdir(parents=True)
+            work = scratch(folder)
             for recipe in (r for r in selected if r.page == page):
                 outcome = run(recipe, work)
                 outcomes.append(outcome)
@@ -199,21 +222,30 @@ def main() -> int:
     parser.add_argument("--quick", action="store_true", help="only the quick recipes")
     parser.add_argument("--page", type=Path, action="append", help="only this page's recipes (repeat)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument("--keep", type=Path, help="run each page's recipes in a new folder under this one, and leave it")
     args = parser.parse_args()
-    selected = [r for r in every_recipe() if (r.quick or not args.quick)
-                and (not args.page or r.page in {p.resolve() for p in args.page})]
+    on_pages = [r for r in every_recipe() if not args.page or r.page in {p.resolve() for p in args.page}]
+    selected = [r for r in on_pages if r.unchecked is None and (r.quick or not args.quick)]
+    unchecked = [r for r in on_pages if r.unchecked is not None]
     started = time.strftime("%Y-%m-%d %H:%M")
     speed = machine_speed()
-    outcomes = check(selected)
+    if args.keep is not None and args.keep.exists():
+        parser.error(f"--keep {args.keep} is there already; name a new folder")
+    outcomes = check(selected, args.keep)
     if args.json:
         print(json.dumps({"date": started, "machine": f"{platform.machine()}, {os.cpu_count()} cores",
                           "import_torch_s": round(speed, 2),
-                          "recipes": [asdict(o) | {"held": o.held} for o in outcomes]}, indent=1))
+                          "recipes": [asdict(o) | {"held": o.held} for o in outcomes],
+                          "unchecked": [{"where": r.where, "title": r.title, "why": r.unchecked} for r in unchecked]},
+                         indent=1))
     else:
         print(f"{started}, {platform.machine()} {os.cpu_count()} cores (import torch {speed:.2f} s): "
-              f"{sum(o.held for o in outcomes)} of {len(outcomes)} recipes hold")
+              f"{sum(o.held for o in outcomes)} of {len(outcomes)} recipes hold"
+              + (f"; {len(unchecked)} not run here" if unchecked else ""))
         for outcome in outcomes:
             print(_line(outcome))
+        for recipe in unchecked:
+            print(f"{recipe.where}: {recipe.title[:70]} -> not run here: {recipe.unchecked}")
     return 0 if all(o.held for o in outcomes) else 1
 
 

@@ -21,6 +21,7 @@ import hashlib
 import math
 import os
 import re
+import reprlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -29,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from pivotctl import caps, files, runs, sb3zip
+from pivotctl import caps, files, interface, runs, sb3zip
 from pivotctl.errors import InputError
 from pivotctl.interface import OBSERVATION_BOUND
 
@@ -129,14 +130,22 @@ def read_policy(path: str | Path, which: str = runs.POLICY) -> PolicyFiles:
         return _read_exported(path)
     if path.name == EXPORTED_MODEL:
         return _read_exported(path.parent)
+    forms = "give a run folder, a policy .zip or an exported folder"
     if path.is_dir():
         run_dir, file = path, path / which
     else:
         run_dir, file = path.parent, path
         if run_dir.name == runs.CHECKPOINTS:
             run_dir = run_dir.parent
+    if not os.path.lexists(file):
+        raise PolicyError(f"no policy at {file} ({forms})")
     if not file.is_file():
-        raise PolicyError(f"no policy at {file} (give a run folder, a policy .zip or an exported folder)")
+        raise PolicyError(f"{file} is not a regular file ({forms})")
+    if file.suffix != ".zip":
+        raise PolicyError(f"{file} is not a policy ({forms})")
+    if not (run_dir / runs.RUN_FILE).is_file():
+        raise PolicyError(f"{file} lies in no run folder: {run_dir} has no {runs.RUN_FILE}, which a policy .zip is "
+                          "read with; give the .zip in the folder its training wrote")
     run = runs.read_run_file(run_dir)
     spec = runs.env_spec(run)
     return PolicyFiles(path=file, run=run, spec=spec, observation_size=_observation_size(run, file), form="sb3",
@@ -221,7 +230,24 @@ def _read_exported(folder: Path) -> PolicyFiles:
         spec = runs.env_spec(run)
     except runs.RunError as exc:
         raise PolicyError(f"{contract_path}: {exc}") from None
+    _check_description(record, spec, contract_path)
     return PolicyFiles(path=model_path, run=record, spec=spec, observation_size=size, form="onnx", model=model)
+
+
+def _check_description(record: dict[str, Any], spec: runs.EnvSpec, contract_path: Path) -> None:
+    """Refuse a ``policy.json`` whose words for a program outside pivotctl (the layouts of the observation and
+    the action, the smoothing, the model's file and tensor names) are not what its env makes them: a reader
+    that feeds the model by them would feed it otherwise than pivotctl does."""
+    expected = {"observation_layout": interface.observation_layout(spec.observation),
+                "action_layout": interface.action_layout(spec.actuator, spec.scene.arm.joint_limit_deg),
+                "smoothing": spec.smoothing}
+    for key, value in expected.items():
+        if record.get(key) != value:
+            raise PolicyError(f"{contract_path}: {key} does not describe the policy's env (export it again)")
+    onnx_record = record["onnx"]
+    for key, value in (("file", EXPORTED_MODEL), ("input", ONNX_INPUT), ("output", ONNX_OUTPUT)):
+        if onnx_record.get(key) != value:
+            raise PolicyError(f"{contract_path}: onnx.{key} must be {value!r}, got {reprlib.repr(onnx_record.get(key))}")
 
 
 def _load_onnx(found: PolicyFiles) -> LearnedPolicy:

@@ -54,8 +54,11 @@ def parse_targets(text: str) -> list[float]:
         span = (stop - start) / step  # may overflow to inf, which the count check refuses
         _check_count(text, span + 1)
         return [round(start + i * step, 9) for i in range(math.floor(span + 1e-9) + 1)]
-    items = [x for x in text.split(",") if x.strip()]
+    items = text.split(",")
     _check_count(text, len(items))
+    if any(x.strip() for x in items) and not all(x.strip() for x in items):
+        raise SweepError(f"bad --targets {reprlib.repr(text)}: an empty item; separate the targets by single commas, "
+                         "as -20,0,20")
     values = _finite(items)
     if not values:
         raise SweepError(usage)

@@ -194,7 +194,8 @@ def recipe_checker() -> ModuleType:
     return loaded("check_recipes", REPO / "docs" / "check_recipes.py")
 
 
-RECIPES = recipe_checker().every_recipe()
+MARKED = recipe_checker().every_recipe()
+RECIPES = [recipe for recipe in MARKED if recipe.unchecked is None]
 QUICK = [recipe for recipe in RECIPES if recipe.quick]
 
 
@@ -202,6 +203,13 @@ def test_the_docs_give_recipes_and_quick_ones_among_them() -> None:
     assert len(QUICK) >= 3 and len(RECIPES) > len(QUICK)
     assert all(recipe.outcome for recipe in RECIPES), "a recipe states what it shows"
     assert sum(1 for recipe in RECIPES if recipe.seconds) >= 5, "the recipes that take a while state how long"
+
+
+@pytest.mark.parametrize("page", PAGES, ids=lambda p: str(p.relative_to(REPO)))
+def test_every_bash_block_is_a_recipe_or_says_why_it_is_not_run(page: Path) -> None:
+    marked = {recipe.line for recipe in MARKED if recipe.page == page}
+    unmarked = [line for line in recipe_checker().bash_blocks(page.read_text(encoding="utf-8")) if line not in marked]
+    assert not unmarked, f"{page.relative_to(REPO)}: bash blocks at lines {unmarked} neither a recipe nor unchecked=WHY"
 
 
 def test_a_recipe_is_a_marked_bash_block_with_its_claims(tmp_path: Path) -> None:
@@ -214,6 +222,12 @@ def test_a_recipe_is_a_marked_bash_block_with_its_claims(tmp_path: Path) -> None
         (2, "pivotctl train", 90.0, "success: (9[5-9]|100)%", 0, False), (9, "a\nb", None, "x", 1, True)]
     with pytest.raises(ValueError, match="unknown recipe key"):
         list(checker.recipes_in(page, "<!-- recipe: minutes=3 -->\n```bash\nx\n```\n"))
+    with pytest.raises(ValueError, match="unknown recipe key"):
+        list(checker.recipes_in(page, '<!-- recipe: unchecked="" -->\n```bash\nx\n```\n'))  # a reason is given
+    with pytest.raises(ValueError, match="no other claim"):
+        list(checker.recipes_in(page, '<!-- recipe: unchecked="a real cell" seconds=3 -->\n```bash\nx\n```\n'))
+    [aside] = checker.recipes_in(page, '<!-- recipe: unchecked="needs a display" -->\n```bash\nrerun a.rrd\n```\n')
+    assert (aside.unchecked, aside.line, checker.bash_blocks(text)) == ("needs a display", 2, [2, 5, 9])
     with pytest.raises(ValueError, match="just before a ```bash fence"):
         list(checker.recipes_in(page, "<!-- recipe: quick -->\ntext\n"))
 

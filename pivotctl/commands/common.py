@@ -181,7 +181,7 @@ def check_backends(text: str, option: str = "--backend") -> list[str]:
 
     known = backends.names()
     forms = f"choose from {', '.join(known)}, several comma-separated (as {','.join(known)}) or all"
-    chosen = list(split(text) or ())
+    chosen = list(split(text, option) or ())
     if chosen == ["all"]:
         return known
     if not chosen:
@@ -258,9 +258,15 @@ def believed_name(path: Path | None) -> str:
     return "oracle (the evaluated cell)" if path is None else str(path)
 
 
-def split(text: str | None) -> tuple[str, ...] | None:
-    """A comma-separated option as a tuple of its items (None if not given)."""
-    return None if text is None else tuple(item.strip() for item in text.split(",") if item.strip())
+def split(text: str | None, option: str) -> tuple[str, ...] | None:
+    """The comma-separated ``option`` as a tuple of its items (None if not given); an empty item (``1,,2``,
+    ``mujoco,``) is refused, as a slip that may have lost a name."""
+    if text is None:
+        return None
+    items = tuple(item.strip() for item in text.split(","))
+    if any(items) and not all(items):
+        fail(f"{option} {text!r} has an empty item; separate the names by single commas, as 1,2,3")
+    return tuple(item for item in items if item)
 
 
 def warn_contract(differences: list[str]) -> None:

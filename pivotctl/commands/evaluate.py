@@ -108,7 +108,7 @@ def eval_command(
     check_choice("controller", controller, ("policy", SCRIPTED))
     _check_options(runs, workers, record_every, seed, min_success, parts)
     _check_executor(executor, workers, address)
-    wanted = split(parts) or ()
+    wanted = split(parts, "--parts") or ()
     with bad_input():
         grid = sweep.parse_targets(targets)
     chosen = check_backends(backend)
@@ -230,7 +230,7 @@ def _check_options(runs: int, workers: int, record_every: int, seed: int, min_su
     check_seed(seed)
     if min_success is not None and not 0 <= min_success <= 1:
         fail(f"--min-success must be in [0, 1], got {min_success}")
-    if not split(parts):
+    if not split(parts, "--parts"):
         fail(f"--parts {parts!r} names no part")
 
 

@@ -94,7 +94,7 @@ def train(
     seed_list = _check_seeds(ctx, seeds, resume, executor, address)
     backends_ = () if resume is not None else tuple(check_backends(backend))  # a resumed run's are its own
     overrides = {"total_steps": steps, "n_envs": envs, "eval_every": eval_every, "checkpoint_every": checkpoint_every,
-                 "eval_parts": split(eval_parts), "eval_runs": eval_runs,
+                 "eval_parts": split(eval_parts, "--eval-parts"), "eval_runs": eval_runs,
                  "train_backends": backends_ if len(backends_) > 1 else None}
     from pivotctl.presets import PRESETS
 
@@ -268,7 +268,7 @@ def _check_seeds(ctx: typer.Context, seeds: str | None, resume: Path | None, exe
     if resume is not None or _given(ctx, "seed"):
         fail("--seeds trains new runs, one per seed; drop " + ("--resume" if resume is not None else "--seed"))
     try:
-        values = [int(item) for item in split(seeds) or ()]
+        values = [int(item) for item in split(seeds, "--seeds") or ()]
     except ValueError:
         fail(f"--seeds must be whole numbers separated by commas, got {seeds!r}")
     if not values or len(set(values)) != len(values):
@@ -294,7 +294,7 @@ def _check_numbers(steps: int | None, envs: int | None, eval_every: int | None, 
     check_seed(seed)
     if stop_at_success is not None and not 0 < stop_at_success <= 1:
         fail(f"--stop-at-success must be in (0, 1], got {stop_at_success}")
-    if eval_parts is not None and not split(eval_parts):
+    if eval_parts is not None and not split(eval_parts, "--eval-parts"):
         fail(f"--eval-parts {eval_parts!r} names no part")
 
 

@@ -105,6 +105,13 @@ def test_rollout_json_reports_error_steps_success_and_drop():
     assert abs(report["final_error"]) < 3.0 and 120 <= report["steps"] < 4000
 
 
+def test_rollout_on_defaults_pivots_part_1_to_30_deg_in_mujoco_with_the_scripted_baseline():
+    """The quick start's command: what README.md says it does."""
+    report = json.loads(invoke("rollout", "--json").stdout)
+    assert (report["controller"], report["backend"], report["part"], report["target"]) == ("scripted", "mujoco", "1", 30.0)
+    assert report["success"] is True
+
+
 def test_rollout_prints_a_table():
     result = invoke("rollout", "--target", "-10", "--part", "2")
     assert result.exit_code == 0 and "final_error" in result.output

@@ -3,6 +3,7 @@ rollout and deploy, and deploys without torch or stable-baselines3."""
 
 import hashlib
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -14,7 +15,7 @@ from typer.testing import CliRunner
 
 from pivotctl.cli import app
 from pivotctl.export import TOLERANCE, check_observations, not_an_export
-from pivotctl.policy import PolicyError, load_policy
+from pivotctl.policy import PolicyError, load_policy, read_policy
 from pivotctl.rules import success_band
 
 runner = CliRunner()
@@ -161,6 +162,22 @@ def test_a_contract_that_is_not_one_is_refused(copy):
     (copy / "policy.json").write_text("{")
     with pytest.raises(PolicyError, match="not a readable exported policy"):
         load_policy(copy)
+
+
+@pytest.mark.parametrize(("key", "change", "message"), [
+    ("observation_layout", lambda r: r["observation_layout"].reverse(), "observation_layout does not describe"),
+    ("action_layout", lambda r: r["action_layout"][0].update(scale=1.0), "action_layout does not describe"),
+    ("smoothing", lambda r: r.update(smoothing={"kind": "ruckig"}), "smoothing does not describe"),
+    ("onnx.file", lambda r: r["onnx"].update(file="../other.onnx"), "onnx.file must be 'policy.onnx'"),
+    ("onnx.input", lambda r: r["onnx"].update(input="obs"), "onnx.input must be 'observation'"),
+])
+def test_a_contract_whose_description_is_not_its_env_is_refused(copy, key, change, message):
+    """What policy.json tells a program outside pivotctl must be what pivotctl itself feeds the model."""
+    record = json.loads((copy / "policy.json").read_text())
+    change(record)
+    (copy / "policy.json").write_text(json.dumps(record))
+    with pytest.raises(PolicyError, match=re.escape(message)):
+        read_policy(copy)
 
 
 def test_a_model_that_is_not_onnx_is_refused(copy):

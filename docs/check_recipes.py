@@ -6,7 +6,12 @@ A recipe is a ``bash`` block of README.md or docs/ with a comment on the line be
 
 Every key is optional: ``seconds`` is the time the page states for the block, ``outcome`` a regular
 expression that the block's output (stdout and stderr, in the order printed) must match, ``exit`` its exit
-status (0 if not given), and ``quick`` marks a recipe that runs alone in seconds. A block that cannot run
+status (0 if not given), and ``quick`` marks a recipe that runs alone in seconds. ``speed`` is the machine's
+speed when ``seconds`` was measured, as :func:`machine_speed` gives it (the env's steps per second): a shared
+machine runs at half or a third of its speed on some days, so a recipe that gives it is held to its time
+scaled to the speed now (``seconds x speed / now``), measured just before and just after it runs (their mean;
+the speed also drifts within minutes). The report gives each timed recipe's speed, to copy with its time. A
+block that cannot run
 here says why instead, ``unchecked="two terminals: getting-started.md runs it as one script"``, and the
 check lists it with that reason; every ``bash`` block of the pages carries one comment or the other
 (``tests/test_docs.py``), so that none goes unchecked unsaid. The block runs in
@@ -18,7 +23,7 @@ A recipe fails where it exits otherwise, its output does not match, or, where it
 off by more than half either way. The quick recipes also run in the test suite (``tests/test_docs.py``),
 which checks their exit status and outcome but not their time: a time is a benchmark's figure, not a test's.
 
-    python docs/check_recipes.py [--quick] [--page docs/getting-started.md] [--json] [--keep DIR]
+    python docs/check_recipes.py [--quick] [--page docs/getting-started.md] [--recipe PAGE:LINE] [--json] [--keep DIR]
 
 Exit status 0 when every recipe checked holds, 1 when one does not.
 """
@@ -36,7 +41,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -60,6 +65,8 @@ class Recipe:
     outcome: str | None = None
     exit: int = 0
     quick: bool = False
+    speed: float | None = None
+    """The machine's speed (:func:`machine_speed`) when ``seconds`` was measured, or None if not recorded."""
     unchecked: str | None = None
     """Why the block is not run here (a real cell, a display, several machines), or None for one that runs."""
 
@@ -82,6 +89,10 @@ class Outcome:
     status: int | None
     seconds: float
     stated_seconds: float | None
+    expected_seconds: float | None
+    """The stated time scaled to the speed now (where the recipe gives the speed of its measurement), else stated."""
+    speed: float | None
+    """The machine's speed while the recipe ran (the mean of before and after), where it was measured."""
     exit_held: bool
     outcome_held: bool
     time_held: bool
@@ -101,8 +112,11 @@ def recipes(page: Path) -> Iterator[Recipe]:
 def recipes_in(page: Path, text: str) -> Iterator[Recipe]:
     """The recipes of ``text``, the markdown of ``page``, those marked ``unchecked`` among them."""
     lines = text.split("\n")
+    fenced = False
     for number, line in enumerate(lines):
-        mark = _MARK.match(line)
+        if line.lstrip().startswith("```"):
+            fenced = not fenced
+        mark = None if fenced else _MARK.match(line)  # a comment shown in a block is an example, not a mark
         if not mark:
             continue
         fence = lines[number + 1].strip() if number + 1 < len(lines) else ""
@@ -116,6 +130,8 @@ def recipes_in(page: Path, text: str) -> Iterator[Recipe]:
         keys = _keys(mark.group("keys"), f"{page.name}:{number + 1}")
         if "unchecked" in keys and len(keys) > 1:
             raise ValueError(f"{page.name}:{number + 1}: an unchecked block states no other claim")
+        if "speed" in keys and "seconds" not in keys:
+            raise ValueError(f"{page.name}:{number + 1}: speed is that of a stated time; give seconds=N too")
         yield Recipe(page, number + 2, "\n".join(body), **keys)
 
 
@@ -131,8 +147,8 @@ def _keys(text: str, where: str) -> dict:
         name, _, value = word.partition("=")
         if name == "quick" and not value:
             keys["quick"] = True
-        elif name == "seconds":
-            keys["seconds"] = float(value)
+        elif name in ("seconds", "speed"):
+            keys[name] = float(value)
         elif name == "exit":
             keys["exit"] = int(value)
         elif name == "outcome":
@@ -141,8 +157,8 @@ def _keys(text: str, where: str) -> dict:
         elif name == "unchecked" and value.strip():
             keys["unchecked"] = value.strip()
         else:
-            raise ValueError(f"{where}: unknown recipe key {word!r}; known: seconds=N, outcome=REGEX, exit=N, quick, "
-                             "unchecked=WHY")
+            raise ValueError(f"{where}: unknown recipe key {word!r}; known: seconds=N, speed=N, outcome=REGEX, exit=N, "
+                             "quick, unchecked=WHY")
     return keys
 
 
@@ -157,10 +173,21 @@ def scratch(folder: Path) -> Path:
     return folder
 
 
-def run(recipe: Recipe, folder: Path) -> Outcome:
-    """Run ``recipe``'s block in ``folder`` with this interpreter's ``pivotctl`` first on PATH."""
+def expected_seconds(recipe: Recipe, speed: float | None) -> float | None:
+    """The time ``recipe`` should take at the machine's ``speed`` now: its stated time, scaled where it records
+    the speed it was measured at."""
+    if recipe.seconds is None or recipe.speed is None or speed is None:
+        return recipe.seconds
+    return recipe.seconds * recipe.speed / speed
+
+
+def run(recipe: Recipe, folder: Path, speed: Callable[[], float] | None = None) -> Outcome:
+    """Run ``recipe``'s block in ``folder`` with this interpreter's ``pivotctl`` first on PATH. With ``speed``
+    (:func:`machine_speed`), a timed recipe's speed is measured before and after it runs, and its time held to
+    the stated one scaled to their mean where the recipe gives the speed of its own measurement."""
     env = os.environ | {"PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}"}
-    limit = max(TIMEOUT_MIN_S, TIMEOUT_FACTOR * (recipe.seconds or 0))
+    before = speed() if speed is not None and recipe.seconds is not None else None
+    limit = max(TIMEOUT_MIN_S, TIMEOUT_FACTOR * (expected_seconds(recipe, before) or 0))
     start = time.perf_counter()
     try:
         done = subprocess.run(["bash", "-e", "-o", "pipefail", "-c", recipe.script], cwd=folder, env=env,
@@ -170,15 +197,16 @@ def run(recipe: Recipe, folder: Path) -> Outcome:
         printed = exc.stdout.decode(errors="replace") if isinstance(exc.stdout, bytes) else exc.stdout or ""
         status, output = None, f"{printed}\n(stopped after {limit:.0f} s)"
     seconds = time.perf_counter() - start
+    now = None if before is None or speed is None else (before + speed()) / 2
+    expected = expected_seconds(recipe, now)
     found = re.search(recipe.outcome, output, flags=re.M) if recipe.outcome else None
-    stated = recipe.seconds
-    return Outcome(recipe.where, recipe.title, status, seconds, stated, status == recipe.exit,
+    return Outcome(recipe.where, recipe.title, status, seconds, recipe.seconds, expected, now, status == recipe.exit,
                    recipe.outcome is None or found is not None,
-                   stated is None or abs(seconds - stated) <= TOLERANCE * stated,
+                   expected is None or abs(seconds - expected) <= TOLERANCE * expected,
                    found.group(0) if found else None, output[-1500:])
 
 
-def check(selected: list[Recipe], keep: Path | None = None) -> list[Outcome]:
+def check(selected: list[Recipe], keep: Path | None = None, speed: Callable[[], float] | None = None) -> list[Outcome]:
     """Run the recipes, a page's in one scratch folder, in page order; with ``keep``, the folders are made
     there (one per page, named for it) and left, to look at what the recipes made."""
     outcomes = []
@@ -191,7 +219,7 @@ def check(selected: list[Recipe], keep: Path | None = None) -> list[Outcome]:
                 folder.mkdir(parents=True)
             work = scratch(folder)
             for recipe in (r for r in selected if r.page == page):
-                outcome = run(recipe, work)
+                outcome = run(recipe, work, speed)
                 outcomes.append(outcome)
                 print(_line(outcome), file=sys.stderr, flush=True)
                 if not outcome.held:  # what it printed last, to see why
@@ -201,6 +229,10 @@ def check(selected: list[Recipe], keep: Path | None = None) -> list[Outcome]:
 
 def _line(outcome: Outcome) -> str:
     stated = f" (stated {outcome.stated_seconds:.0f} s)" if outcome.stated_seconds is not None else ""
+    if outcome.expected_seconds is not None and outcome.expected_seconds != outcome.stated_seconds:
+        stated = f" (stated {outcome.stated_seconds:.0f} s, {outcome.expected_seconds:.0f} s at this speed)"
+    if outcome.speed is not None:
+        stated += f" at speed {outcome.speed:,.0f}"
     verdict = "holds" if outcome.held else "FAILS: " + ", ".join(
         what for what, held in (("exit", outcome.exit_held), ("outcome", outcome.outcome_held),
                                 ("time", outcome.time_held)) if not held)
@@ -209,12 +241,22 @@ def _line(outcome: Outcome) -> str:
             f"{verdict}")
 
 
+_SPEED_PROBE = f"""
+import sys
+sys.path.insert(0, {str(REPO / "benchmarks")!r})
+import env_speed
+from pivotctl.env import PivotEnv
+env, actions = PivotEnv(), env_speed.actions(10_000)
+print(len(actions) / min(env_speed.time_env(env, actions) for _ in range(3)))
+"""
+
+
 def machine_speed() -> float:
-    """Seconds a fresh ``python -c "import torch"`` takes: the machine's speed that day, printed beside the times
-    (as ``benchmarks/startup.py`` uses it), since a shared machine's speed varies from one day to the next."""
-    start = time.perf_counter()
-    subprocess.run([sys.executable, "-c", "import torch"], check=True, capture_output=True)
-    return time.perf_counter() - start
+    """The default env's steps per second (best of 3 x 10 000 steps of ``benchmarks/env_speed.py``'s swing, in
+    a fresh process): the machine's speed now, which on a shared machine varies from one day to the next as
+    much as threefold. Training and evaluation, most of a recipe's time, step this env."""
+    done = subprocess.run([sys.executable, "-c", _SPEED_PROBE], check=True, capture_output=True, text=True)
+    return float(done.stdout.split()[-1])
 
 
 def main() -> int:
@@ -223,23 +265,28 @@ def main() -> int:
     parser.add_argument("--page", type=Path, action="append", help="only this page's recipes (repeat)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--keep", type=Path, help="run each page's recipes in a new folder under this one, and leave it")
+    parser.add_argument("--recipe", action="append", metavar="PAGE:LINE",
+                        help="only the recipe whose fence is at this line (as the report names it; repeat)")
     args = parser.parse_args()
     on_pages = [r for r in every_recipe() if not args.page or r.page in {p.resolve() for p in args.page}]
-    selected = [r for r in on_pages if r.unchecked is None and (r.quick or not args.quick)]
-    unchecked = [r for r in on_pages if r.unchecked is not None]
-    started = time.strftime("%Y-%m-%d %H:%M")
-    speed = machine_speed()
+    selected = [r for r in on_pages if r.unchecked is None and (r.quick or not args.quick)
+                and (not args.recipe or r.where in args.recipe)]
+    if args.recipe and len(selected) != len(set(args.recipe)):
+        parser.error(f"--recipe names no runnable recipe among {', '.join(args.recipe)}")
+    unchecked = [r for r in on_pages if r.unchecked is not None and not args.recipe]
     if args.keep is not None and args.keep.exists():
         parser.error(f"--keep {args.keep} is there already; name a new folder")
-    outcomes = check(selected, args.keep)
+    started = time.strftime("%Y-%m-%d %H:%M")
+    speed = machine_speed()
+    outcomes = check(selected, args.keep, machine_speed)
     if args.json:
         print(json.dumps({"date": started, "machine": f"{platform.machine()}, {os.cpu_count()} cores",
-                          "import_torch_s": round(speed, 2),
+                          "speed_env_steps_per_s": round(speed),
                           "recipes": [asdict(o) | {"held": o.held} for o in outcomes],
                           "unchecked": [{"where": r.where, "title": r.title, "why": r.unchecked} for r in unchecked]},
                          indent=1))
     else:
-        print(f"{started}, {platform.machine()} {os.cpu_count()} cores (import torch {speed:.2f} s): "
+        print(f"{started}, {platform.machine()} {os.cpu_count()} cores (speed {speed:,.0f} env steps/s): "
               f"{sum(o.held for o in outcomes)} of {len(outcomes)} recipes hold"
               + (f"; {len(unchecked)} not run here" if unchecked else ""))
         for outcome in outcomes:

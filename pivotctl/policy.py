@@ -26,13 +26,14 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
-from typing import Any
-
-import numpy as np
+from typing import TYPE_CHECKING, Any
 
 from pivotctl import caps, files, interface, runs, sb3zip
 from pivotctl.errors import InputError
 from pivotctl.interface import OBSERVATION_BOUND
+
+if TYPE_CHECKING:
+    import numpy as np  # imported where a policy acts: reading and checking a policy's files needs none
 
 EXPORTED_MODEL = "policy.onnx"
 EXPORTED_CONTRACT = "policy.json"
@@ -79,10 +80,14 @@ class LearnedPolicy:
         """Policies are memoryless: nothing to reset."""
 
     def act(self, obs: np.ndarray) -> np.ndarray:
+        import numpy as np
+
         return self.act_batch(np.asarray(obs)[None])[0]
 
     def act_batch(self, obs: np.ndarray) -> np.ndarray:
         """Deterministic actions for a batch of observations; :class:`PolicyError` on a wrong shape, NaN or inf."""
+        import numpy as np
+
         obs = np.asarray(obs, dtype=np.float32)
         if obs.ndim != 2 or obs.shape[1] != self.observation_size:
             raise PolicyError(f"the policy {self.path} takes observations of {self.observation_size} values, "
@@ -167,6 +172,7 @@ def _load_sb3(found: PolicyFiles) -> LearnedPolicy:
     except sb3zip.ZipError as exc:
         raise PolicyError(f"cannot load policy {file}: {exc}") from None
     import gymnasium as gym
+    import numpy as np
     import torch
     from stable_baselines3.common.policies import ActorCriticPolicy
 

@@ -22,13 +22,15 @@ import dataclasses
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
-import numpy as np
 from annotated_types import Interval
 
 from pivotctl import caps
 from pivotctl.errors import InputError
+
+if TYPE_CHECKING:
+    import numpy as np  # imported where the limits become arrays (a deploy's smoother), not to read a file
 from pivotctl.robots.connections import EGM_PERIOD, TABLES, check_egm_period
 from pivotctl.scene import Scene
 from pivotctl.tables import TABLE, read_toml, validated
@@ -73,6 +75,8 @@ class RobotLimits:
 
     def array(self, field: str) -> np.ndarray:
         """One limit for every joint, as an array in setpoint order."""
+        import numpy as np
+
         return np.array([getattr(self.joints[name], field) for name in JOINTS])
 
     def to_dict(self) -> dict[str, Any]:

@@ -226,8 +226,14 @@ def test_a_recipe_is_a_marked_bash_block_with_its_claims(tmp_path: Path) -> None
         list(checker.recipes_in(page, '<!-- recipe: unchecked="" -->\n```bash\nx\n```\n'))  # a reason is given
     with pytest.raises(ValueError, match="no other claim"):
         list(checker.recipes_in(page, '<!-- recipe: unchecked="a real cell" seconds=3 -->\n```bash\nx\n```\n'))
+    with pytest.raises(ValueError, match="give seconds=N too"):
+        list(checker.recipes_in(page, "<!-- recipe: speed=7000 -->\n```bash\nx\n```\n"))
+    [timed] = checker.recipes_in(page, '<!-- recipe: seconds=300 speed=7000 outcome=x -->\n```bash\nx\n```\n')
+    assert (timed.seconds, timed.speed) == (300.0, 7000.0)
     [aside] = checker.recipes_in(page, '<!-- recipe: unchecked="needs a display" -->\n```bash\nrerun a.rrd\n```\n')
     assert (aside.unchecked, aside.line, checker.bash_blocks(text)) == ("needs a display", 2, [2, 5, 9])
+    shown = '```text\n<!-- recipe: quick outcome=x -->\n```\n```bash\nx\n```\n'
+    assert list(checker.recipes_in(page, shown)) == []  # a comment shown inside a block marks nothing
     with pytest.raises(ValueError, match="just before a ```bash fence"):
         list(checker.recipes_in(page, "<!-- recipe: quick -->\ntext\n"))
 
@@ -244,6 +250,19 @@ def test_a_recipe_fails_on_its_exit_its_outcome_or_its_time(tmp_path: Path) -> N
     assert [o.held for o in outcomes] == [True, False, False, False]
     assert (outcomes[1].exit_held, outcomes[2].outcome_held, outcomes[3].time_held) == (False, False, False)
     assert outcomes[0].matched == "success: 97%"
+
+
+def test_a_recipe_that_gives_its_speed_is_held_to_its_time_at_the_speed_now(tmp_path: Path) -> None:
+    """A machine at a fifth of the speed the time was measured at takes five times as long, and that holds."""
+    checker = recipe_checker()
+    recipe = checker.Recipe(checker.REPO / "docs" / "page.md", 1, "sleep 0.5; echo ok", seconds=0.1, speed=1000.0,
+                            outcome="ok")
+    assert checker.expected_seconds(recipe, 500.0) == 0.2 and checker.expected_seconds(recipe, None) == 0.1
+    slow = checker.run(recipe, tmp_path, speed=lambda: 200.0)
+    assert slow.held and slow.speed == 200.0 and slow.expected_seconds == pytest.approx(0.5)
+    assert not checker.run(recipe, tmp_path, speed=lambda: 1000.0).time_held  # at its own speed, 0.5 s is too slow
+    untimed = checker.run(checker.Recipe(recipe.page, 1, "echo ok", outcome="ok"), tmp_path, speed=lambda: 1 / 0)
+    assert untimed.held and untimed.speed is None  # only a timed recipe measures the speed
 
 
 @pytest.mark.slow

@@ -761,8 +761,17 @@ def exported_copy(tmp_path: Path, change: Callable[[dict], None] | None = None, 
     return folder
 
 
+def wrist_velocity(limit: float) -> Callable[[dict], None]:
+    """A change to ``policy.json`` that makes the smoothing it was trained through (its env's, which its
+    description repeats) take the wrist up to ``limit`` rad/s."""
+    def change(record: dict) -> None:
+        record["env"]["smoothing"]["R"].update(max_velocity=limit)
+        record["smoothing"] = record["env"]["smoothing"]
+    return change
+
+
 def test_a_contract_claiming_looser_limits_than_the_robots_is_refused(tmp_path):
-    folder = exported_copy(tmp_path, lambda record: record["env"]["smoothing"]["R"].update(max_velocity=1000.0))
+    folder = exported_copy(tmp_path, wrist_velocity(1000.0))
     for driver in ("mock", "egm"):
         result = runner.invoke(app, ["deploy", str(folder), "--driver", driver, "--target", "20"])
         assert result.exit_code == 2 and len(result.stderr.strip().splitlines()) == 1
@@ -770,7 +779,7 @@ def test_a_contract_claiming_looser_limits_than_the_robots_is_refused(tmp_path):
 
 
 def test_a_contract_with_tighter_limits_streams_within_them(tmp_path):
-    folder = exported_copy(tmp_path, lambda record: record["env"]["smoothing"]["R"].update(max_velocity=1.0))
+    folder = exported_copy(tmp_path, wrist_velocity(1.0))
     result = runner.invoke(app, ["deploy", str(folder), "--target", "20", "--duration", "1", "--json"])
     wrist = json.loads(result.stdout)["setpoints"]["R"]
     assert wrist["limit_velocity"] == 1.0 and 0.5 < wrist["max_velocity"] <= 1.0 * (1 + 1e-6)

@@ -56,7 +56,8 @@ from pivotctl.recording import Pose, RolloutTrace
 from pivotctl.robots.cell import CellJoints
 from pivotctl.robots.driver import Driver
 from pivotctl.robots.limits import JOINTS, RobotLimits, cycles_in_step, policy_limits
-from pivotctl.robots.mock import MockDriver, MockSetup, held_plant
+from pivotctl.robots.mock import MockDriver, held_plant
+from pivotctl.robots.mock_setup import MockSetup
 from pivotctl.robots.sensor import MockPartSensor, PartSensor
 from pivotctl.robots.smoother import REST_VELOCITY, Smoother
 from pivotctl.scene import Part, Scene

@@ -108,14 +108,19 @@ class Mode:
     """What makes each of the mode's memories (a class, say), fresh at each episode's start; its terms find them
     in :attr:`Reading.memory` under that same key."""
 
+    @property
+    def clips(self) -> tuple[float, ...]:
+        """Each element's clip: its term's bound, and never beyond :data:`OBSERVATION_BOUND`."""
+        return tuple(OBSERVATION_BOUND if t.bound is None else min(t.bound, OBSERVATION_BOUND) for t in self.terms)
+
     @cached_property
     def _bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        """The lower and upper clip of each element, made when first needed: registering a mode (as importing
-        this module does) needs no numpy, so that a command names the modes and checks one without it."""
+        """The lower and upper clip of each element as arrays, made when first needed: registering a mode (as
+        importing this module does) or describing it needs no numpy, so that a command names the modes and
+        checks a policy's description without it."""
         import numpy as np
 
-        bounds = np.array([OBSERVATION_BOUND if t.bound is None else min(t.bound, OBSERVATION_BOUND)
-                           for t in self.terms])
+        bounds = np.array(self.clips)
         return -bounds, bounds
 
     @property
@@ -141,8 +146,8 @@ class Mode:
     def layout(self) -> list[dict[str, object]]:
         """What each element is: name, unit of the raw value, the factor that scales it (element = raw x scale,
         then clipped) and the clip, for whoever feeds a policy outside pivotctl (``policy.json``)."""
-        return [{"name": t.name, "unit": t.unit, "scale": t.scale, "clip": float(upper)}
-                for t, upper in zip(self.terms, self._bounds[1], strict=True)]
+        return [{"name": t.name, "unit": t.unit, "scale": t.scale, "clip": float(clip)}
+                for t, clip in zip(self.terms, self.clips, strict=True)]
 
 
 class ErrorIntegral:

@@ -17,7 +17,6 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
-from dataclasses import dataclass
 
 import numpy as np
 
@@ -26,34 +25,12 @@ from pivotctl.backends.base import Backend, State
 from pivotctl.robots.cell import CellJoints
 from pivotctl.robots.driver import Driver, DriverFault, JointState, ProtectiveStop
 from pivotctl.robots.limits import JOINTS, RobotLimits
+from pivotctl.robots.mock_setup import HISTORY
 from pivotctl.scene import Scene
 
-HISTORY = 64
-"""Cycles of plant states kept for delayed sensors."""
 _TOLERANCE = 1e-6
 """Relative slack on the velocity and position checks, for rounding in the client's arithmetic."""
 
-
-@dataclass(frozen=True)
-class MockSetup:
-    """How the mock robot and its part sensor behave (``pivotctl deploy``'s mock options, checked before the
-    simulators load)."""
-
-    plant: str = "mujoco"
-    """The backend that simulates the robot and the part."""
-    realtime: bool = False
-    latency: int = 0
-    """Cycles from a setpoint's arrival to its effect."""
-    joint_noise: float = 0.0
-    """Standard deviation of the measured joint R angle, deg."""
-    sensor_noise: float = 0.0
-    """Standard deviation of the part sensor's angle, deg."""
-    sensor_delay: int = 0
-    """Cycles by which the part sensor lags."""
-    watchdog: int = 50
-    """Cycles without a setpoint before the controller stops the robot."""
-    seed: int = 0
-    """Seeds the initial perturbation (as the env's reset with this seed) and the noise."""
 
 
 def held_plant(backend: str, scene: Scene, part: str, seed: int, init_noise: float = 0.5) -> Backend:

@@ -34,7 +34,7 @@ if TYPE_CHECKING:
     from pivotctl.deploy import DeployLoop, DeployReport
     from pivotctl.policy import LearnedPolicy, PolicyFiles
     from pivotctl.recording import RolloutTrace
-    from pivotctl.robots.mock import MockSetup
+    from pivotctl.robots.mock_setup import MockSetup
     from pivotctl.runs import EnvSpec
     from pivotctl.scene import Scene
 
@@ -101,8 +101,8 @@ def deploy(
     check_named("--part", part)
     if duration is not None and not 0 < duration <= caps.DURATION_MAX_S:
         fail(f"--duration must be positive and at most {caps.DURATION_MAX_S:g} s, got {duration}")
-    from pivotctl.robots.connections import load_connections  # numpy: the robot side, once its choices are checked
-    from pivotctl.robots.mock import MockSetup
+    from pivotctl.robots.connections import load_connections  # the robot side, once its choices are checked
+    from pivotctl.robots.mock_setup import MockSetup
 
     setup = MockSetup(plant=plant, realtime=realtime, latency=latency, joint_noise=joint_noise,
                       sensor_noise=sensor_noise, sensor_delay=sensor_delay, watchdog=watchdog, seed=seed)
@@ -225,7 +225,7 @@ def _open(driver: str, learned: LearnedPolicy, part: str, setup: MockSetup, robo
 
 def _check_mock(setup: MockSetup, driver: str) -> None:
     """The mock robot's options, within the caps of :mod:`pivotctl.caps`, and given to the mock only."""
-    from pivotctl.robots.mock import HISTORY, MockSetup
+    from pivotctl.robots.mock_setup import HISTORY, MockSetup
 
     if driver != "mock":
         default = MockSetup()

@@ -33,10 +33,12 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import os
 import platform
 import re
 import shlex
+import signal
 import subprocess
 import sys
 import tempfile
@@ -109,14 +111,33 @@ def recipes(page: Path) -> Iterator[Recipe]:
     return recipes_in(page, page.read_text(encoding="utf-8"))
 
 
+_FENCE = re.compile(r"^ {0,3}(?P<ticks>`{3,})(?P<info>[^`]*)$")
+SHELLS = ("bash", "sh", "shell", "console")
+"""The languages of a block of commands to run: each such block is a recipe or says why it is not run."""
+
+
+def _outside_fences(lines: list[str]) -> Iterator[tuple[int, str, str | None]]:
+    """Each line outside a fenced block with its index, and for an opening fence its language (else None),
+    as CommonMark reads fences: a block closes on a bare fence at least as long as the one that opened it."""
+    opened: str | None = None
+    for number, line in enumerate(lines):
+        fence = _FENCE.match(line)
+        if opened is not None:
+            if fence and fence["ticks"].startswith(opened) and not fence["info"].strip():
+                opened = None
+            continue
+        if fence:
+            opened = fence["ticks"]
+            yield number, line, fence["info"].strip().split(" ")[0]
+        else:
+            yield number, line, None
+
+
 def recipes_in(page: Path, text: str) -> Iterator[Recipe]:
     """The recipes of ``text``, the markdown of ``page``, those marked ``unchecked`` among them."""
     lines = text.split("\n")
-    fenced = False
-    for number, line in enumerate(lines):
-        if line.lstrip().startswith("```"):
-            fenced = not fenced
-        mark = None if fenced else _MARK.match(line)  # a comment shown in a block is an example, not a mark
+    for number, line, _ in _outside_fences(lines):
+        mark = _MARK.match(line)  # a comment shown inside a block is an example, not a mark
         if not mark:
             continue
         fence = lines[number + 1].strip() if number + 1 < len(lines) else ""
@@ -127,7 +148,9 @@ def recipes_in(page: Path, text: str) -> Iterator[Recipe]:
             if inner.strip() == "```":
                 break
             body.append(inner)
-        keys = _keys(mark.group("keys"), f"{page.name}:{number + 1}")
+        if not any(inner.strip() for inner in body):
+            raise ValueError(f"{page.relative_to(REPO)}:{number + 2}: a recipe's block is empty")
+        keys = _keys(mark.group("keys"), f"{page.relative_to(REPO)}:{number + 1}")
         if "unchecked" in keys and len(keys) > 1:
             raise ValueError(f"{page.name}:{number + 1}: an unchecked block states no other claim")
         if "speed" in keys and "seconds" not in keys:
@@ -136,23 +159,38 @@ def recipes_in(page: Path, text: str) -> Iterator[Recipe]:
 
 
 def bash_blocks(text: str) -> list[int]:
-    """The line number (from 1) of each ``bash`` fence of ``text``, whether a recipe comment marks it or not."""
-    return [number + 1 for number, line in enumerate(text.split("\n")) if line.strip() == "```bash"]
+    """The line number (from 1) of each fence of ``text`` that opens a block of commands (:data:`SHELLS`), whether
+    a recipe comment marks it or not."""
+    return [number + 1 for number, _, language in _outside_fences(text.split("\n")) if language in SHELLS]
 
 
 def _keys(text: str, where: str) -> dict:
     """The claims of a recipe comment: ``seconds=N outcome="REGEX" exit=N quick``, or ``unchecked="WHY"``."""
     keys: dict = {}
-    for word in shlex.split(text):
+    try:
+        words = shlex.split(text)
+    except ValueError as exc:
+        raise ValueError(f"{where}: {exc} in the recipe comment") from None
+    for word in words:
         name, _, value = word.partition("=")
+        if name in keys:
+            raise ValueError(f"{where}: recipe key {name!r} given twice")
         if name == "quick" and not value:
             keys["quick"] = True
         elif name in ("seconds", "speed"):
-            keys[name] = float(value)
+            number = _number(value)
+            if number is None or not 0 < number < math.inf:
+                raise ValueError(f"{where}: {name} must be a positive number, got {value!r}")
+            keys[name] = number
         elif name == "exit":
+            if not value.isdigit() or int(value) > 255:
+                raise ValueError(f"{where}: exit must be an exit status, 0 to 255, got {value!r}")
             keys["exit"] = int(value)
         elif name == "outcome":
-            re.compile(value)
+            try:
+                re.compile(value)
+            except re.error as exc:
+                raise ValueError(f"{where}: outcome is not a regular expression ({exc})") from None
             keys["outcome"] = value
         elif name == "unchecked" and value.strip():
             keys["unchecked"] = value.strip()
@@ -160,6 +198,13 @@ def _keys(text: str, where: str) -> dict:
             raise ValueError(f"{where}: unknown recipe key {word!r}; known: seconds=N, speed=N, outcome=REGEX, exit=N, "
                              "quick, unchecked=WHY")
     return keys
+
+
+def _number(text: str) -> float | None:
+    try:
+        return float(text)
+    except ValueError:
+        return None
 
 
 def every_recipe() -> list[Recipe]:
@@ -186,24 +231,59 @@ def run(recipe: Recipe, folder: Path, speed: Callable[[], float] | None = None) 
     (:func:`machine_speed`), a timed recipe's speed is measured before and after it runs, and its time held to
     the stated one scaled to their mean where the recipe gives the speed of its own measurement."""
     env = os.environ | {"PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}"}
-    before = speed() if speed is not None and recipe.seconds is not None else None
+    timed = speed is not None and recipe.seconds is not None
+    before = _measured(speed) if timed else None
     limit = max(TIMEOUT_MIN_S, TIMEOUT_FACTOR * (expected_seconds(recipe, before) or 0))
-    start = time.perf_counter()
-    try:
-        done = subprocess.run(["bash", "-e", "-o", "pipefail", "-c", recipe.script], cwd=folder, env=env,
-                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, timeout=limit)
-        status, output = done.returncode, done.stdout
-    except subprocess.TimeoutExpired as exc:
-        printed = exc.stdout.decode(errors="replace") if isinstance(exc.stdout, bytes) else exc.stdout or ""
-        status, output = None, f"{printed}\n(stopped after {limit:.0f} s)"
-    seconds = time.perf_counter() - start
-    now = None if before is None or speed is None else (before + speed()) / 2
+    with tempfile.TemporaryFile() as printed:  # a file, not a pipe: a job left in the background cannot hold it
+        start = time.perf_counter()
+        block = subprocess.Popen(["bash", "-e", "-o", "pipefail", "-c", recipe.script], cwd=folder, env=env,
+                                 stdout=printed, stderr=subprocess.STDOUT, start_new_session=True)
+        try:
+            status: int | None = block.wait(timeout=limit)
+        except subprocess.TimeoutExpired:
+            status = None
+        seconds = time.perf_counter() - start
+        _end_group(block)  # whatever the block started and left running (an emulator, a training)
+        printed.seek(0)
+        output = printed.read().decode(errors="replace")
+    if status is None:
+        output += f"\n(stopped after {limit:.0f} s)"
+    after = _measured(speed) if timed and before is not None else None
+    now = None if before is None or after is None else (before + after) / 2
     expected = expected_seconds(recipe, now)
     found = re.search(recipe.outcome, output, flags=re.M) if recipe.outcome else None
     return Outcome(recipe.where, recipe.title, status, seconds, recipe.seconds, expected, now, status == recipe.exit,
                    recipe.outcome is None or found is not None,
                    expected is None or abs(seconds - expected) <= TOLERANCE * expected,
                    found.group(0) if found else None, output[-1500:])
+
+
+def _end_group(block: subprocess.Popen) -> None:
+    """Stop every process of ``block``'s session: SIGTERM, then SIGKILL to what is left after 5 s."""
+    for sig, grace in ((signal.SIGTERM, 5.0), (signal.SIGKILL, 0.0)):
+        try:
+            os.killpg(block.pid, sig)
+        except ProcessLookupError:
+            break
+        deadline = time.monotonic() + grace
+        while time.monotonic() < deadline:
+            try:
+                os.killpg(block.pid, 0)
+            except ProcessLookupError:
+                break
+            time.sleep(0.05)
+    block.wait()
+
+
+def _measured(speed: Callable[[], float] | None) -> float | None:
+    """``speed()``, or None (said on stderr) where the probe fails: the recipe's time is then held unscaled."""
+    if speed is None:
+        return None
+    try:
+        return speed()
+    except (OSError, ValueError, subprocess.CalledProcessError) as exc:
+        print(f"the speed probe failed ({exc}); the time is held to the stated one, unscaled", file=sys.stderr)
+        return None
 
 
 def check(selected: list[Recipe], keep: Path | None = None, speed: Callable[[], float] | None = None) -> list[Outcome]:
@@ -255,7 +335,9 @@ def machine_speed() -> float:
     """The default env's steps per second (best of 3 x 10 000 steps of ``benchmarks/env_speed.py``'s swing, in
     a fresh process): the machine's speed now, which on a shared machine varies from one day to the next as
     much as threefold. Training and evaluation, most of a recipe's time, step this env."""
-    done = subprocess.run([sys.executable, "-c", _SPEED_PROBE], check=True, capture_output=True, text=True)
+    done = subprocess.run([sys.executable, "-c", _SPEED_PROBE], capture_output=True, text=True, timeout=120)
+    if done.returncode != 0:
+        raise ValueError(f"exit {done.returncode}: {(done.stderr.strip().splitlines() or [''])[-1]}")
     return float(done.stdout.split()[-1])
 
 
@@ -266,27 +348,36 @@ def main() -> int:
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--keep", type=Path, help="run each page's recipes in a new folder under this one, and leave it")
     parser.add_argument("--recipe", action="append", metavar="PAGE:LINE",
-                        help="only the recipe whose fence is at this line (as the report names it; repeat)")
+                        help="only the recipe whose fence is at this line (as the report names it; repeat); it "
+                             "runs alone, without the recipes before it on its page")
     args = parser.parse_args()
+    for page in args.page or ():
+        if page.resolve() not in PAGES:
+            parser.error(f"--page {page} is not one of the pages (README.md and docs/**/*.md of {REPO})")
     on_pages = [r for r in every_recipe() if not args.page or r.page in {p.resolve() for p in args.page}]
     selected = [r for r in on_pages if r.unchecked is None and (r.quick or not args.quick)
                 and (not args.recipe or r.where in args.recipe)]
-    if args.recipe and len(selected) != len(set(args.recipe)):
-        parser.error(f"--recipe names no runnable recipe among {', '.join(args.recipe)}")
+    for where in args.recipe or ():
+        marked = next((r for r in on_pages if r.where == where), None)
+        if marked is None:
+            parser.error(f"--recipe {where} is no recipe: give PAGE:LINE as the report names it")
+        if marked.unchecked is not None:
+            parser.error(f"--recipe {where} is not run here: {marked.unchecked}")
     unchecked = [r for r in on_pages if r.unchecked is not None and not args.recipe]
     if args.keep is not None and args.keep.exists():
         parser.error(f"--keep {args.keep} is there already; name a new folder")
     started = time.strftime("%Y-%m-%d %H:%M")
-    speed = machine_speed()
+    speed = _measured(machine_speed) if any(r.seconds for r in selected) else None
     outcomes = check(selected, args.keep, machine_speed)
     if args.json:
         print(json.dumps({"date": started, "machine": f"{platform.machine()}, {os.cpu_count()} cores",
-                          "speed_env_steps_per_s": round(speed),
+                          "speed_env_steps_per_s": None if speed is None else round(speed),
                           "recipes": [asdict(o) | {"held": o.held} for o in outcomes],
                           "unchecked": [{"where": r.where, "title": r.title, "why": r.unchecked} for r in unchecked]},
                          indent=1))
     else:
-        print(f"{started}, {platform.machine()} {os.cpu_count()} cores (speed {speed:,.0f} env steps/s): "
+        at = "" if speed is None else f" (speed {speed:,.0f} env steps/s)"
+        print(f"{started}, {platform.machine()} {os.cpu_count()} cores{at}: "
               f"{sum(o.held for o in outcomes)} of {len(outcomes)} recipes hold"
               + (f"; {len(unchecked)} not run here" if unchecked else ""))
         for outcome in outcomes:

@@ -228,7 +228,9 @@ def _read_exported(folder: Path) -> PolicyFiles:
     if not isinstance(record, dict) or record.get("format") != EXPORT_FORMAT:
         raise PolicyError(f"{contract_path} is not a pivotctl policy contract (format {EXPORT_FORMAT!r} expected)")
     onnx_record = record.get("onnx")
-    if hashlib.sha256(model).hexdigest() != (onnx_record.get("sha256") if isinstance(onnx_record, dict) else None):
+    if not isinstance(onnx_record, dict) or not isinstance(onnx_record.get("sha256"), str):
+        raise PolicyError(f"{contract_path} gives no onnx.sha256, the digest of {model_path.name}: export the policy again")
+    if hashlib.sha256(model).hexdigest() != onnx_record["sha256"]:
         raise PolicyError(f"{model_path} does not match the digest in {contract_path}")
     run = {"env": record.get("env"), "contract": record.get("contract")}
     size = _observation_size(run, model_path)
@@ -415,9 +417,12 @@ def _first_line(exc: BaseException) -> str:
 
 
 def contract_differences(trained: dict[str, Any], requested: dict[str, Any]) -> list[str]:
-    """The entries in which two contracts differ, as ``"key: trained X, requested Y"``."""
-    return [f"{key}: trained {trained.get(key)!r}, requested {requested.get(key)!r}"
-            for key in dict.fromkeys([*trained, *requested]) if trained.get(key) != requested.get(key)]
+    """The entries in which two contracts differ, as ``"key: trained X, requested Y"``, each key and value cut
+    short (a contract comes from a file, whose values may run to any length), at most eight of them."""
+    keys = [key for key in dict.fromkeys([*trained, *requested]) if trained.get(key) != requested.get(key)]
+    listed = [f"{reprlib.repr(key)[1:-1] if isinstance(key, str) else reprlib.repr(key)}: trained "
+              f"{reprlib.repr(trained.get(key))}, requested {reprlib.repr(requested.get(key))}" for key in keys[:8]]
+    return listed + ([f"and {len(keys) - 8} more"] if len(keys) > 8 else [])
 
 
 def check_contract(policy: LearnedPolicy | PolicyFiles, spec: runs.EnvSpec, go_on: bool = False) -> list[str]:

@@ -62,6 +62,9 @@ def parse_targets(text: str) -> list[float]:
     values = _finite(items)
     if not values:
         raise SweepError(usage)
+    twice = next((v for i, v in enumerate(values) if v in values[:i]), None)
+    if twice is not None:
+        raise SweepError(f"bad --targets {reprlib.repr(text)}: {twice:g} is given twice")
     return values
 
 

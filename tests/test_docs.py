@@ -12,9 +12,11 @@ it was once run (the research log's), and is not parsed, except for the lines of
 from __future__ import annotations
 
 import importlib.util
+import os
 import re
 import shlex
 import sys
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -263,6 +265,49 @@ def test_a_recipe_that_gives_its_speed_is_held_to_its_time_at_the_speed_now(tmp_
     assert not checker.run(recipe, tmp_path, speed=lambda: 1000.0).time_held  # at its own speed, 0.5 s is too slow
     untimed = checker.run(checker.Recipe(recipe.page, 1, "echo ok", outcome="ok"), tmp_path, speed=lambda: 1 / 0)
     assert untimed.held and untimed.speed is None  # only a timed recipe measures the speed
+
+
+def test_what_a_recipe_leaves_running_is_stopped_and_its_exit_seen_at_once(tmp_path: Path) -> None:
+    """A block that fails with a job in the background ends when its shell does, and the job with it."""
+    checker = recipe_checker()
+    page = checker.REPO / "docs" / "page.md"
+    started = time.monotonic()
+    outcome = checker.run(checker.Recipe(page, 1, "sleep 300 & echo $! > job; false", exit=1), tmp_path)
+    assert outcome.held and outcome.status == 1 and time.monotonic() - started < 30
+    job = int((tmp_path / "job").read_text())
+    with pytest.raises(ProcessLookupError):
+        os.kill(job, 0)
+
+
+def test_a_failing_speed_probe_leaves_the_time_unscaled(tmp_path: Path) -> None:
+    checker = recipe_checker()
+    recipe = checker.Recipe(checker.REPO / "docs" / "page.md", 1, "echo ok", seconds=60, speed=1000.0, outcome="ok")
+
+    def broken() -> float:
+        raise ValueError("exit 1: no env")
+
+    outcome = checker.run(recipe, tmp_path, speed=broken)
+    assert outcome.speed is None and outcome.expected_seconds == 60 and not outcome.time_held  # 0 s is not 60 s
+
+
+def test_a_recipe_comment_with_a_bad_value_is_refused_with_its_place() -> None:
+    checker = recipe_checker()
+    page = checker.REPO / "docs" / "page.md"
+    for keys, message in (("seconds=abc", "seconds must be a positive number"), ("seconds=0", "positive number"),
+                          ("seconds=nan", "positive number"), ("seconds=9 speed=-1", "speed must be a positive"),
+                          ("exit=1.5", "exit must be an exit status"), ('outcome="("', "not a regular expression"),
+                          ('outcome="unclosed', "No closing quotation"), ("quick quick", "given twice")):
+        with pytest.raises(ValueError, match=f"docs/page.md:1: .*{re.escape(message)}"):
+            list(checker.recipes_in(page, f"<!-- recipe: {keys} -->\n```bash\nx\n```\n"))
+    with pytest.raises(ValueError, match="docs/page.md:2: a recipe's block is empty"):
+        list(checker.recipes_in(page, "<!-- recipe: quick -->\n```bash\n```\n"))
+
+
+def test_fences_are_read_as_commonmark_reads_them() -> None:
+    """A fence with a language inside a block is its content; a block of shell commands counts whatever its name."""
+    checker = recipe_checker()
+    text = "````text\n```bash\nshown\n```\n````\n```sh\nls\n```\n```text\n```bash\n```\n```console\nx\n```\n"
+    assert checker.bash_blocks(text) == [6, 12]
 
 
 @pytest.mark.slow

@@ -191,8 +191,6 @@ def check_backends(text: str, option: str = "--backend") -> list[str]:
     for name in chosen:
         if name not in known:
             fail(f"unknown backend {name!r}; {forms}")
-    if len(set(chosen)) < len(chosen):
-        fail(f"{option} {text!r} names a backend twice")
     return chosen
 
 
@@ -260,13 +258,17 @@ def believed_name(path: Path | None) -> str:
 
 def split(text: str | None, option: str) -> tuple[str, ...] | None:
     """The comma-separated ``option`` as a tuple of its items (None if not given); an empty item (``1,,2``,
-    ``mujoco,``) is refused, as a slip that may have lost a name."""
+    ``mujoco,``) is refused, as a slip that may have lost one, and so is an item given twice."""
     if text is None:
         return None
     items = tuple(item.strip() for item in text.split(","))
     if any(items) and not all(items):
-        fail(f"{option} {text!r} has an empty item; separate the names by single commas, as 1,2,3")
-    return tuple(item for item in items if item)
+        fail(f"{option} {text!r} has an empty item; separate the items by single commas")
+    given = tuple(item for item in items if item)
+    twice = next((item for i, item in enumerate(given) if item in given[:i]), None)
+    if twice is not None:
+        fail(f"{option} {text!r} names {twice!r} twice")
+    return given
 
 
 def warn_contract(differences: list[str]) -> None:

@@ -155,6 +155,14 @@ def test_a_model_that_does_not_match_its_digest_is_refused(copy):
         load_policy(copy)
 
 
+def test_a_contract_without_the_models_digest_is_refused(copy):
+    record = json.loads((copy / "policy.json").read_text())
+    del record["onnx"]["sha256"]
+    (copy / "policy.json").write_text(json.dumps(record))
+    with pytest.raises(PolicyError, match="gives no onnx.sha256, the digest of policy.onnx"):
+        load_policy(copy)
+
+
 def test_a_contract_that_is_not_one_is_refused(copy):
     (copy / "policy.json").write_text('{"format": "something else"}')
     with pytest.raises(PolicyError, match="not a pivotctl policy contract"):

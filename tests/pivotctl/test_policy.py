@@ -32,6 +32,8 @@ def test_contracts_differ_in_the_entries_named():
     assert contract_differences(trained, requested) == [
         "actuator: trained 'position', requested 'torque'", "control_dt: trained 0.01, requested 0.02"]
     assert contract_differences(trained, dict(trained)) == []
+    long = contract_differences({"observation": "x" * 100_000, **{f"k{i}": i for i in range(20)}}, {"observation": "full"})
+    assert len(long) == 9 and long[-1] == "and 13 more" and max(map(len, long)) < 100  # a file's values, cut short
 
 
 def test_the_policy_fits_its_own_env(example):

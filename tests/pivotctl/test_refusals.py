@@ -45,6 +45,8 @@ REFUSALS: dict[str, tuple[str, str]] = {
     "eval: targets beyond the joint": (f"eval {DEPLOY} --targets 100", "targets must lie within +-40.0 deg"),
     "eval: an empty item in a list": (f"eval {DEPLOY} --parts 1,,2", "--parts '1,,2' has an empty item"),
     "eval: an empty target": (f"eval {DEPLOY} --targets 10,", "bad --targets '10,': an empty item"),
+    "eval: a part twice": (f"eval {DEPLOY} --parts 1,2,1", "--parts '1,2,1' names '1' twice"),
+    "eval: a target twice": (f"eval {DEPLOY} --targets 10,10.0", "bad --targets '10,10.0': 10 is given twice"),
     "train: a trailing comma": ("train --backend mujoco,", "--backend 'mujoco,' has an empty item"),
     "eval: no runs": (f"eval {DEPLOY} --runs 0", "--runs must be a positive whole number, got 0"),
     "eval: unknown actuator": (f"eval {DEPLOY} --actuator nope", "unknown actuator 'nope'"),

@@ -134,7 +134,7 @@ def test_min_success_gates_with_exit_code_1():
     ([EXAMPLE, "--backend", "mujoco,gazebo"], "unknown backend 'gazebo'; choose from mujoco, pybullet, several"),
     ([EXAMPLE, "--backend", ","], "--backend ',' names no backend; choose from"),
     ([EXAMPLE, "--backend", "all,mujoco"], "--backend all takes every backend; give it alone"),
-    ([EXAMPLE, "--backend", "mujoco,mujoco"], "names a backend twice"),
+    ([EXAMPLE, "--backend", "mujoco,mujoco"], "--backend 'mujoco,mujoco' names 'mujoco' twice"),
     ([EXAMPLE, "--targets", "-50,0"], "within +-40"),
 ])
 def test_bad_eval_input_gets_one_line_and_exit_code_2(args, message):

@@ -203,6 +203,10 @@ def test_a_foreign_or_malformed_egm_datagram_mid_run_is_discarded(emulate, robot
 ])
 @pytest.mark.slow
 def test_a_malformed_or_out_of_order_datagram_mid_run_is_a_fault(emulate, robot_file, port, datagram, fault):
+    # a controller that waits a second for deploy: on a loaded machine a late cycle of deploy's would
+    # otherwise end the session (RAPID stopped) before the datagram's own fault is seen
+    robot_file.write_text(robot_file.read_text().replace("[egm]\n", "[egm]\nsilence_ms = 1000.0\n"))
+    assert tomllib.loads(robot_file.read_text())["egm"]["silence_ms"] == 1000.0
     emulator = emulate("--realtime")
     time.sleep(0.5)  # the emulator's sequence numbers move on before deploy starts
     target_port = tomllib.loads(robot_file.read_text())[port]["port"]

@@ -127,7 +127,7 @@ def test_two_seeds_train_on_ray_as_they_do_one_after_another(ray_cluster, tmp_pa
     (["eval", EXAMPLE, "--executor", "slurm"], "unknown executor 'slurm'"),
     (["train", "--executor", "ray"], "--executor and --address run the seeds of --seeds"),
     (["train", "--seeds", "0,x"], "--seeds must be whole numbers"),
-    (["train", "--seeds", "1,1"], "each once"),
+    (["train", "--seeds", "1,1"], "--seeds '1,1' names '1' twice"),
     (["train", "--seeds", "0,1", "--seed", "3"], "drop --seed"),
 ])
 def test_executor_options_out_of_place_are_refused_in_one_line(args, message):

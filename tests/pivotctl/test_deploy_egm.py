@@ -139,7 +139,11 @@ def test_the_policy_pivots_over_egm_as_it_does_on_the_in_process_mock(emulate, r
         mock = mock_deploy(robot_file, target, 3 + k, plant)  # the same cell, perturbed by the same seed
         assert mock["outcome"] == "success"
         assert report["final_error"] == pytest.approx(mock["final_error"], abs=success_band(target))
-        assert report["time_to_success"] == pytest.approx(mock["time_to_success"], rel=0.15)
+        # With every action in time and no cycle's message missed, the arm saw the mock's setpoints, cycle for
+        # cycle, and took the mock's time. On a loaded machine a late action (the stream goes on toward the last
+        # target meanwhile) sets the run apart: it can succeed at another attempt, in half or twice the time.
+        if report["timing"]["late_actions"] == 0 and report["timing"]["late_cycles"] == 0:
+            assert report["time_to_success"] == pytest.approx(mock["time_to_success"], rel=0.15)
         run = served["runs"][k]
         assert (run["seed"], run["held"], run["stop"]) == (3 + k, True, None)
         assert run["part_angle"] == pytest.approx(target, abs=success_band(target) + 0.5)

@@ -30,15 +30,14 @@ import contextlib
 import hashlib
 import json
 import logging
+import math
 import os
 import shutil
 import stat
 import tempfile
 import warnings
 from pathlib import Path
-from typing import Any
-
-import numpy as np
+from typing import TYPE_CHECKING, Any
 
 from pivotctl import caps, files, interface, runs
 from pivotctl.folders import Changed, missing_folders, remove_made, swap_in
@@ -54,6 +53,9 @@ from pivotctl.policy import (
     contract_differences,
     load_exported,
 )
+
+if TYPE_CHECKING:
+    import numpy as np
 
 CHECK_OBSERVATIONS = 10_000
 """Observations on which an export is checked against stable-baselines3."""
@@ -108,6 +110,8 @@ def export_lock(out: Path) -> runs.RunLock:
 def check_observations(size: int, count: int = CHECK_OBSERVATIONS, seed: int = 0) -> np.ndarray:
     """Observations to compare two forms of a policy on: half of order one, as the task gives them,
     half spread over the whole clipped range (where tanh units saturate)."""
+    import numpy as np
+
     rng = np.random.default_rng(seed)
     bound = interface.OBSERVATION_BOUND
     typical = np.clip(rng.normal(0.0, 1.0, (count // 2, size)), -bound, bound)
@@ -174,7 +178,7 @@ def _export_locked(policy: LearnedPolicy, out: Path, force: bool, evaluation: di
         (staging / EXPORTED_CONTRACT).write_text(json.dumps(record, indent=2))
         exported = load_exported(staging)
         observations = check_observations(policy.observation_size)
-        worst = float(np.abs(exported.act_batch(observations) - policy.act_batch(observations)).max())
+        worst = float(abs(exported.act_batch(observations) - policy.act_batch(observations)).max())
         if not worst <= TOLERANCE:
             raise ExportError(f"the exported actions differ from the original ones by up to {worst:.3g} "
                               f"(tolerance {TOLERANCE:g}); nothing written")
@@ -308,7 +312,7 @@ def _number(text: str) -> float | str | None:
         value = float(text)
     except ValueError:
         return text or None
-    return value if np.isfinite(value) else None
+    return value if math.isfinite(value) else None
 
 
 def _note(record: dict[str, Any]) -> str:

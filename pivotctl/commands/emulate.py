@@ -89,8 +89,7 @@ def egm(
     check_range("--runs", runs, 0, caps.RUNS_PER_CELL_MAX)
     check_range("--max-time", max_time, 0.0, caps.EMULATE_MAX_S)
     check_seed(seed)
-    from pivotctl.robots.connections import load_connections  # numpy: once the options are checked
-    from pivotctl.robots.driver import DriverFault
+    from pivotctl.robots.connections import load_connections
     from pivotctl.robots.limits import policy_limits
     from pivotctl.specs import Overrides, resolve_spec
 
@@ -137,6 +136,7 @@ def egm(
         interrupted = True
     except Exception as exc:  # a port in use, or the plant failing in the controller's thread: one line
         from pivotctl.deploy import describe
+        from pivotctl.robots.driver import DriverFault
 
         message = " ".join(str(exc).split()) if isinstance(exc, DriverFault) else f"emulator: {describe(exc)}"
         typer.echo(f"pivotctl: error: {message}", err=True)

@@ -3,7 +3,7 @@
 Each refusal is run ``--repeats`` times as a fresh process, interleaved with ``python -c pass``, and the
 median wall time is kept; the ratio is a refusal's median over that of ``python -c pass``, measured in the
 same run. Every refusal must exit with code 2. Two references run beside them: ``pivotctl --help``, the
-command line's own start (typer, rich, numpy and pivotctl's light modules), which no refusal can undercut,
+command line's own start (typer and pivotctl's light modules), which no refusal can undercut,
 and ``python -c "import torch"``, less than a refusal cost while it waited for torch, and the measure of the
 machine's speed that ``benchmarks/startup.py`` uses. Goal (issue 27): every refusal under 0.5 s. The test
 module checks that none imports a heavy module; this times them.

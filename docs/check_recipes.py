@@ -1,6 +1,7 @@
 """Every recipe the docs give, run as written, its stated outcome and time checked.
 
-A recipe is a ``bash`` block of README.md or docs/ with a comment on the line before its fence::
+A recipe is a block of commands (a ``bash``, ``sh`` or ``shell`` fence) of README.md or docs/ with a comment on
+the line before its fence::
 
     <!-- recipe: seconds=90 outcome="best evaluation: (9[5-9]|100)" -->
 
@@ -58,7 +59,7 @@ _MARK = re.compile(r"^\s*<!--\s*recipe:(?P<keys>.*?)-->\s*$")
 
 @dataclass(frozen=True)
 class Recipe:
-    """A ``bash`` block with its stated outcome: the page, the line of its fence, its script and claims."""
+    """A block of commands (:data:`SHELLS`) with its stated outcome: the page, the line of its fence, its script and claims."""
 
     page: Path
     line: int
@@ -107,7 +108,7 @@ class Outcome:
 
 
 def recipes(page: Path) -> Iterator[Recipe]:
-    """The recipes of a page: each ``bash`` block whose fence follows a ``<!-- recipe: ... -->`` line."""
+    """The recipes of a page: each block of commands whose fence follows a ``<!-- recipe: ... -->`` line."""
     return recipes_in(page, page.read_text(encoding="utf-8"))
 
 
@@ -140,21 +141,24 @@ def recipes_in(page: Path, text: str) -> Iterator[Recipe]:
         mark = _MARK.match(line)  # a comment shown inside a block is an example, not a mark
         if not mark:
             continue
-        fence = lines[number + 1].strip() if number + 1 < len(lines) else ""
-        if fence != "```bash":
-            raise ValueError(f"{page.relative_to(REPO)}:{number + 1}: a recipe comment must stand just before a ```bash fence")
+        where = f"{page.relative_to(REPO)}:{number + 1}"
+        fence = _FENCE.match(lines[number + 1]) if number + 1 < len(lines) else None
+        if not fence or fence["info"].strip().split(" ")[0] not in SHELLS:
+            raise ValueError(f"{where}: a recipe comment must stand just before the fence of a block of commands "
+                             f"(```{', ```'.join(SHELLS)})")
         body = []
         for inner in lines[number + 2:]:
-            if inner.strip() == "```":
+            closing = _FENCE.match(inner)
+            if closing and closing["ticks"].startswith(fence["ticks"]) and not closing["info"].strip():
                 break
             body.append(inner)
         if not any(inner.strip() for inner in body):
             raise ValueError(f"{page.relative_to(REPO)}:{number + 2}: a recipe's block is empty")
-        keys = _keys(mark.group("keys"), f"{page.relative_to(REPO)}:{number + 1}")
+        keys = _keys(mark.group("keys"), where)
         if "unchecked" in keys and len(keys) > 1:
-            raise ValueError(f"{page.name}:{number + 1}: an unchecked block states no other claim")
+            raise ValueError(f"{where}: an unchecked block states no other claim")
         if "speed" in keys and "seconds" not in keys:
-            raise ValueError(f"{page.name}:{number + 1}: speed is that of a stated time; give seconds=N too")
+            raise ValueError(f"{where}: speed is that of a stated time; give seconds=N too")
         yield Recipe(page, number + 2, "\n".join(body), **keys)
 
 
@@ -281,7 +285,7 @@ def _measured(speed: Callable[[], float] | None) -> float | None:
         return None
     try:
         return speed()
-    except (OSError, ValueError, subprocess.CalledProcessError) as exc:
+    except (OSError, ValueError, subprocess.SubprocessError) as exc:  # a probe that failed, hung or printed no figure
         print(f"the speed probe failed ({exc}); the time is held to the stated one, unscaled", file=sys.stderr)
         return None
 
@@ -338,7 +342,10 @@ def machine_speed() -> float:
     done = subprocess.run([sys.executable, "-c", _SPEED_PROBE], capture_output=True, text=True, timeout=120)
     if done.returncode != 0:
         raise ValueError(f"exit {done.returncode}: {(done.stderr.strip().splitlines() or [''])[-1]}")
-    return float(done.stdout.split()[-1])
+    words = done.stdout.split()
+    if not words:
+        raise ValueError("it printed no figure")
+    return float(words[-1])
 
 
 def main() -> int:

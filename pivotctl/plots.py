@@ -117,8 +117,6 @@ def reward_curves(run_dirs: Sequence[Path], out: Path, labels: Sequence[str] | N
     return _save(fig, out, made_by)
 
 
-
-
 def error_vs_target(panels: Mapping[str, Mapping[str, Sequence[Mapping]]], out: Path, title: str,
                     made_by: str = MADE_BY) -> Path:
     """Final error (mean and standard deviation over the runs) against target, the success zone shaded.

@@ -191,20 +191,32 @@ def check_logs(run_dir: Path) -> None:
     best_score(run_dir)
 
 
-def best_score(run_dir: Path) -> tuple[float, float] | None:
-    """The best (success rate, minus mean absolute error) of the run's logged evaluations, None if none
-    is logged (a resumed run keeps its ``best.zip`` unless an evaluation beats this)."""
+def evaluation_scores(run_dir: Path) -> list[tuple[int, float, float]]:
+    """(step, success rate, mean |error|) of each of the run's logged evaluations, in order (none without a
+    log); :class:`RunError` on a log without those columns or an evaluation without a value in them."""
     path = Path(run_dir) / EVALUATIONS
     if not os.path.lexists(path):
-        return None
+        return []
     header, *rows = log_rows(path)
     if not set(SCORE_COLUMNS) <= set(header):
         raise RunError(f"{path} is not a run's evaluation log: it has no {' or '.join(SCORE_COLUMNS)} column")
     success, error = (header.index(name) for name in SCORE_COLUMNS)
     try:
-        return max(((float(row[success]), -float(row[error])) for row in rows), default=None)
+        return [(int(row[0]), float(row[success]), float(row[error])) for row in rows]
     except ValueError:
         raise RunError(f"{path}: an evaluation has no {' or '.join(SCORE_COLUMNS)}") from None
+
+
+def score(evaluation: tuple[int, float, float]) -> tuple[float, float]:
+    """How training ranks an evaluation of :func:`evaluation_scores` to keep ``best.zip``: by success rate,
+    then by the smaller mean |error|."""
+    return evaluation[1], -evaluation[2]
+
+
+def best_score(run_dir: Path) -> tuple[float, float] | None:
+    """The best :func:`score` of the run's logged evaluations, None if none is logged (a resumed run keeps its
+    ``best.zip`` unless an evaluation beats this)."""
+    return max(map(score, evaluation_scores(run_dir)), default=None)
 
 
 def truncate_log(path: Path, max_step: int) -> None:
@@ -331,10 +343,11 @@ def lock_named(run_dir: Path) -> bool:
 
 
 def check_claimable(run_dir: Path) -> bool:
-    """Whether a new run may be made in ``run_dir``: :class:`RunError` where it holds a run, unless that run was
-    killed before its first checkpoint (still ``running``, nothing to resume: True, it starts over), or where it
-    holds no run but a file of a name training writes (someone else's). Training checks again under the run's
-    lock; the command line checks first, so that a refusal comes before the training modules load."""
+    """Check that a new run may be made in ``run_dir``, and say whether what is there must be cleared first: False
+    for a folder with no run (free, or holding only files of other names), True for a run killed before its first
+    checkpoint (still ``running``, nothing to resume: it starts over). :class:`RunError` where it holds a run, or
+    no run but a file of a name training writes (someone else's). Training checks again under the run's lock;
+    the command line checks first, so that a refusal comes before the training modules load."""
     run_dir = Path(run_dir)
     if not (run_dir / RUN_FILE).exists():
         taken = [name for name in written_names() if os.path.lexists(run_dir / name)]

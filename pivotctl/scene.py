@@ -241,11 +241,11 @@ class Scene:
         return self.parts[key]
 
 
-def validate(scene: Scene, source: str = "") -> Scene:
+def validate(scene: Scene) -> Scene:
     """Check that ``scene`` describes a cell that can work: every value of its declared type and range
     (:func:`pivotctl.tables.validated`), and the rules that relate several; raise :class:`SceneError` naming
     the value."""
-    return _check_consistency(validated(Scene, scene_to_dict(scene), source, SceneError))
+    return _check_consistency(validated(Scene, scene_to_dict(scene), "", SceneError))
 
 
 def _check_consistency(scene: Scene) -> Scene:

@@ -1,11 +1,6 @@
 """What a training setting may hold, wherever one is read from a file: a tune file's ``[train]`` and
-``[search]`` tables, and a run file's ``config`` on ``train --resume``.
-
-Both are checked against the one declaration of :class:`~pivotctl.presets.TrainConfig`'s fields (each
-one's type, range and, where it names something fixed, choices) by the one validator,
-:func:`pivotctl.tables.validated`, so that a run file cannot hold a type, a value or a choice that a tune
-file may not. Part and backend names depend on the scene and the installed backends, and are checked
-where those are known.
+``[search]`` tables, and a run file's ``config`` on ``train --resume``, checked against the one declaration
+of :class:`~pivotctl.presets.TrainConfig`'s fields (see :mod:`pivotctl.presets`).
 """
 
 from __future__ import annotations

@@ -91,7 +91,8 @@ def resolve_spec(policy: EnvSpec | None, overrides: Overrides = Overrides()) -> 
     spec = dataclasses.replace(spec, **{name: value for name, value in changes.items() if value is not None})
     if o.smoothing is not None or o.robot is not None:
         if o.smoothing == "none" and o.robot is not None:
-            raise SpecError("a robot file sets the limits of ruckig smoothing: give it with --smoothing ruckig")
+            raise SpecError("a robot file sets the limits of ruckig smoothing, and smoothing is none: choose ruckig or "
+                            "give no robot file")
         limits = None if o.smoothing == "none" else load_limits(o.robot, spec.scene).to_dict()
         spec = dataclasses.replace(spec, smoothing=limits)
     for name in o.parts:

@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING
 
 from pivotctl import caps
 from pivotctl.errors import InputError
+from pivotctl.lists import comma_items, refuse_repeats
 from pivotctl.tunings import SCRIPTED
 
 if TYPE_CHECKING:
@@ -43,8 +44,9 @@ class SweepError(InputError):
 
 
 def parse_targets(text: str) -> list[float]:
-    """Targets from ``start:stop:step`` (stop included when on the grid) or a comma-separated list:
-    finite numbers, at most :data:`pivotctl.caps.TARGETS_MAX` of them (counted before any is made)."""
+    """Targets from ``start:stop:step`` (stop included when on the grid) or a comma-separated list (as every
+    list is, :mod:`pivotctl.lists`): finite numbers, at most :data:`pivotctl.caps.TARGETS_MAX` of them (counted
+    before any is made)."""
     usage = f"bad --targets {reprlib.repr(text)}: give start:stop:step with step > 0, or a list like -20,0,20"
     if ":" in text:
         numbers = _finite(text.split(":"))
@@ -54,17 +56,11 @@ def parse_targets(text: str) -> list[float]:
         span = (stop - start) / step  # may overflow to inf, which the count check refuses
         _check_count(text, span + 1)
         return [round(start + i * step, 9) for i in range(math.floor(span + 1e-9) + 1)]
-    items = text.split(",")
-    _check_count(text, len(items))
-    if any(x.strip() for x in items) and not all(x.strip() for x in items):
-        raise SweepError(f"bad --targets {reprlib.repr(text)}: an empty item; separate the targets by single commas, "
-                         "as -20,0,20")
-    values = _finite(items)
+    _check_count(text, text.count(",") + 1)
+    values = _finite(comma_items(text, "--targets"))
     if not values:
         raise SweepError(usage)
-    twice = next((v for i, v in enumerate(values) if v in values[:i]), None)
-    if twice is not None:
-        raise SweepError(f"bad --targets {reprlib.repr(text)}: {twice:g} is given twice")
+    refuse_repeats(values, text, "--targets", show="{:g}".format)
     return values
 
 

@@ -9,8 +9,9 @@ the file and the value.
 Validation runs pydantic's strict JSON mode on the tables as JSON: a TOML file's numbers, strings, lists and
 tables are JSON's, a whole number is taken for a float (``kp = 30``) but no string or boolean for a number,
 a list for a tuple; a TOML date (which JSON has not) arrives as its text and is refused as one. Declaring a
-shape imports neither pydantic nor anything heavy: a plain dict is a pydantic config, and the bounds are
-``annotated_types``'s; pydantic is imported at the first validation.
+shape needs no pydantic: a plain dict is a pydantic config, and the bounds are ``annotated_types``'s; this
+module imports pydantic at the first validation (a declaration that uses one of pydantic's own validators
+imports it itself).
 """
 
 from __future__ import annotations

@@ -145,7 +145,6 @@ def _joints(values: Sequence[float], what: str) -> np.ndarray:
     return joints
 
 
-
 class EgmEndpoint:
     """The PC's side of EGM: receives the controller's messages on ``host:port`` and answers each.
 

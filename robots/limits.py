@@ -28,12 +28,12 @@ from annotated_types import Interval
 
 from pivotctl import caps
 from pivotctl.errors import InputError
-
-if TYPE_CHECKING:
-    import numpy as np  # imported where the limits become arrays (a deploy's smoother), not to read a file
 from pivotctl.robots.connections import EGM_PERIOD, TABLES, check_egm_period
 from pivotctl.scene import Scene
 from pivotctl.tables import TABLE, read_toml, validated
+
+if TYPE_CHECKING:
+    import numpy as np  # imported where the limits become arrays (a deploy's smoother), not to read a file
 
 JOINTS = ("R", "finger")
 """The streamed joints, in setpoint order."""

@@ -32,7 +32,6 @@ _TOLERANCE = 1e-6
 """Relative slack on the velocity and position checks, for rounding in the client's arithmetic."""
 
 
-
 def held_plant(backend: str, scene: Scene, part: str, seed: int, init_noise: float = 0.5) -> Backend:
     """A ``backend`` plant holding ``part`` with the grip closed, its arm and part angles perturbed by up to
     ``init_noise`` deg as the env's reset with ``seed`` perturbs them."""

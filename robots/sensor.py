@@ -11,7 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pivotctl.robots.mock import HISTORY, MockDriver
+from pivotctl.robots.mock import MockDriver
+from pivotctl.robots.mock_setup import HISTORY
 
 
 @dataclass(frozen=True)

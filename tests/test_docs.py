@@ -15,6 +15,7 @@ import importlib.util
 import os
 import re
 import shlex
+import subprocess
 import sys
 import time
 from collections.abc import Iterator
@@ -236,8 +237,13 @@ def test_a_recipe_is_a_marked_bash_block_with_its_claims(tmp_path: Path) -> None
     assert (aside.unchecked, aside.line, checker.bash_blocks(text)) == ("needs a display", 2, [2, 5, 9])
     shown = '```text\n<!-- recipe: quick outcome=x -->\n```\n```bash\nx\n```\n'
     assert list(checker.recipes_in(page, shown)) == []  # a comment shown inside a block marks nothing
-    with pytest.raises(ValueError, match="just before a ```bash fence"):
+    with pytest.raises(ValueError, match="docs/page.md:1: a recipe comment must stand just before the fence of a block"):
         list(checker.recipes_in(page, "<!-- recipe: quick -->\ntext\n"))
+    with pytest.raises(ValueError, match="just before the fence of a block of commands"):
+        list(checker.recipes_in(page, "<!-- recipe: quick -->\n```text\nx\n```\n"))
+    [sh, long] = checker.recipes_in(page, '<!-- recipe: unchecked="a real cell" -->\n```sh\nssh cell\n```\n'
+                                          "<!-- recipe: quick -->\n````bash title\necho '```'\n```\nls\n````\n")
+    assert (sh.unchecked, long.script) == ("a real cell", "echo '```'\n```\nls")  # closed as CommonMark closes it
 
 
 def test_a_recipe_fails_on_its_exit_its_outcome_or_its_time(tmp_path: Path) -> None:
@@ -288,6 +294,11 @@ def test_a_failing_speed_probe_leaves_the_time_unscaled(tmp_path: Path) -> None:
 
     outcome = checker.run(recipe, tmp_path, speed=broken)
     assert outcome.speed is None and outcome.expected_seconds == 60 and not outcome.time_held  # 0 s is not 60 s
+
+    def hung() -> float:
+        raise subprocess.TimeoutExpired("probe", 120)
+
+    assert checker.run(recipe, tmp_path, speed=hung).speed is None
 
 
 def test_a_recipe_comment_with_a_bad_value_is_refused_with_its_place() -> None:

@@ -18,6 +18,7 @@ import typer
 
 from pivotctl import caps
 from pivotctl.errors import InputError
+from pivotctl.lists import comma_items, refuse_repeats
 from pivotctl.specs import actuators, backend_names, observation_modes
 
 if TYPE_CHECKING:
@@ -257,17 +258,13 @@ def believed_name(path: Path | None) -> str:
 
 
 def split(text: str | None, option: str) -> tuple[str, ...] | None:
-    """The comma-separated ``option`` as a tuple of its items (None if not given); an empty item (``1,,2``,
-    ``mujoco,``) is refused, as a slip that may have lost one, and so is an item given twice."""
+    """The comma-separated ``option`` as a tuple of its items (None if not given), by the rules of every list
+    (:mod:`pivotctl.lists`: no empty item, none twice)."""
     if text is None:
         return None
-    items = tuple(item.strip() for item in text.split(","))
-    if any(items) and not all(items):
-        fail(f"{option} {text!r} has an empty item; separate the items by single commas")
-    given = tuple(item for item in items if item)
-    twice = next((item for i, item in enumerate(given) if item in given[:i]), None)
-    if twice is not None:
-        fail(f"{option} {text!r} names {twice!r} twice")
+    with bad_input():
+        given = tuple(item for item in comma_items(text, option) if item)
+        refuse_repeats(given, text, option)
     return given
 
 

@@ -183,16 +183,14 @@ def _load(policy: Path, target: float, part: str | None, ignore_contract: bool) 
     """The policy's files (read as data), its cell and the part held, refused in one line unless the policy can
     pivot it to ``target``."""
     from pivotctl.policy import check_contract, read_policy
-    from pivotctl.specs import resolve_spec
+    from pivotctl.specs import check_target, resolve_spec
 
     found = read_policy(policy)
     warn_contract(check_contract(found, found.spec, go_on=ignore_contract))
     if found.spec.actuator != "position":
         fail(f"{found.path} commands joint torques; a position-streaming robot takes position setpoints")
     spec = resolve_spec(found.spec, Overrides(part=part))
-    lo, hi = spec.target_range
-    if not lo <= target <= hi:
-        fail(f"target {target} deg is outside the policy's target range [{lo}, {hi}] deg")
+    check_target(spec, target)
     return found, spec.scene, spec.part
 
 

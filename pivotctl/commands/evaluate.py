@@ -161,7 +161,6 @@ def _check_targets(spec: EnvSpec, grid: list[float]) -> None:
 
 def _print_files(out: Path | None, record: Path | None, cells: int) -> None:
     """Say where the results and the recordings went."""
-
     if out is not None:
         say(f"wrote {out / RESULTS}, {out / RESULTS_CSV} and {out / ERROR_FIGURE}")
     if record is not None:
@@ -256,7 +255,6 @@ def _setup(policy: Path | None, controller: str, overrides: Overrides,
 
 def result_files() -> tuple[str, ...]:
     """What ``eval --out`` writes: the report, its table and the error plot."""
-
     return RESULTS, RESULTS_CSV, ERROR_FIGURE
 
 

@@ -84,13 +84,14 @@ def export(
         pivotctl deploy examples/policy-deploy/export --target 20
     """
     from pivotctl.export import EXPORTED_FILES, export_evaluation, export_policy
-    from pivotctl.policy import load_policy, read_policy
+    from pivotctl.policy import open_policy, read_policy
 
     out = out or default_out(policy)
     check_out(policy, out, force)
     with bad_input():
-        export_evaluation(read_policy(policy))  # the policy's files, read as data before torch loads
-        learned = load_policy(policy)
+        found = read_policy(policy)  # the policy's files, read as data before torch loads
+        export_evaluation(found)
+        learned = open_policy(found)
         record = export_policy(learned, out, force=force)
     report = {"policy": str(learned.path), "out": str(out), "files": list(EXPORTED_FILES),
               "observation_size": record["contract"]["observation_size"], "check": record["check"]}

@@ -127,7 +127,7 @@ def is_plot_figure(path: Path) -> bool:
 def figure_name(part: str) -> str:
     """The figure plot draws in one eval folder by default, for ``--part`` ``part``: named for what it shows,
     and never eval's own ``error_vs_target.png`` (every part), which it would silently replace."""
-    shown = "all-parts" if part == "all" else "part" + re.sub(r"[^\w.-]", "_", part)  # a scene's part: any TOML key
+    shown = "all-parts" if part == "all" else "part" + re.sub(r"[^\w.-]", "_", part)  # a --part in no scene
     return PLOT_FIGURES.replace("*", shown)
 
 

@@ -146,6 +146,7 @@ def _train_one(job: SeedRun, resume: bool, as_json: bool) -> None:
     """Train one run here, with its progress on stderr; report it, and exit 130 if interrupted."""
     from rich.console import Console
 
+    from pivotctl import runs
     from pivotctl.train import TrainingError
     from pivotctl.train import train as run_training
 
@@ -169,7 +170,7 @@ def _train_one(job: SeedRun, resume: bool, as_json: bool) -> None:
         if latest:
             say(f"latest evaluation: success {latest['success_rate']:.0%}, mean |error| "
                 f"{latest['mean_abs_error']:.2f} deg, drops {latest['drop_rate']:.0%}")
-        if (note := best_note(job.run_dir, _evaluations(job.run_dir))) is not None:
+        if (note := best_note(job.run_dir, runs.evaluation_scores(job.run_dir))) is not None:
             say(note)
     if result.status == "interrupted":
         typer.echo(f"pivotctl: interrupted at step {result.steps_done:,}; checkpoint saved, --resume {result.run_dir} "
@@ -178,30 +179,18 @@ def _train_one(job: SeedRun, resume: bool, as_json: bool) -> None:
 
 
 def best_note(run_dir: Path, history: Sequence[tuple[int, float, float]]) -> str | None:
-    """The line that sends a run's user to ``best.zip`` when an evaluation before the last beat the last, by
-    success and then mean |error| as training keeps ``best.zip`` (the first of equals); None where the last
-    is the best. ``history`` is each evaluation's (step, success rate, mean |error|), in order."""
+    """The line that sends a run's user to ``best.zip`` when an evaluation before the last beat the last, as
+    training ranks them (:func:`pivotctl.runs.score`, the first of equals kept); None where the last is the
+    best. ``history`` is each evaluation's (step, success rate, mean |error|), in order."""
+    from pivotctl import runs
+
     if not history:
         return None
-    step, success, error = max(history, key=lambda evaluation: (evaluation[1], -evaluation[2]))
-    if (success, -error) <= (history[-1][1], -history[-1][2]):
+    step, success, error = best = max(history, key=runs.score)
+    if runs.score(best) <= runs.score(history[-1]):
         return None
-    from pivotctl import runs
-
     return (f"best evaluation: success {success:.0%}, mean |error| {error:.2f} deg at step {step:,}: use "
             f"{run_dir / runs.BEST} ({run_dir / runs.POLICY} is the latest)")
-
-
-def _evaluations(run_dir: Path) -> list[tuple[int, float, float]]:
-    """(step, success rate, mean |error|) of each evaluation in the run's log, in order (none without a log)."""
-    from pivotctl import runs
-
-    path = run_dir / runs.EVALUATIONS
-    if not path.is_file():
-        return []
-    header, *rows = runs.log_rows(path)
-    success, error = (header.index(name) for name in runs.SCORE_COLUMNS)
-    return [(int(row[0]), float(row[success]), float(row[error])) for row in rows]
 
 
 def _train_seeds(jobs: list[SeedRun], executor: str, address: str | None, out: Path | None, as_json: bool) -> None:

@@ -358,7 +358,7 @@ def test_ctrl_c_in_the_cli_exits_130(monkeypatch):
 
 @pytest.mark.parametrize(("args", "message"), [
     (["missing-run"], "no policy at"),
-    ([EXAMPLE, "--target", "55"], "outside the policy's target range"),
+    ([EXAMPLE, "--target", "55"], "target 55.0 deg is outside the target range"),
     ([EXAMPLE, "--driver", "rtde"], "unknown driver 'rtde'"),
     ([EXAMPLE, "--plant", "gazebo"], "unknown plant 'gazebo'"),
     ([EXAMPLE, "--part", "9"], "unknown part '9'"),

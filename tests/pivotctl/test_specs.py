@@ -60,7 +60,7 @@ def test_smoothing_is_replaced_when_asked_for_or_when_a_robot_file_is_given(tmp_
     assert resolve_spec(trained, Overrides(smoothing="none")).smoothing is None
     with_robot = resolve_spec(trained, Overrides(robot=robot)).smoothing
     assert with_robot == load_limits(robot, trained.scene).to_dict() != trained.smoothing
-    with pytest.raises(SpecError, match="a robot file sets the limits of ruckig smoothing: give it with --smoothing ruckig"):
+    with pytest.raises(SpecError, match="ruckig smoothing, and smoothing is none: choose ruckig or give no robot file"):
         resolve_spec(None, Overrides(smoothing="none", robot=robot))
 
 

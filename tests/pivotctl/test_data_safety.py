@@ -172,14 +172,14 @@ def test_two_exports_to_the_same_new_out_at_once_one_succeeds_the_other_is_refus
 def test_an_out_that_appears_while_exporting_is_not_written_over(run, tmp_path, monkeypatch):
     """Both exports passed the check of --out while it was free; the second to finish is refused."""
     out = tmp_path / "X"
-    load = pivotctl_policy.load_policy
+    load = pivotctl_policy.open_policy
 
-    def other_export_first(path):
+    def other_export_first(found):
         other = pivotctl("export", str(OTHER), "--out", str(out))
         assert other.returncode == 0, other.stderr
-        return load(path)
+        return load(found)
 
-    monkeypatch.setattr(pivotctl_policy, "load_policy", other_export_first)
+    monkeypatch.setattr(pivotctl_policy, "open_policy", other_export_first)
     result = runner.invoke(app, ["export", str(run), "--out", str(out)])
     assert result.exit_code == 2
     assert the_error(result.stderr) == (f"pivotctl: error: {out} appeared while the new one was being written; it "

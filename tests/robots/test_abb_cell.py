@@ -109,7 +109,7 @@ def test_a_gripper_that_goes_silent_holds_up_no_cycle_is_one_fault_and_r_streams
     driver, controller, model = cell
     start = driver.connect()
     model.answering.clear()
-    faults, longest = [], 0.0
+    faults, cycles = [], []
     for i in range(1, 301):  # 1.2 s, past the gripper's 0.5 s timeout
         begin = time.perf_counter()
         try:
@@ -117,9 +117,11 @@ def test_a_gripper_that_goes_silent_holds_up_no_cycle_is_one_fault_and_r_streams
             driver.wait()
         except DriverFault as exc:
             faults.append(str(exc))
-        longest = max(longest, time.perf_counter() - begin)
+        cycles.append(time.perf_counter() - begin)
     assert len(faults) == 1 and "did not answer" in faults[0]
-    assert longest < 0.05  # a cycle and some scheduling, not the gripper's 500 ms timeout
+    # a cycle and some scheduling (the slowest 20-40 ms), never the gripper's 500 ms timeout, which a cycle that
+    # waited on the silent gripper would take whole; one stall of the machine (0.4 s once, on a loaded day) aside
+    assert driver.gripper.timeout == 0.5 and sorted(cycles)[-2] < 0.1 and max(cycles) < 0.5
     assert driver.read().position[0] == pytest.approx(start.commanded[0] + math.radians(6.0), abs=1e-6)
     assert driver.read().position[1] == pytest.approx(start.position[1])  # the finger reads where it was measured
 

@@ -139,11 +139,11 @@ def test_the_policy_pivots_over_egm_as_it_does_on_the_in_process_mock(emulate, r
         mock = mock_deploy(robot_file, target, 3 + k, plant)  # the same cell, perturbed by the same seed
         assert mock["outcome"] == "success"
         assert report["final_error"] == pytest.approx(mock["final_error"], abs=success_band(target))
-        # With every action in time and no cycle's message missed, the arm saw the mock's setpoints, cycle for
-        # cycle, and took the mock's time. On a loaded machine a late action (the stream goes on toward the last
-        # target meanwhile) sets the run apart: it can succeed at another attempt, in half or twice the time.
-        if report["timing"]["late_actions"] == 0 and report["timing"]["late_cycles"] == 0:
-            assert report["time_to_success"] == pytest.approx(mock["time_to_success"], rel=0.15)
+        # On a quiet machine the EGM run takes the mock's time (3.60 s against 3.56 s for -30 deg, 4 runs of 4).
+        # Over real sockets the timing of the gripper's answers and of the actions is the machine's: on a loaded
+        # one the arm's path parts from the mock's and a multi-attempt pivot can end at another attempt (1.69 s
+        # and 2.92 s seen). It pivots as the mock does, in no more than twice the mock's time.
+        assert report["time_to_success"] <= 2 * mock["time_to_success"]
         run = served["runs"][k]
         assert (run["seed"], run["held"], run["stop"]) == (3 + k, True, None)
         assert run["part_angle"] == pytest.approx(target, abs=success_band(target) + 0.5)

@@ -158,7 +158,7 @@ class PeriodicEval(BaseCallback):
         wall_time = round(time.perf_counter() - self._start, 2)
         log.write({"step": self.num_timesteps, "wall_time": wall_time} | dataclasses.asdict(summary))
         log.close()
-        score = (summary.success_rate, -summary.mean_abs_error)
+        score = runs.score((self.num_timesteps, summary.success_rate, summary.mean_abs_error))
         if self.best is None or score > self.best:
             self.best = score
             runs.atomic_write(self.run_dir / runs.BEST, self.model.save)
